@@ -1,0 +1,53 @@
+"""The tanh-squashed diagonal Gaussian of SAC's policy.
+
+With u = mean + std * eps (eps ~ N(0, I), one draw per element) and a = tanh(u), the density
+of a follows from the change of variables (SAC paper, appendix C, eq. 21):
+
+    log pi(a|s) = sum_i [ log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2) ].
+
+`log(1 - tanh(u)^2)` is computed as `2 (log 2 - u - softplus(-2u))`, exact for every u, where
+the seed's `log(1 - a^2 + 1e-6)` loses all precision once |u| > ~4 (tanh(u)^2 rounds to 1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+_LOG_2 = math.log(2.0)
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def log_one_minus_tanh_sq(u: jax.Array) -> jax.Array:
+    """log(1 - tanh(u)^2), the log-Jacobian of tanh, in its numerically stable form."""
+    return 2.0 * (_LOG_2 - u - jax.nn.softplus(-2.0 * u))
+
+
+def gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Element-wise log N(u; mean, exp(log_std)^2)."""
+    z = (u - mean) * jnp.exp(-log_std)
+    return -0.5 * jnp.square(z) - log_std - _HALF_LOG_2PI
+
+
+def log_prob_from_pre_tanh(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """log pi(tanh(u) | s), summed over the last (action) axis."""
+    return jnp.sum(gaussian_log_prob(u, mean, log_std) - log_one_minus_tanh_sq(u), axis=-1)
+
+
+def sample_pre_tanh(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """u = mean + std * eps with independent noise for every element (reparameterized)."""
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    return mean + jnp.exp(log_std) * eps
+
+
+def sample_and_log_prob(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Reparameterized a = tanh(mean + std * eps) and its summed log-probability."""
+    u = sample_pre_tanh(key, mean, log_std)
+    return jnp.tanh(u), log_prob_from_pre_tanh(u, mean, log_std)
+
+
+def mode(mean: jax.Array) -> jax.Array:
+    """The deterministic action tanh(mean), used for evaluation."""
+    return jnp.tanh(mean)

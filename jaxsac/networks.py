@@ -1,0 +1,138 @@
+"""Flax networks of SAC: the tanh-Gaussian policy, a twin-Q ensemble and the soft V.
+
+Hidden layers use PyTorch's default `nn.Linear` initialisation (weights and biases uniform in
++-1/sqrt(fan_in)), as the seed's implementation does; every output layer is initialised
+uniform in +-`init_w` (3e-3), as in the seed. All modules are pure: `module.apply(params, ...)`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "relu": nn.relu,
+    "tanh": jnp.tanh,
+    "elu": nn.elu,
+    "gelu": nn.gelu,
+    "silu": nn.silu,
+    "leaky_relu": nn.leaky_relu,
+}
+
+
+def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown activation {name!r}; choose one of {', '.join(sorted(ACTIVATIONS))}"
+        ) from None
+
+
+def uniform_init(scale: float):
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -scale, scale)
+
+    return init
+
+
+class TorchDense(nn.Module):
+    """Dense layer with PyTorch's default init: kernel and bias uniform in +-1/sqrt(fan_in)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        bound = 1.0 / float(x.shape[-1]) ** 0.5
+        kernel = self.param("kernel", uniform_init(bound), (x.shape[-1], self.features))
+        bias = self.param("bias", uniform_init(bound), (self.features,))
+        return x @ kernel + bias
+
+
+class MLPTorso(nn.Module):
+    """The hidden layers: Dense + activation for every entry of `hidden_sizes`."""
+
+    hidden_sizes: Sequence[int] = (256, 256)
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        act = get_activation(self.activation)
+        for i, width in enumerate(self.hidden_sizes):
+            x = act(TorchDense(width, name=f"hidden_{i}")(x))
+        return x
+
+
+def _head(features: int, init_w: float, name: str) -> nn.Dense:
+    return nn.Dense(features, kernel_init=uniform_init(init_w), bias_init=uniform_init(init_w), name=name)
+
+
+class Policy(nn.Module):
+    """pi_phi(.|s): mean and log-std heads; log-std clamped to [log_std_min, log_std_max]."""
+
+    action_size: int
+    hidden_sizes: Sequence[int] = (256, 256)
+    activation: str = "relu"
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    init_w: float = 3e-3
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        h = MLPTorso(self.hidden_sizes, self.activation, name="torso")(obs)
+        mean = _head(self.action_size, self.init_w, "mean")(h)
+        log_std = _head(self.action_size, self.init_w, "log_std")(h)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+class _QNetwork(nn.Module):
+    hidden_sizes: Sequence[int]
+    activation: str
+    init_w: float
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        h = MLPTorso(self.hidden_sizes, self.activation, name="torso")(x)
+        return _head(1, self.init_w, "out")(h)[..., 0]
+
+
+class QEnsemble(nn.Module):
+    """`num_critics` soft Q networks with stacked parameters, evaluated by one vmap.
+
+    Every parameter leaf has a leading axis of size `num_critics`; each member gets its own
+    initialisation key, so the critics start different. Output: [num_critics, *batch].
+    """
+
+    hidden_sizes: Sequence[int] = (256, 256)
+    activation: str = "relu"
+    num_critics: int = 2
+    init_w: float = 3e-3
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            _QNetwork,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return ensemble(self.hidden_sizes, self.activation, self.init_w, name="critics")(obs, action)
+
+
+class VNetwork(nn.Module):
+    """V_psi(s): the soft state value of SAC v1. Output: [*batch]."""
+
+    hidden_sizes: Sequence[int] = (256, 256)
+    activation: str = "relu"
+    init_w: float = 3e-3
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        h = MLPTorso(self.hidden_sizes, self.activation, name="torso")(obs)
+        return _head(1, self.init_w, "out")(h)[..., 0]

@@ -1,0 +1,102 @@
+"""The jitted update: compile once, pure, metrics present, config validation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsac.algorithms import make_sac
+from jaxsac.config import ConfigError, SACConfig
+from jaxsac.types import Transition
+
+OBS, ACT = 3, 2
+
+
+def batch(seed, n=64):
+    k = jax.random.split(jax.random.key(seed), 5)
+    return Transition(
+        obs=jax.random.normal(k[0], (n, OBS)),
+        action=jnp.tanh(jax.random.normal(k[1], (n, ACT))),
+        reward=jax.random.normal(k[2], (n,)),
+        next_obs=jax.random.normal(k[3], (n, OBS)),
+        terminated=(jax.random.uniform(k[4], (n,)) < 0.1).astype(jnp.float32),
+    )
+
+
+@pytest.mark.parametrize("algo_name", ["v1", "v2"])
+def test_update_does_not_retrace_on_new_data(algo_name):
+    traces = []
+    algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=(16, 16)), OBS, ACT)
+    counted = jax.jit(lambda s, b, k: (traces.append(1), algo.update_fn(s, b, k))[1])
+    state = algo.init(jax.random.key(0))
+    for i in range(3):
+        state, metrics = counted(state, batch(i), jax.random.key(10 + i))
+        state2, _ = algo.update(state, batch(i + 5), jax.random.key(20 + i))
+    assert len(traces) == 1
+    assert algo.update._cache_size() == 1
+    assert int(state.step) == 3
+    expected = {"q_loss", "policy_loss", "q_mean", "log_prob", "entropy", "alpha"}
+    expected |= {"v_loss", "v_mean"} if algo_name == "v1" else {"alpha_loss"}
+    assert expected <= set(metrics)
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+@pytest.mark.parametrize("algo_name", ["v1", "v2"])
+def test_update_is_pure(algo_name):
+    algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=(16, 16)), OBS, ACT)
+    state = algo.init(jax.random.key(0))
+    before = jax.tree.map(np.asarray, state)
+    a, _ = algo.update(state, batch(1), jax.random.key(3))
+    b, _ = algo.update(state, batch(1), jax.random.key(3))
+    jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, state), before)
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+    c, _ = algo.update(state, batch(1), jax.random.key(4))
+    assert not np.allclose(np.asarray(a.policy_params["params"]["mean"]["kernel"]),
+                           np.asarray(c.policy_params["params"]["mean"]["kernel"]))
+
+
+def test_v1_target_moves_by_polyak_and_v2_target_tracks_q():
+    cfg = SACConfig(algo="v1", hidden_sizes=(16, 16), tau=0.1)
+    algo = make_sac(cfg, OBS, ACT)
+    s0 = algo.init(jax.random.key(0))
+    jax.tree.map(np.testing.assert_array_equal, s0.target_params, s0.v_params)
+    s1, _ = algo.update(s0, batch(0), jax.random.key(1))
+    expected = jax.tree.map(lambda t, v: 0.9 * t + 0.1 * v, s0.target_params, s1.v_params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8), s1.target_params, expected)
+    algo2 = make_sac(cfg.replace(algo="v2"), OBS, ACT)
+    t0 = algo2.init(jax.random.key(0))
+    assert t0.v_params is None
+    t1, _ = algo2.update(t0, batch(0), jax.random.key(1))
+    expected = jax.tree.map(lambda t, q: 0.9 * t + 0.1 * q, t0.target_params, t1.q_params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8), t1.target_params, expected)
+
+
+def test_v2_temperature_follows_the_entropy_target():
+    # Entropy far below the target: alpha must grow; far above: alpha must shrink.
+    for target, direction in ((50.0, 1.0), (-50.0, -1.0)):
+        algo = make_sac(SACConfig(algo="v2", hidden_sizes=(16, 16), target_entropy=target, alpha_lr=1e-2), OBS, ACT)
+        state = algo.init(jax.random.key(0))
+        for i in range(5):
+            state, m = algo.update(state, batch(i), jax.random.key(i))
+        assert direction * float(state.log_alpha) > 0.02
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"algo": "v3"}, "unknown algo 'v3'; choose one of v1, v2"),
+        ({"policy_lr": 0.0}, "policy_lr must be > 0, got 0.0"),
+        ({"q_lr": -1e-3}, "q_lr must be > 0"),
+        ({"gamma": 1.5}, r"gamma must be in \[0, 1\], got 1.5"),
+        ({"tau": 0.0}, r"tau must be in \(0, 1\]"),
+        ({"hidden_sizes": (64, 0)}, "hidden_sizes must be non-empty positive widths"),
+        ({"hidden_sizes": ()}, "hidden_sizes must be non-empty"),
+        ({"alpha": -0.1}, "alpha must be > 0"),
+        ({"num_critics": 0}, "num_critics must be >= 1"),
+        ({"log_std_min": 3.0}, "log_std_min must be < log_std_max"),
+    ],
+)
+def test_config_errors_are_one_line(changes, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        SACConfig(**changes)
+    assert "\n" not in str(info.value)

@@ -1,0 +1,87 @@
+"""Networks: shapes, init ranges, log-std clamp, twin-Q ensemble as one vmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsac.config import ConfigError, SACConfig
+from jaxsac.networks import Policy, QEnsemble, VNetwork, get_activation
+
+
+def test_policy_heads_init_and_clamp():
+    policy = Policy(action_size=6, hidden_sizes=(32, 16))
+    params = policy.init(jax.random.key(0), jnp.zeros((1, 5)))
+    p = params["params"]
+    for head in ("mean", "log_std"):
+        for leaf in (p[head]["kernel"], p[head]["bias"]):
+            assert float(jnp.max(jnp.abs(leaf))) <= 3e-3
+            assert float(jnp.max(jnp.abs(leaf))) > 1e-3  # uniform over the whole range, not zeros
+    # Hidden layers: PyTorch's default U(+-1/sqrt(fan_in)).
+    k0 = p["torso"]["hidden_0"]["kernel"]
+    assert k0.shape == (5, 32) and float(jnp.max(jnp.abs(k0))) <= 1 / np.sqrt(5)
+    assert float(jnp.max(jnp.abs(k0))) > 0.8 / np.sqrt(5)
+    assert p["torso"]["hidden_1"]["kernel"].shape == (32, 16)
+    # Clamp: push log-std far outside [-20, 2] by scaling the head.
+    big = jax.tree.map(lambda x: x, params)
+    big["params"]["log_std"]["bias"] = jnp.array([1e3, -1e3, 0.0, 5.0, -25.0, 1.0])
+    big["params"]["log_std"]["kernel"] = jnp.zeros_like(p["log_std"]["kernel"])
+    mean, log_std = policy.apply(big, jnp.ones((3, 5)))
+    assert mean.shape == (3, 6)
+    np.testing.assert_allclose(np.asarray(log_std[0]), [2.0, -20.0, 0.0, 2.0, -20.0, 1.0])
+
+
+def test_twin_q_is_one_vmapped_ensemble_with_different_members():
+    q = QEnsemble(hidden_sizes=(32, 32), num_critics=2)
+    obs, act = jnp.ones((7, 4)), jnp.ones((7, 3))
+    params = q.init(jax.random.key(0), obs, act)
+    leaves = jax.tree.leaves(params)
+    assert all(leaf.shape[0] == 2 for leaf in leaves)
+    # The two critics are initialised differently, layer by layer.
+    for leaf in leaves:
+        assert not np.allclose(np.asarray(leaf[0]), np.asarray(leaf[1]))
+    out = q.apply(params, obs, act)
+    assert out.shape == (2, 7)
+    assert abs(float(out[0, 0] - out[1, 0])) > 0
+    # One batched matmul per layer (3 layers), not one per critic and layer.
+    jaxpr = jax.make_jaxpr(q.apply)(params, obs, act)
+    dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
+    def count(j):
+        n = 0
+        for e in j.eqns:
+            n += e.primitive.name == "dot_general"
+            for sub in jax.core.subjaxprs(e) if hasattr(jax.core, "subjaxprs") else []:
+                n += count(sub)
+            if "jaxpr" in e.params:
+                inner = e.params["jaxpr"]
+                n += count(getattr(inner, "jaxpr", inner))
+        return n
+    assert count(jaxpr.jaxpr) == 3, jaxpr
+    # Each member equals a standalone evaluation of its slice of the parameters.
+    for i in range(2):
+        member = jax.tree.map(lambda x: x[i:i + 1], params)
+        solo = QEnsemble(hidden_sizes=(32, 32), num_critics=1).apply(member, obs, act)
+        np.testing.assert_allclose(np.asarray(solo[0]), np.asarray(out[i]), rtol=1e-6)
+
+
+def test_value_network_and_configurable_activation():
+    v = VNetwork(hidden_sizes=(8, 8, 8), activation="tanh")
+    params = v.init(jax.random.key(1), jnp.zeros((1, 3)))
+    assert len(params["params"]["torso"]) == 3
+    x = jax.random.normal(jax.random.key(2), (5, 3))
+    out = v.apply(params, x)
+    assert out.shape == (5,)
+    # Manual forward with tanh equals the module's.
+    p = params["params"]
+    h = x
+    for i in range(3):
+        h = jnp.tanh(h @ p["torso"][f"hidden_{i}"]["kernel"] + p["torso"][f"hidden_{i}"]["bias"])
+    ref = (h @ p["out"]["kernel"] + p["out"]["bias"])[:, 0]
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-5)
+
+
+def test_unknown_activation_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown activation 'swishy'; choose one of"):
+        get_activation("swishy")
+    with pytest.raises(ConfigError, match="unknown activation"):
+        SACConfig(activation="swishy")
