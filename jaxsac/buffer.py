@@ -1,0 +1,189 @@
+"""Fixed-capacity ring replay buffer that lives on the device as a pytree.
+
+All operations are pure and jit/vmap compatible. A buffer per seed is obtained by stacking
+buffers along a new leading axis (see `ReplayBuffer.replicate`) and mapping `add`/`sample`
+with `jax.vmap`; `capacity` is static and therefore shared by all stacked buffers.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsac.types import Transition
+
+# Slots are addressed with int32, so the last slot index must fit in it.
+MAX_CAPACITY = 2**31 - 1
+
+
+def _leaf_spec(x: Any) -> jax.ShapeDtypeStruct:
+    """Shape and canonical dtype of one example leaf, without touching device memory."""
+    if hasattr(x, "shape") and hasattr(x, "dtype"):
+        shape, dtype = tuple(x.shape), x.dtype
+    else:
+        arr = np.asarray(x)
+        shape, dtype = arr.shape, arr.dtype
+    # Canonicalize so that a float64 example under the default x64-off config is sized as the
+    # float32 array that `jnp.zeros` will actually allocate.
+    return jax.ShapeDtypeStruct(shape, jax.dtypes.canonicalize_dtype(dtype))
+
+
+def _leaf_nbytes(shape: tuple[int, ...], dtype: Any) -> int:
+    return math.prod(shape) * np.dtype(dtype).itemsize
+
+
+def _counters_nbytes() -> int:
+    return 2 * np.dtype(np.int32).itemsize
+
+
+def estimate_nbytes(capacity: int, example: Any) -> int:
+    """Bytes that `ReplayBuffer.create(capacity, example)` would occupy, without allocating.
+
+    Includes the two int32 counters, so it equals `ReplayBuffer.nbytes()` of that buffer.
+    For `k` stacked buffers multiply by `k`.
+    """
+    specs = jax.tree.leaves(jax.tree.map(_leaf_spec, example))
+    data = sum(_leaf_nbytes((capacity, *s.shape), s.dtype) for s in specs)
+    return int(data) + _counters_nbytes()
+
+
+def _check_capacity(capacity: Any, batch_size: int | None, num_envs: int | None) -> int:
+    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)):
+        raise ValueError(f"replay buffer capacity must be an int, got {capacity!r}")
+    capacity = int(capacity)
+    if capacity < 1:
+        raise ValueError(f"replay buffer capacity must be >= 1, got {capacity}")
+    if capacity > MAX_CAPACITY:
+        raise ValueError(f"replay buffer capacity {capacity} exceeds the int32 limit {MAX_CAPACITY}")
+    if batch_size is not None and capacity < batch_size:
+        raise ValueError(
+            f"replay buffer capacity ({capacity}) is smaller than batch_size ({batch_size})"
+        )
+    if num_envs is not None and capacity < num_envs:
+        raise ValueError(
+            f"replay buffer capacity ({capacity}) is smaller than num_envs ({num_envs}): "
+            "one step of transitions would not fit"
+        )
+    return capacity
+
+
+def _wrapping_add(a: jax.Array, b: jax.Array, capacity: int) -> jax.Array:
+    """`(a + b) % capacity` for 0 <= a < capacity, 0 <= b <= capacity, with no int32 overflow.
+
+    Comparing against `capacity - b` instead of forming `a + b` keeps every intermediate below
+    `capacity`, so it stays exact even for capacities close to the int32 limit.
+    """
+    room = capacity - b
+    return jnp.where(a >= room, a - room, a + b)
+
+
+@flax.struct.dataclass
+class ReplayBuffer:
+    """Ring buffer of transitions.
+
+    Attributes:
+      data: every leaf has a leading `[capacity]` axis (plus a seed axis when stacked).
+      position: int32 scalar, next slot to write, always in `[0, capacity)`.
+      size: int32 scalar, number of filled slots; saturates at `capacity`.
+      capacity: static number of slots.
+    """
+
+    data: Transition
+    position: jax.Array
+    size: jax.Array
+    capacity: int = flax.struct.field(pytree_node=False)
+
+    @classmethod
+    def create(
+        cls,
+        capacity: int,
+        example: Transition,
+        *,
+        batch_size: int | None = None,
+        num_envs: int | None = None,
+    ) -> ReplayBuffer:
+        """Allocate an empty (zero-filled) buffer.
+
+        Args:
+          capacity: number of slots.
+          example: one transition without a leading axis; leaves may be arrays or
+            `jax.ShapeDtypeStruct`. Their shapes and dtypes define the storage.
+          batch_size: if given, refuse a capacity that could never yield a full batch.
+          num_envs: if given, refuse a capacity that cannot hold one vectorized step.
+        """
+        capacity = _check_capacity(capacity, batch_size, num_envs)
+
+        def alloc(x):
+            spec = _leaf_spec(x)
+            return jnp.zeros((capacity, *spec.shape), spec.dtype)
+
+        data = jax.tree.map(alloc, example)
+        return cls(
+            data=data,
+            position=jnp.zeros((), jnp.int32),
+            size=jnp.zeros((), jnp.int32),
+            capacity=capacity,
+        )
+
+    def replicate(self, num: int) -> ReplayBuffer:
+        """Stack `num` copies along a new leading axis, for use with `jax.vmap`."""
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (num, *x.shape)).copy(), self)
+
+    def add(self, rows: Transition) -> ReplayBuffer:
+        """Write `n` rows (leading axis `n`, `1 <= n <= capacity`) at the ring position.
+
+        The rows land in slots `(position + arange(n)) % capacity` via one scatter per field,
+        so the cost is O(n) and, with the buffer donated under jit, the update is in place.
+        """
+        if jax.tree.structure(rows) != jax.tree.structure(self.data):
+            raise ValueError(
+                f"rows structure {jax.tree.structure(rows)} does not match "
+                f"buffer structure {jax.tree.structure(self.data)}"
+            )
+        row_leaves = jax.tree.leaves(rows)
+        buf_leaves = jax.tree.leaves(self.data)
+        counts = {np.shape(r)[0] if np.ndim(r) else None for r in row_leaves}
+        if len(counts) != 1 or None in counts:
+            raise ValueError(f"all rows fields need the same leading axis, got sizes {counts}")
+        (n,) = counts
+        if not 1 <= n <= self.capacity:
+            raise ValueError(f"can add 1..{self.capacity} rows at once, got {n}")
+        for r, b in zip(row_leaves, buf_leaves):
+            if tuple(np.shape(r)[1:]) != tuple(b.shape[1:]):
+                raise ValueError(
+                    f"row shape {tuple(np.shape(r)[1:])} does not match stored shape "
+                    f"{tuple(b.shape[1:])}"
+                )
+
+        idx = _wrapping_add(self.position, jnp.arange(n, dtype=jnp.int32), self.capacity)
+        # n <= capacity makes the slots distinct, which lets XLA skip conflict handling.
+        data = jax.tree.map(
+            lambda b, r: b.at[idx].set(
+                jnp.asarray(r, b.dtype), unique_indices=True, mode="promise_in_bounds"
+            ),
+            self.data,
+            rows,
+        )
+        n32 = jnp.int32(n)
+        position = _wrapping_add(self.position, n32, self.capacity)
+        # Same overflow-free form as the position: never computes size + n past capacity.
+        size = jnp.where(self.size >= self.capacity - n32, jnp.int32(self.capacity), self.size + n32)
+        return self.replace(data=data, position=position, size=size)
+
+    def sample(self, key: jax.Array, batch_size: int) -> Transition:
+        """Draw `batch_size` transitions uniformly, with replacement, from slots `[0, size)`.
+
+        Sampling an empty buffer is the caller's responsibility: it cannot raise under jit and
+        would return the zero-filled slot 0 repeatedly.
+        """
+        idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(self.size, 1), jnp.int32)
+        return jax.tree.map(lambda b: b.at[idx].get(mode="promise_in_bounds"), self.data)
+
+    def nbytes(self) -> int:
+        """Bytes held by the buffer: stored fields plus the two counters (all stacked copies)."""
+        return int(sum(_leaf_nbytes(x.shape, x.dtype) for x in jax.tree.leaves(self)))
