@@ -1,0 +1,98 @@
+"""Time limit, action scaling and autoreset, shared by every backend."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsac.envs.base import EnvState, RawEnv, StepResult
+
+
+def check_episode_length(episode_length) -> None:
+    """Raises ValueError unless `episode_length` is a positive int."""
+    valid = isinstance(episode_length, (int, np.integer)) and not isinstance(episode_length, bool)
+    if not valid or episode_length <= 0:
+        raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
+
+
+class AutoResetEnv:
+    """Wraps a `RawEnv` into the public API: actions in [-1, 1], a time limit, autoreset.
+
+    `reset` and `step` handle ONE environment and are pure, so they can be jitted and
+    vmapped over a batch of states. When an episode ends (terminated or truncated), the
+    env is reset from a fresh key split off `state.key`, `state.obs` becomes the reset
+    observation and `StepResult.next_obs` keeps the true last observation.
+    """
+
+    def __init__(self, raw: RawEnv, episode_length: int):
+        check_episode_length(episode_length)
+        self.raw = raw
+        self.name = raw.name
+        self.backend = raw.backend
+        self.observation_size = int(raw.observation_size)
+        self.action_size = int(raw.action_size)
+        self.episode_length = int(episode_length)
+        self.action_low = np.asarray(raw.action_low, np.float32).reshape(self.action_size)
+        self.action_high = np.asarray(raw.action_high, np.float32).reshape(self.action_size)
+        # Centre/half-width form keeps a unit range an exact identity map.
+        self._centre = (self.action_low + self.action_high) / 2
+        self._half = (self.action_high - self.action_low) / 2
+
+    def __repr__(self) -> str:
+        backend = f", backend={self.backend!r}" if self.backend else ""
+        return f"AutoResetEnv({self.name!r}{backend}, episode_length={self.episode_length})"
+
+    def scale_action(self, action: jax.Array) -> jax.Array:
+        """Maps an action in [-1, 1] (clipped to it) onto [action_low, action_high]."""
+        a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        return jnp.asarray(self._centre) + jnp.asarray(self._half) * a
+
+    def reset(self, key: jax.Array) -> EnvState:
+        key, reset_key = jax.random.split(key)
+        inner, obs = self.raw.reset(reset_key)
+        return EnvState(
+            inner=inner,
+            obs=jnp.asarray(obs, jnp.float32),
+            step_count=jnp.zeros((), jnp.int32),
+            episode_return=jnp.zeros((), jnp.float32),
+            key=key,
+        )
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        inner, next_obs, reward, terminated = self.raw.step(state.inner, self.scale_action(action))
+        next_obs = jnp.asarray(next_obs, jnp.float32)
+        reward = jnp.asarray(reward, jnp.float32)
+        terminated = (jnp.asarray(terminated) > 0).astype(jnp.float32)
+        step_count = state.step_count + 1
+        episode_return = state.episode_return + reward
+        at_limit = step_count >= self.episode_length
+        truncated = (at_limit & (terminated == 0)).astype(jnp.float32)
+        done = jnp.maximum(terminated, truncated)
+
+        # Resetting unconditionally and selecting keeps the step branch-free, which vmap needs.
+        key, reset_key = jax.random.split(state.key)
+        reset_inner, reset_obs = self.raw.reset(reset_key)
+        is_done = done > 0
+
+        def select(fresh, stepped):
+            fresh = jnp.asarray(fresh)
+            return jnp.where(is_done, fresh, stepped).astype(fresh.dtype)
+
+        new_state = EnvState(
+            inner=jax.tree_util.tree_map(select, reset_inner, inner),
+            obs=jnp.where(is_done, jnp.asarray(reset_obs, jnp.float32), next_obs),
+            step_count=jnp.where(is_done, 0, step_count).astype(jnp.int32),
+            episode_return=jnp.where(is_done, 0.0, episode_return).astype(jnp.float32),
+            key=key,
+        )
+        result = StepResult(
+            next_obs=next_obs,
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            done=done,
+            episode_return=episode_return,
+            episode_length=step_count,
+        )
+        return new_state, result
