@@ -85,3 +85,61 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(
             f"log_std_min must be < log_std_max, got {cfg.log_std_min} >= {cfg.log_std_max}"
         )
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig(SACConfig):
+    """A whole training run: the SAC hyperparameters plus the env and the loop."""
+
+    env: str = "Pendulum-v1"
+    """Environment: Pendulum-v1 or any Brax env name (ant, halfcheetah, hopper, ...)."""
+    backend: Optional[str] = None
+    """Brax physics backend: generalized, positional, spring or mjx (Brax envs only)."""
+    episode_length: Optional[int] = None
+    """Time limit in env steps (default 200 for Pendulum, 1000 for Brax); truncation bootstraps."""
+    seed: int = 0
+    """Random seed; with num_seeds = n the run trains seeds seed, seed+1, ..., seed+n-1."""
+    num_seeds: int = 1
+    """Independent agents trained together in one vmapped program."""
+    total_steps: int = 20_000
+    """Env steps per agent (summed over its num_envs envs); rounded up to whole chunks."""
+    num_envs: int = 1
+    """Parallel envs per agent; one iteration steps all of them once."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity in transitions (never more than total_steps are allocated)."""
+    learning_starts: int = 1_000
+    """Env steps of uniform random actions before the policy acts and updates begin."""
+    updates_per_iteration: int = 1
+    """Gradient steps after each iteration (each step of all num_envs envs)."""
+    normalize_obs: bool = False
+    """Normalize observations by running mean and variance (the buffer keeps raw ones)."""
+    eval_every: int = 5_000
+    """Deterministic evaluation every this many env steps (at the end of a chunk)."""
+    eval_episodes: int = 10
+    """Evaluation episodes (run in parallel, deterministic actions tanh(mean))."""
+    log_every: int = 1_000
+    """Env steps per compiled chunk; metrics are reported once a chunk."""
+
+    def __post_init__(self) -> None:
+        validate_sac(self)
+        validate_train(self)
+
+
+def validate_train(cfg: TrainConfig) -> None:
+    for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size",
+                 "updates_per_iteration", "eval_every", "eval_episodes", "log_every"):
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        _positive(name, value)
+    if isinstance(cfg.learning_starts, bool) or not isinstance(cfg.learning_starts, int):
+        raise ConfigError(f"learning_starts must be an integer, got {cfg.learning_starts!r}")
+    _positive("learning_starts", cfg.learning_starts, allow_zero=True)
+    if cfg.episode_length is not None and cfg.episode_length <= 0:
+        raise ConfigError(f"episode_length must be > 0, got {cfg.episode_length}")
+    if cfg.batch_size > cfg.buffer_size:
+        raise ConfigError(f"batch_size ({cfg.batch_size}) is larger than buffer_size ({cfg.buffer_size})")
+    if cfg.num_envs > cfg.buffer_size:
+        raise ConfigError(f"num_envs ({cfg.num_envs}) is larger than buffer_size ({cfg.buffer_size})")

@@ -1,0 +1,276 @@
+"""The training loop as pure functions: act in N envs, store, sample, update, in one XLA program.
+
+`make_train(config)` returns a `Trainer` whose `init(key)` and `run_chunk(state)` are pure and
+act on one agent; `init_seeds` / `run_chunk_seeds` / `evaluate_seeds` are those functions
+vmapped over `num_seeds` agents and jit-compiled once (the chunk's state is donated, so the
+replay buffer is updated in place). `train(config)` drives the chunks from Python.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable, NamedTuple, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsac import envs
+from jaxsac.algorithms import Algorithm, SACState, make_sac
+from jaxsac.buffer import ReplayBuffer
+from jaxsac.config import TrainConfig
+from jaxsac.envs import EnvState
+from jaxsac.normalization import RunningStats
+from jaxsac.types import PRNGKey, Transition
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything one agent's run carries between chunks (a pytree; vmapped over seeds)."""
+
+    agent: SACState
+    buffer: ReplayBuffer
+    env_state: EnvState  # batched over num_envs
+    obs_stats: RunningStats
+    key: PRNGKey  # drives acting, sampling and updates
+    eval_key: PRNGKey  # evaluation only, so evaluating never changes training
+    env_steps: jax.Array  # int32, summed over the agent's envs
+    iteration: jax.Array  # int32
+
+
+class Trainer(NamedTuple):
+    config: TrainConfig
+    env: Any
+    algo: Algorithm
+    iterations_per_chunk: int
+    num_chunks: int
+    init: Callable[[PRNGKey], TrainState]
+    run_chunk: Callable[[TrainState], tuple[TrainState, dict]]
+    evaluate: Callable[[TrainState], dict]
+    act: Callable[..., jax.Array]
+    init_seeds: Callable[[jax.Array], TrainState]
+    run_chunk_seeds: Callable[[TrainState], tuple[TrainState, dict]]
+    evaluate_seeds: Callable[[TrainState], dict]
+
+    @property
+    def steps_per_chunk(self) -> int:
+        return self.iterations_per_chunk * self.config.num_envs
+
+    @property
+    def total_steps(self) -> int:
+        return self.num_chunks * self.steps_per_chunk
+
+    def seed_keys(self) -> jax.Array:
+        """Key of seed k is `jax.random.key(config.seed + k)`: seed k of a population equals a
+        single run with that seed."""
+        seeds = self.config.seed + np.arange(self.config.num_seeds)
+        return jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
+
+
+def _chunking(cfg: TrainConfig) -> tuple[int, int]:
+    iterations_per_chunk = max(1, math.ceil(cfg.log_every / cfg.num_envs))
+    steps_per_chunk = iterations_per_chunk * cfg.num_envs
+    num_chunks = max(1, math.ceil(cfg.total_steps / steps_per_chunk))
+    return iterations_per_chunk, num_chunks
+
+
+def make_train(cfg: TrainConfig, env=None) -> Trainer:
+    """Build the pure functions of a run. `env` overrides `envs.make(cfg.env, ...)`."""
+    if env is None:
+        env = envs.make(cfg.env, backend=cfg.backend, episode_length=cfg.episode_length)
+    algo = make_sac(cfg, env.observation_size, env.action_size)
+    iterations_per_chunk, num_chunks = _chunking(cfg)
+    num_envs, action_size = cfg.num_envs, env.action_size
+    # A buffer larger than the run would never fill: allocate only what the run can write.
+    capacity = min(cfg.buffer_size, num_chunks * iterations_per_chunk * num_envs)
+    capacity = max(capacity, cfg.batch_size, num_envs)
+    example = Transition(
+        obs=jax.ShapeDtypeStruct((env.observation_size,), jnp.float32),
+        action=jax.ShapeDtypeStruct((action_size,), jnp.float32),
+        reward=jax.ShapeDtypeStruct((), jnp.float32),
+        next_obs=jax.ShapeDtypeStruct((env.observation_size,), jnp.float32),
+        terminated=jax.ShapeDtypeStruct((), jnp.float32),
+    )
+
+    def normalize(stats: RunningStats, obs: jax.Array) -> jax.Array:
+        return stats.normalize(obs) if cfg.normalize_obs else obs
+
+    def init(key: PRNGKey) -> TrainState:
+        key_agent, key_env, key_eval, key = jax.random.split(key, 4)
+        return TrainState(
+            agent=algo.init(key_agent),
+            buffer=ReplayBuffer.create(capacity, example, batch_size=cfg.batch_size, num_envs=num_envs),
+            env_state=jax.vmap(env.reset)(jax.random.split(key_env, num_envs)),
+            obs_stats=RunningStats.create(env.observation_size),
+            key=key,
+            eval_key=key_eval,
+            env_steps=jnp.zeros((), jnp.int32),
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    metric_shapes = jax.eval_shape(
+        lambda s, b, k: algo.update_fn(s, b, k)[1],
+        jax.eval_shape(algo.init, jax.random.key(0)),
+        jax.tree.map(lambda x: jax.ShapeDtypeStruct((cfg.batch_size, *x.shape), x.dtype), example),
+        jax.random.key(0),
+    )
+
+    def updates(agent: SACState, buffer: ReplayBuffer, stats: RunningStats, key: PRNGKey):
+        def one(agent, key):
+            key_sample, key_update = jax.random.split(key)
+            batch = buffer.sample(key_sample, cfg.batch_size)
+            batch = batch._replace(obs=normalize(stats, batch.obs), next_obs=normalize(stats, batch.next_obs))
+            return algo.update_fn(agent, batch, key_update)
+
+        agent, metrics = jax.lax.scan(one, agent, jax.random.split(key, cfg.updates_per_iteration))
+        return agent, jax.tree.map(jnp.mean, metrics)
+
+    def no_updates(agent, buffer, stats, key):
+        return agent, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shapes)
+
+    def iteration(ts: TrainState, _):
+        key, key_act, key_random, key_update = jax.random.split(ts.key, 4)
+        obs = ts.env_state.obs
+        policy_action = algo.act(ts.agent.policy_params, normalize(ts.obs_stats, obs), key_act)
+        random_action = jax.random.uniform(key_random, (num_envs, action_size), jnp.float32, -1.0, 1.0)
+        action = jnp.where(ts.env_steps < cfg.learning_starts, random_action, policy_action)
+        env_state, step = jax.vmap(env.step)(ts.env_state, action)
+        # Truncated transitions keep terminated = 0 and their true next_obs: they bootstrap.
+        buffer = ts.buffer.add(Transition(obs, action, step.reward, step.next_obs, step.terminated))
+        stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats
+        env_steps = ts.env_steps + num_envs
+        learning = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
+        agent, metrics = jax.lax.cond(learning, updates, no_updates, ts.agent, buffer, stats, key_update)
+        ts = ts.replace(
+            agent=agent,
+            buffer=buffer,
+            env_state=env_state,
+            obs_stats=stats,
+            key=key,
+            env_steps=env_steps,
+            iteration=ts.iteration + 1,
+        )
+        out = {
+            "metrics": metrics,
+            "learning": learning.astype(jnp.float32),
+            "episodes": jnp.sum(step.done),
+            "return_sum": jnp.sum(step.done * step.episode_return),
+            "length_sum": jnp.sum(step.done * step.episode_length),
+        }
+        return ts, out
+
+    def run_chunk(ts: TrainState) -> tuple[TrainState, dict]:
+        ts, out = jax.lax.scan(iteration, ts, None, length=iterations_per_chunk)
+        learned = jnp.sum(out["learning"])
+        weight = out["learning"] / jnp.maximum(learned, 1.0)
+        metrics = {k: jnp.sum(v * weight) for k, v in out["metrics"].items()}
+        episodes = jnp.sum(out["episodes"])
+        metrics.update(
+            env_steps=ts.env_steps,
+            grad_steps=ts.agent.step,
+            episodes=episodes,
+            # NaN when no episode ended in this chunk: there is no return to report.
+            episode_return=jnp.where(episodes > 0, jnp.sum(out["return_sum"]) / jnp.maximum(episodes, 1.0), jnp.nan),
+            episode_length=jnp.where(episodes > 0, jnp.sum(out["length_sum"]) / jnp.maximum(episodes, 1.0), jnp.nan),
+        )
+        return ts, metrics
+
+    def act(agent: SACState, stats: RunningStats, obs: jax.Array, key=None, deterministic: bool = True):
+        """The policy on raw observations: action in [-1, 1] (the envs' action convention)."""
+        return algo.act(agent.policy_params, normalize(stats, obs), key, deterministic)
+
+    def evaluate(ts: TrainState) -> dict:
+        """`eval_episodes` full episodes on fresh envs with the deterministic action tanh(mean)."""
+        key = jax.random.fold_in(ts.eval_key, ts.env_steps)
+        states = jax.vmap(env.reset)(jax.random.split(key, cfg.eval_episodes))
+
+        def body(carry, _):
+            states, returns, alive = carry
+            action = act(ts.agent, ts.obs_stats, states.obs)
+            states, step = jax.vmap(env.step)(states, action)
+            returns = returns + alive * step.reward
+            alive = alive * (1.0 - step.done)
+            return (states, returns, alive), None
+
+        zeros = jnp.zeros((cfg.eval_episodes,), jnp.float32)
+        (_, returns, _), _ = jax.lax.scan(body, (states, zeros, zeros + 1.0), None, length=env.episode_length)
+        return {"eval_return_mean": jnp.mean(returns), "eval_return_std": jnp.std(returns), "eval_returns": returns}
+
+    return Trainer(
+        config=cfg,
+        env=env,
+        algo=algo,
+        iterations_per_chunk=iterations_per_chunk,
+        num_chunks=num_chunks,
+        init=init,
+        run_chunk=run_chunk,
+        evaluate=evaluate,
+        act=act,
+        init_seeds=jax.jit(jax.vmap(init)),
+        run_chunk_seeds=jax.jit(jax.vmap(run_chunk), donate_argnums=0),
+        evaluate_seeds=jax.jit(jax.vmap(evaluate)),
+    )
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What `train` returns: the final state (leading axis = seeds), the metrics history (one
+    dict a chunk, values per seed) and the policy."""
+
+    config: TrainConfig
+    trainer: Trainer
+    state: TrainState
+    history: list[dict]
+
+    def policy(self, obs, seed: int = 0, deterministic: bool = True, key=None) -> jax.Array:
+        """Action in [-1, 1] for `obs` ([obs_size] or [batch, obs_size]) from agent `seed`."""
+        agent = jax.tree.map(lambda x: x[seed], self.state.agent)
+        stats = jax.tree.map(lambda x: x[seed], self.state.obs_stats)
+        return self.trainer.act(agent, stats, jnp.asarray(obs, jnp.float32), key, deterministic)
+
+    @property
+    def final_eval(self) -> Optional[dict]:
+        evals = [row for row in self.history if "eval_return_mean" in row]
+        return evals[-1] if evals else None
+
+
+def _to_host(tree) -> dict:
+    return {k: np.asarray(v).tolist() for k, v in jax.device_get(tree).items()}
+
+
+def train(
+    config: TrainConfig,
+    *,
+    callback: Optional[Callable[[dict], Any]] = None,
+    trainer: Optional[Trainer] = None,
+    state: Optional[TrainState] = None,
+) -> TrainResult:
+    """Train `config.num_seeds` agents to `config.total_steps` env steps each.
+
+    `callback(row)` is called after every chunk with that chunk's metrics (lists over seeds).
+    An evaluation runs whenever a multiple of `eval_every` env steps was crossed, and at the end.
+    `state` resumes a run from a saved TrainState.
+    """
+    trainer = trainer or make_train(config)
+    if state is None:
+        state = trainer.init_seeds(trainer.seed_keys())
+    history: list[dict] = []
+    start = time.perf_counter()
+    done_steps = int(np.asarray(jax.device_get(state.env_steps)).reshape(-1)[0])
+    last_eval_bucket = done_steps // config.eval_every
+    while done_steps < trainer.total_steps:
+        state, metrics = trainer.run_chunk_seeds(state)
+        row = _to_host(metrics)
+        done_steps = int(row["env_steps"][0])
+        bucket = done_steps // config.eval_every
+        if bucket > last_eval_bucket or done_steps >= trainer.total_steps:
+            last_eval_bucket = bucket
+            row.update(_to_host(trainer.evaluate_seeds(state)))
+        row["wall_time"] = time.perf_counter() - start
+        history.append(row)
+        if callback is not None:
+            callback(row)
+    return TrainResult(config=config, trainer=trainer, state=state, history=history)
