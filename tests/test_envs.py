@@ -460,3 +460,25 @@ def test_bad_episode_length(bad):
     for name in ("Pendulum-v1", "hopper"):
         with pytest.raises(ValueError, match="episode_length"):
             envs.make(name, episode_length=bad)
+
+
+def test_step_batch_equals_vmapped_step():
+    env = envs.make("Pendulum-v1", episode_length=7)
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 4))
+    actions = jax.random.uniform(jax.random.key(1), (30, 4, 1), minval=-1, maxval=1)
+
+    def rollout(step_fn):
+        def body(s, a):
+            s, r = step_fn(s, a)
+            return s, (r, s.obs)
+        return jax.lax.scan(body, states, actions)
+
+    a = jax.jit(lambda: rollout(jax.vmap(env.step)))()
+    b = jax.jit(lambda: rollout(env.step_batch))()
+    plain = lambda t: jax.tree.map(  # noqa: E731
+        lambda x: np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x), t)
+    # Equal up to float rounding (the two programs fuse differently); flags and keys exactly.
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6), plain(a), plain(b))
+    np.testing.assert_array_equal(np.asarray(a[1][0].done), np.asarray(b[1][0].done))
+    np.testing.assert_array_equal(plain(a[0].key), plain(b[0].key))
+    assert float(jnp.sum(a[1][0].done)) == 4 * 4  # resets happened inside the compared window

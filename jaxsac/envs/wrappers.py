@@ -59,7 +59,8 @@ class AutoResetEnv:
             key=key,
         )
 
-    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+    def _advance(self, state: EnvState, action: jax.Array):
+        """The step without its reset: the stepped state, the transition and the reset key."""
         inner, next_obs, reward, terminated = self.raw.step(state.inner, self.scale_action(action))
         next_obs = jnp.asarray(next_obs, jnp.float32)
         reward = jnp.asarray(reward, jnp.float32)
@@ -69,22 +70,9 @@ class AutoResetEnv:
         at_limit = step_count >= self.episode_length
         truncated = (at_limit & (terminated == 0)).astype(jnp.float32)
         done = jnp.maximum(terminated, truncated)
-
-        # Resetting unconditionally and selecting keeps the step branch-free, which vmap needs.
         key, reset_key = jax.random.split(state.key)
-        reset_inner, reset_obs = self.raw.reset(reset_key)
-        is_done = done > 0
-
-        def select(fresh, stepped):
-            fresh = jnp.asarray(fresh)
-            return jnp.where(is_done, fresh, stepped).astype(fresh.dtype)
-
-        new_state = EnvState(
-            inner=jax.tree_util.tree_map(select, reset_inner, inner),
-            obs=jnp.where(is_done, jnp.asarray(reset_obs, jnp.float32), next_obs),
-            step_count=jnp.where(is_done, 0, step_count).astype(jnp.int32),
-            episode_return=jnp.where(is_done, 0.0, episode_return).astype(jnp.float32),
-            key=key,
+        stepped = EnvState(
+            inner=inner, obs=next_obs, step_count=step_count, episode_return=episode_return, key=key
         )
         result = StepResult(
             next_obs=next_obs,
@@ -95,4 +83,38 @@ class AutoResetEnv:
             episode_return=episode_return,
             episode_length=step_count,
         )
-        return new_state, result
+        return stepped, result, reset_key
+
+    def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:
+        reset_inner, reset_obs = self.raw.reset(reset_key)
+        is_done = done > 0
+
+        def select(fresh, old):
+            fresh = jnp.asarray(fresh)
+            return jnp.where(is_done, fresh, old).astype(fresh.dtype)
+
+        return EnvState(
+            inner=jax.tree_util.tree_map(select, reset_inner, stepped.inner),
+            obs=jnp.where(is_done, jnp.asarray(reset_obs, jnp.float32), stepped.obs),
+            step_count=jnp.where(is_done, 0, stepped.step_count).astype(jnp.int32),
+            episode_return=jnp.where(is_done, 0.0, stepped.episode_return).astype(jnp.float32),
+            key=stepped.key,
+        )
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        stepped, result, reset_key = self._advance(state, action)
+        # Resetting unconditionally and selecting keeps the step branch-free, which vmap needs.
+        return self._reset_where_done(stepped, result.done, reset_key), result
+
+    def step_batch(self, states: EnvState, actions: jax.Array) -> tuple[EnvState, StepResult]:
+        """`jax.vmap(step)` over a batch of envs, but the resets are computed only on the
+        iterations where some env finished (a `lax.cond`): a reset costs about as much as a
+        physics step, and most steps end no episode. Same results as `vmap(step)`; under a
+        further vmap (over seeds) the cond becomes a select and both paths run."""
+        stepped, result, reset_keys = jax.vmap(self._advance)(states, actions)
+        states = jax.lax.cond(
+            jnp.any(result.done > 0),
+            lambda: jax.vmap(self._reset_where_done)(stepped, result.done, reset_keys),
+            lambda: stepped,
+        )
+        return states, result
