@@ -150,9 +150,10 @@ class SACv1:
         self.q2_opt = torch.optim.Adam(self.q2.parameters(), lr=q_lr)
         self.v_opt = torch.optim.Adam(self.v.parameters(), lr=v_lr)
 
-    def update(self, batch, eps: torch.Tensor | None = None) -> dict[str, float]:
+    def update(self, batch, eps: torch.Tensor | None = None, metrics: bool = True) -> dict[str, float] | None:
         """One update in the order: Q step; V and policy with the updated Q and one shared
-        sample a~; Polyak on the target V. `batch` = (obs, action, reward, next_obs, terminated)."""
+        sample a~; Polyak on the target V. `batch` = (obs, action, reward, next_obs, terminated).
+        With `metrics=False` nothing is copied to the host (no device synchronisation)."""
         obs, action, reward, next_obs, terminated = _tensors(batch, self.device, self.dtype)
         if eps is not None:
             eps = torch.as_tensor(eps, dtype=self.dtype, device=self.device)
@@ -173,6 +174,8 @@ class SACv1:
         _step(self.policy_opt, policy_loss)
 
         _polyak(self.v_target, self.v, self.tau)
+        if not metrics:
+            return None
         return {
             "q_loss": float(q1_loss.detach() + q2_loss.detach()),
             "v_loss": float(v_loss.detach()),
@@ -219,9 +222,11 @@ class SACv2:
         self.q2_opt = torch.optim.Adam(self.q2.parameters(), lr=q_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=alpha_lr)
 
-    def update(self, batch, eps_next: torch.Tensor | None = None, eps: torch.Tensor | None = None):
+    def update(self, batch, eps_next: torch.Tensor | None = None, eps: torch.Tensor | None = None,
+               metrics: bool = True):
         """One update: Q step against the target Q (a' ~ pi(.|s') from `eps_next`), policy step
-        with the updated Q (a~ from `eps`), temperature step, Polyak on the target Q."""
+        with the updated Q (a~ from `eps`), temperature step, Polyak on the target Q.
+        With `metrics=False` nothing is copied to the host (no device synchronisation)."""
         obs, action, reward, next_obs, terminated = _tensors(batch, self.device, self.dtype)
         as_t = lambda e: None if e is None else torch.as_tensor(e, dtype=self.dtype, device=self.device)  # noqa: E731
         eps_next, eps = as_t(eps_next), as_t(eps)
@@ -247,6 +252,8 @@ class SACv2:
 
         _polyak(self.q1_target, self.q1, self.tau)
         _polyak(self.q2_target, self.q2, self.tau)
+        if not metrics:
+            return None
         return {
             "q_loss": float(q1_loss.detach() + q2_loss.detach()),
             "policy_loss": float(policy_loss.detach()),

@@ -1,0 +1,228 @@
+"""End-to-end training, jaxsac against Brax's SAC in the same run, same configuration.
+
+Default configuration (the Brax-notebook style halfcheetah run): generalized backend, 1M env
+steps, 128 envs, 32 gradient updates per iteration (one step of all envs), batch 512, lr 6e-4,
+gamma 0.99, observation normalization, buffer 1,048,576, 8192 warm-up transitions, SAC v2,
+2x256 networks, 128 deterministic evaluation episodes at the end.
+
+    python benchmarks/bench_train.py --impl jaxsac brax --out benchmarks/results/train_h100.json
+    python benchmarks/bench_train.py --impl floor          # the env alone at the same num_envs
+    python benchmarks/bench_train.py --impl jaxsac --num-seeds 32 --total-steps 200000
+
+Wall-clock includes compilation; jaxsac's compile time is measured exactly (ahead-of-time
+`lower().compile()` of each program), Brax's is estimated as its first epoch minus a later one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
+
+from benchmarks.common import environment, markdown_table, write_json  # noqa: E402
+
+
+def install_brax_shim() -> None:
+    """Brax 0.14.2's SAC calls `jax.device_put_replicated`, which current JAX removed."""
+    if hasattr(jax, "device_put_replicated"):
+        return
+
+    def device_put_replicated(x, devices):
+        n = len(devices)
+        sharding = jax.sharding.PositionalSharding(devices) if hasattr(jax.sharding, "PositionalSharding") else None
+        stacked = jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * n), x)
+        if sharding is None:
+            mesh = jax.sharding.Mesh(np.asarray(devices), ("d",))
+            sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
+        return jax.device_put(stacked, sharding)
+
+    jax.device_put_replicated = device_put_replicated
+
+
+def run_jaxsac(args, seeds: int) -> dict:
+    from jaxsac.config import TrainConfig
+    from jaxsac.train import make_train
+
+    lr = args.lr
+    cfg = TrainConfig(
+        algo="v2", env=args.env, backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
+        total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
+        buffer_size=args.buffer_size, learning_starts=args.learning_starts,
+        updates_per_iteration=args.updates_per_iteration, normalize_obs=True, gamma=0.99,
+        policy_lr=lr, q_lr=lr, alpha_lr=lr, log_every=args.chunk_steps, eval_every=args.total_steps,
+        eval_episodes=args.eval_episodes,
+    )
+    t0 = time.perf_counter()
+    trainer = make_train(cfg)
+    keys = trainer.seed_keys()
+    tc = time.perf_counter()
+    state_shape = jax.eval_shape(trainer.init_seeds, keys)
+    jobs = [lambda: trainer.init_seeds.lower(keys).compile(),
+            lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
+            lambda: trainer.evaluate_seeds.lower(state_shape).compile()]
+    if args.parallel_compile:
+        with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
+            init, run_chunk, evaluate = pool.map(lambda job: job(), jobs)
+    else:
+        init, run_chunk, evaluate = (job() for job in jobs)
+    compile_s = time.perf_counter() - tc
+    state = init(keys)
+    jax.block_until_ready(state)
+    chunk_times = []
+    for _ in range(trainer.num_chunks):
+        t = time.perf_counter()
+        state, metrics = run_chunk(state)
+        jax.block_until_ready(metrics)
+        chunk_times.append(time.perf_counter() - t)
+    t = time.perf_counter()
+    ev = jax.device_get(evaluate(state))
+    eval_s = time.perf_counter() - t
+    total_s = time.perf_counter() - t0
+    returns = np.asarray(ev["eval_return_mean"]).tolist()
+    buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
+    ideal = buffer_ideal_bytes(state)
+    return {
+        "impl": "jaxsac", "seeds": seeds, "parallel_compile": args.parallel_compile, "env_steps": trainer.total_steps, "total_s": total_s,
+        "compile_s": compile_s, "train_s": sum(chunk_times), "eval_s": eval_s,
+        "without_compile_s": total_s - compile_s,
+        "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
+        "eval_return_mean": float(np.mean(returns)), "eval_returns": returns,
+        "chunk_times_s": chunk_times, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,
+        "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
+    }
+
+
+def buffer_ideal_bytes(state) -> int:
+    """Raw bytes of the stored fields of one agent's buffer (float32 obs, action, reward,
+    next_obs, terminated per slot), the floor any buffer layout must hold."""
+    data = state.buffer.data
+    per_row = sum(int(np.prod(x.shape[2:])) * x.dtype.itemsize for x in jax.tree.leaves(data))
+    return per_row * data.obs.shape[1]
+
+
+def run_brax(args, seed: int) -> dict:
+    install_brax_shim()
+    from brax import envs as brax_envs
+    from brax.training.agents.sac import train as brax_sac
+
+    env = brax_envs.get_environment(args.env, backend=args.backend)
+    stamps = []
+
+    def progress(step, metrics):
+        stamps.append((time.perf_counter(), int(step), {k: float(v) for k, v in metrics.items()
+                                                         if np.ndim(v) == 0}))
+
+    t0 = time.perf_counter()
+    _, _, metrics = brax_sac.train(
+        environment=env, num_timesteps=args.total_steps, episode_length=1000, num_envs=args.num_envs,
+        learning_rate=args.lr, discounting=0.99, seed=seed, batch_size=args.batch_size,
+        num_evals=args.brax_evals, normalize_observations=True, reward_scaling=1.0, tau=0.005,
+        min_replay_size=args.learning_starts, max_replay_size=args.buffer_size,
+        grad_updates_per_step=args.updates_per_iteration, deterministic_eval=True,
+        num_eval_envs=args.eval_episodes, progress_fn=progress,
+    )
+    total_s = time.perf_counter() - t0
+    walltimes = [m.get("training/walltime") for _, _, m in stamps if "training/walltime" in m]
+    epochs = np.diff([0.0] + walltimes).tolist() if walltimes else []
+    compile_est = (epochs[0] - statistics.median(epochs[1:])) if len(epochs) > 2 else None
+    return {
+        "impl": "brax", "seeds": 1, "seed": seed, "env_steps": stamps[-1][1] if stamps else None,
+        "total_s": total_s, "compile_s": compile_est,
+        "without_compile_s": total_s - compile_est if compile_est is not None else None,
+        "eval_return_mean": float(metrics["eval/episode_reward"]),
+        "epoch_training_s": epochs,
+        "env_steps_per_s": float(metrics.get("training/sps", np.nan)),
+    }
+
+
+def run_floor(args) -> dict:
+    """Env steps/s of the env alone at num_envs: Brax's raw env and jaxsac's wrapped env."""
+    from brax import envs as brax_envs
+
+    from jaxsac import envs
+
+    rows = {}
+    steps = 1000
+    raw = brax_envs.get_environment(args.env, backend=args.backend)
+    wrapped = envs.make(args.env, backend=args.backend, episode_length=1000)
+    key = jax.random.key(0)
+    actions = jax.random.uniform(key, (steps, args.num_envs, raw.action_size), minval=-1, maxval=1)
+
+    def raw_rollout(states, actions):
+        return jax.lax.scan(lambda s, a: (jax.vmap(raw.step)(s, a), None), states, actions)[0]
+
+    def wrapped_rollout(states, actions):
+        return jax.lax.scan(lambda s, a: (wrapped.step_batch(s, a)[0], None), states, actions)[0]
+
+    keys = jax.random.split(key, args.num_envs)
+    for name, fn, states in (
+        ("brax_raw", raw_rollout, jax.vmap(raw.reset)(keys)),
+        ("jaxsac_env", wrapped_rollout, jax.vmap(wrapped.reset)(keys)),
+    ):
+        f = jax.jit(fn)
+        t = time.perf_counter()
+        jax.block_until_ready(f(states, actions))
+        first = time.perf_counter() - t
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            jax.block_until_ready(f(states, actions))
+            times.append(time.perf_counter() - t)
+        sps = steps * args.num_envs / statistics.median(times)
+        rows[name] = {"env_steps_per_s": sps, "compile_s": first - statistics.median(times),
+                      "seconds_for_total_steps": args.total_steps / sps}
+    return {"impl": "floor", "num_envs": args.num_envs, **rows}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--impl", nargs="+", default=["jaxsac", "brax"], choices=["jaxsac", "brax", "floor"])
+    p.add_argument("--env", default="halfcheetah")
+    p.add_argument("--backend", default="generalized")
+    p.add_argument("--total-steps", type=int, default=1_000_000)
+    p.add_argument("--num-envs", type=int, default=128)
+    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--updates-per-iteration", type=int, default=32)
+    p.add_argument("--lr", type=float, default=6e-4)
+    p.add_argument("--buffer-size", type=int, default=1_048_576)
+    p.add_argument("--learning-starts", type=int, default=8192)
+    p.add_argument("--eval-episodes", type=int, default=128)
+    p.add_argument("--chunk-steps", type=int, default=50_000, help="jaxsac env steps per compiled chunk")
+    p.add_argument("--brax-evals", type=int, default=5, help="Brax num_evals (epochs + 1)")
+    p.add_argument("--num-seeds", type=int, nargs="+", default=[1], help="jaxsac: agents vmapped in one run")
+    p.add_argument("--brax-seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    rows = []
+    if "floor" in args.impl:
+        rows.append(run_floor(args))
+        print(rows[-1], flush=True)
+    if "jaxsac" in args.impl:
+        for seeds in args.num_seeds:
+            rows.append(run_jaxsac(args, seeds))
+            print({k: v for k, v in rows[-1].items() if k != "chunk_times_s"}, flush=True)
+    if "brax" in args.impl:
+        for seed in args.brax_seeds:
+            rows.append(run_brax(args, seed))
+            print(rows[-1], flush=True)
+    table = markdown_table([r for r in rows if r["impl"] != "floor"],
+                           ["impl", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
+                            "env_steps_per_s", "eval_return_mean"])
+    print(table)
+    write_json(args.out, {"benchmark": "train", "environment": environment(), "args": vars(args),
+                          "rows": rows, "table": table})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
