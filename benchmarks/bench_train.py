@@ -76,12 +76,15 @@ def run_jaxsac(args, seeds: int) -> dict:
     compile_s = time.perf_counter() - tc
     state = init(keys)
     jax.block_until_ready(state)
-    chunk_times = []
+    chunk_times, curve = [], []
     for _ in range(trainer.num_chunks):
         t = time.perf_counter()
         state, metrics = run_chunk(state)
         jax.block_until_ready(metrics)
         chunk_times.append(time.perf_counter() - t)
+        # A few scalars per chunk, so a run that does not learn shows where it went wrong.
+        curve.append({k: np.asarray(metrics[k]).tolist() for k in
+                      ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy") if k in metrics})
     t = time.perf_counter()
     ev = jax.device_get(evaluate(state))
     eval_s = time.perf_counter() - t
@@ -95,7 +98,7 @@ def run_jaxsac(args, seeds: int) -> dict:
         "without_compile_s": total_s - compile_s,
         "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
         "eval_return_mean": float(np.mean(returns)), "eval_returns": returns,
-        "chunk_times_s": chunk_times, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,
+        "chunk_times_s": chunk_times, "curve": curve, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,
         "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
     }
 
@@ -210,7 +213,7 @@ def main(argv=None) -> int:
     if "jaxsac" in args.impl:
         for seeds in args.num_seeds:
             rows.append(run_jaxsac(args, seeds))
-            print({k: v for k, v in rows[-1].items() if k != "chunk_times_s"}, flush=True)
+            print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve")}, flush=True)
     if "brax" in args.impl:
         for seed in args.brax_seeds:
             rows.append(run_brax(args, seed))
