@@ -121,6 +121,12 @@ class TrainConfig(SACConfig):
     """Evaluation episodes (run in parallel, deterministic actions tanh(mean))."""
     log_every: int = 1_000
     """Env steps per compiled chunk; metrics are reported once a chunk."""
+    checkpoint_every: int = 5_000
+    """Command line: save a checkpoint every this many env steps (at the end of a chunk) and at the end."""
+    keep_checkpoints: int = 3
+    """Command line: checkpoints kept on disk; older ones are deleted."""
+    checkpoint_buffer: bool = True
+    """Command line: include the replay buffer in checkpoints (exact resume; off saves disk)."""
 
     def __post_init__(self) -> None:
         validate_sac(self)
@@ -137,6 +143,14 @@ def validate_train(cfg: TrainConfig) -> None:
     if isinstance(cfg.learning_starts, bool) or not isinstance(cfg.learning_starts, int):
         raise ConfigError(f"learning_starts must be an integer, got {cfg.learning_starts!r}")
     _positive("learning_starts", cfg.learning_starts, allow_zero=True)
+    for name in ("checkpoint_every", "keep_checkpoints"):
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        _positive(name, value)
+    # Env step counters are int32 on the device.
+    if cfg.total_steps > 2**31 - 1 - cfg.log_every - cfg.num_envs:
+        raise ConfigError(f"total_steps must be below 2**31 - log_every - num_envs, got {cfg.total_steps}")
     if cfg.episode_length is not None and cfg.episode_length <= 0:
         raise ConfigError(f"episode_length must be > 0, got {cfg.episode_length}")
     if cfg.batch_size > cfg.buffer_size:

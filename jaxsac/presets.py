@@ -1,0 +1,151 @@
+"""Named hyperparameter sets for `jaxsac train --preset NAME`.
+
+A preset is a set of `TrainConfig` field values; explicit command-line flags override it. Some
+depend on the env (the v1 paper scales Humanoid rewards by 20), so a preset is resolved
+together with the env the user asked for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional
+
+from jaxsac.config import ConfigError
+from jaxsac.envs.pendulum import NAMES as PENDULUM_NAMES
+
+# The settings known to solve Pendulum-v1 on a laptop CPU in 20k env steps.
+_PENDULUM = dict(
+    env="Pendulum-v1",
+    hidden_sizes=(64, 64),
+    policy_lr=1e-3,
+    q_lr=1e-3,
+    v_lr=1e-3,
+    alpha_lr=1e-3,
+    total_steps=20_000,
+    learning_starts=1_000,
+    log_every=1_000,
+    eval_every=2_000,
+    eval_episodes=10,
+    checkpoint_every=5_000,
+)
+
+# Haarnoja et al. 2018, "Soft Actor-Critic: Off-Policy Maximum Entropy Deep RL with a Stochastic
+# Actor", appendix D (shared by both papers apart from the temperature).
+_PAPER = dict(
+    env="halfcheetah",
+    hidden_sizes=(256, 256),
+    activation="relu",
+    policy_lr=3e-4,
+    q_lr=3e-4,
+    v_lr=3e-4,
+    alpha_lr=3e-4,
+    batch_size=256,
+    buffer_size=1_000_000,
+    gamma=0.99,
+    tau=0.005,
+    updates_per_iteration=1,
+    num_envs=1,
+    total_steps=1_000_000,
+    log_every=5_000,
+    eval_every=10_000,
+    eval_episodes=10,
+    checkpoint_every=50_000,
+)
+
+# The v1 paper's per-env reward scale; every other env uses 5.
+_V1_REWARD_SCALE = {"humanoid": 20.0, "humanoidstandup": 20.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    resolve: Callable[[str], dict]
+    """env name -> TrainConfig field values."""
+
+
+def _fixed(values: dict) -> Callable[[str], dict]:
+    return lambda env: dict(values)
+
+
+def _v1_paper(env: str) -> dict:
+    return dict(_PAPER, algo="v1", alpha=1.0, reward_scale=_V1_REWARD_SCALE.get(env.lower(), 5.0))
+
+
+def _v2_paper(env: str) -> dict:
+    return dict(_PAPER, algo="v2", alpha=1.0, learn_alpha=True, target_entropy=None, reward_scale=1.0)
+
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in (
+        Preset(
+            "pendulum-v1",
+            "SAC v1 on Pendulum-v1, 20k steps, 2x64 networks, lr 1e-3, reward scale 10 (the default)",
+            _fixed(dict(_PENDULUM, algo="v1", reward_scale=10.0)),
+        ),
+        Preset(
+            "pendulum-v2",
+            "SAC v2 on Pendulum-v1, 20k steps, 2x64 networks, lr 1e-3 (alpha too), reward scale 1",
+            _fixed(dict(_PENDULUM, algo="v2", reward_scale=1.0)),
+        ),
+        Preset(
+            "v1-paper",
+            "the v1 paper: Adam 3e-4, batch 256, buffer 1e6, 2x256 ReLU, tau 0.005, reward scale 5 "
+            "(Humanoid 20), alpha 1, 1M steps; env halfcheetah unless --env",
+            _v1_paper,
+        ),
+        Preset(
+            "v2-paper",
+            "the v2 paper: as v1-paper with learned alpha, target entropy -|A|, reward scale 1",
+            _v2_paper,
+        ),
+        Preset(
+            "brax-halfcheetah",
+            "Brax-notebook style: halfcheetah (generalized), 128 envs, 32 updates per iteration, "
+            "batch 512, lr 6e-4, normalized obs, buffer 2**20, v2, 1M steps",
+            _fixed(
+                dict(
+                    env="halfcheetah",
+                    backend="generalized",
+                    algo="v2",
+                    num_envs=128,
+                    updates_per_iteration=32,
+                    batch_size=512,
+                    policy_lr=6e-4,
+                    q_lr=6e-4,
+                    v_lr=6e-4,
+                    alpha_lr=6e-4,
+                    gamma=0.99,
+                    normalize_obs=True,
+                    buffer_size=1_048_576,
+                    learning_starts=8_192,
+                    total_steps=1_000_000,
+                    log_every=16_384,
+                    eval_every=65_536,
+                    eval_episodes=16,
+                    checkpoint_every=131_072,
+                )
+            ),
+        ),
+    )
+}
+
+DEFAULT = "pendulum-v1"
+
+
+def names() -> list[str]:
+    return list(PRESETS)
+
+
+def resolve(name: str, env: Optional[str] = None) -> dict:
+    """The field values of preset `name` for `env` (None: the preset's own env)."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    values = PRESETS[name].resolve(env or "")
+    if env is not None:
+        values["env"] = env
+        # A Brax preset moved onto Pendulum keeps its hyperparameters but has no physics backend.
+        if env in PENDULUM_NAMES:
+            values["backend"] = None
+    return values

@@ -1,0 +1,117 @@
+"""A deterministic episode of a trained policy: an HTML viewer for Brax envs (brax's own
+exporter) and an animated GIF for Pendulum."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsac.envs import BraxEnv, Pendulum
+
+
+def rollout(trainer, state, seed: int = 0) -> tuple[Any, np.ndarray, float]:
+    """One episode of agent `seed` with actions tanh(mean), on the raw env (no autoreset, so
+    the last frame is the real last state).
+
+    The episode starts where the first evaluation episode at this env step starts, so its
+    return matches that episode's. Returns (inner states stacked over time, starting with the
+    reset state; alive mask per frame; episode return).
+    """
+    env = trainer.env
+    raw = env.raw
+    num_eval = trainer.config.eval_episodes
+    agent = jax.tree.map(lambda x: x[seed], state.agent)
+    stats = jax.tree.map(lambda x: x[seed], state.obs_stats)
+    eval_key = state.eval_key[seed]
+    env_steps = state.env_steps[seed]
+
+    @jax.jit
+    def run(agent, stats, eval_key, env_steps):
+        # The same key path as `Trainer.evaluate` followed by `AutoResetEnv.reset`.
+        key = jax.random.split(jax.random.fold_in(eval_key, env_steps), num_eval)[0]
+        _, reset_key = jax.random.split(key)
+        inner, obs = raw.reset(reset_key)
+
+        def body(carry, _):
+            inner, obs, ret, alive = carry
+            action = trainer.act(agent, stats, obs[None])[0]
+            inner, obs, reward, terminated = raw.step(inner, env.scale_action(action))
+            ret = ret + alive * reward
+            alive = alive * (1.0 - (terminated > 0).astype(jnp.float32))
+            return (inner, obs, ret, alive), (inner, alive)
+
+        init = (inner, jnp.asarray(obs, jnp.float32), jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32))
+        (_, _, ret, _), (inners, alive) = jax.lax.scan(body, init, None, length=env.episode_length)
+        first = jax.tree.map(lambda x: x[None], inner)
+        inners = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, inners)
+        # A frame is shown while the episode was alive when it was produced.
+        shown = jnp.concatenate([jnp.ones((2,)), alive[:-1]])
+        return inners, shown, ret
+
+    inners, shown, ret = run(agent, stats, eval_key, env_steps)
+    return jax.device_get(inners), np.asarray(shown) > 0, float(ret)
+
+
+def write_brax_html(sys, pipeline_states, path: str) -> str:
+    """brax's HTML viewer of `pipeline_states` (a pytree stacked over time) to `path`."""
+    from brax.io import html
+
+    n = int(jax.tree.leaves(pipeline_states)[0].shape[0])
+    states = [jax.tree.map(lambda x, i=i: x[i], pipeline_states) for i in range(n)]
+    text = html.render(sys, states, height=480, colab=False)
+    with open(path, "w") as f:
+        f.write(text)
+    return path
+
+
+def write_pendulum_gif(thetas: np.ndarray, path: str, *, fps: int = 20, title: str = "") -> str:
+    """An animated GIF of the pendulum at angles `thetas` (0 = upright, as in gymnasium)."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(3, 3), dpi=64)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_xlim(-1.25, 1.25)
+    ax.set_ylim(-1.25, 1.25)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    (rod,) = ax.plot([], [], color="#c0392b", linewidth=6, solid_capstyle="round")
+    ax.plot([0], [0], "o", color="black", markersize=5)
+    text = ax.text(-1.2, 1.1, "", fontsize=8)
+
+    def draw(i):
+        th = float(thetas[i])
+        rod.set_data([0.0, np.sin(th)], [0.0, np.cos(th)])
+        text.set_text(f"{title}  t={i}")
+        return rod, text
+
+    anim = FuncAnimation(fig, draw, frames=len(thetas), blit=False)
+    anim.save(path, writer=PillowWriter(fps=fps))
+    return path
+
+
+def render_state(trainer, state, out: str, seed: int = 0) -> tuple[str, float]:
+    """Write the viewer for agent `seed` of `state`; returns (path, episode return)."""
+    raw = trainer.env.raw
+    ext = os.path.splitext(out)[1].lower()
+    if isinstance(raw, BraxEnv) and ext not in (".html", ".htm"):
+        raise ValueError(f"a Brax env renders to an HTML viewer; use an --out ending in .html, got {out}")
+    if isinstance(raw, Pendulum) and ext != ".gif":
+        raise ValueError(f"Pendulum renders to an animated GIF; use an --out ending in .gif, got {out}")
+    if not isinstance(raw, (BraxEnv, Pendulum)):
+        raise ValueError(f"no renderer for env {trainer.env.name!r}")
+    inners, shown, ret = rollout(trainer, state, seed)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    frames = np.flatnonzero(shown)
+    if isinstance(raw, BraxEnv):
+        pipeline = jax.tree.map(lambda x: x[frames], inners.pipeline_state)
+        write_brax_html(raw.env.sys, pipeline, out)
+    else:
+        write_pendulum_gif(np.asarray(inners)[frames, 0], out, title=f"return {ret:.1f}")
+    return out, ret

@@ -1,0 +1,295 @@
+"""The `jaxsac` command: end to end, presets and flags, help texts, and one-line errors for bad
+input that leave everything on disk as it was."""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import json
+import math
+import re
+import shutil
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+
+from _runs import TINY, cli_env, run_cli, snapshot
+from jaxsac import presets
+from jaxsac.cli import _parse_train, main
+from jaxsac.config import TrainConfig
+
+
+def _decode_png(path) -> np.ndarray:
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        return np.asarray(im.convert("RGB"), np.float32)
+
+
+def _not_blank(pixels: np.ndarray) -> bool:
+    # A figure with axes, curves and text has many distinct colors and a spread of values.
+    return pixels.std() > 5.0 and len(np.unique(pixels.reshape(-1, 3), axis=0)) > 20
+
+
+def test_train_eval_plot_render_end_to_end(tmp_path, tmp_path_factory):
+    env = cli_env(tmp_path_factory.mktemp("jax-cache"))
+    run = tmp_path / "run"
+    train = run_cli(["train", *TINY, "--total-steps", "600", "--num-seeds", "2", "--checkpoint-every", "300",
+                     "--out", run], env, tmp_path)
+    assert train.returncode == 0, train.stderr
+    assert "Traceback" not in train.stderr and "done: 600 env steps" in train.stdout
+
+    cfg = json.loads((run / "config.json").read_text())
+    assert TrainConfig(**{**cfg, "hidden_sizes": tuple(cfg["hidden_sizes"])}) == TrainConfig(
+        **{**cfg, "hidden_sizes": (16, 16)})
+    assert cfg["total_steps"] == 600 and cfg["num_seeds"] == 2 and cfg["reward_scale"] == 10.0
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rows] == [100, 200, 300, 400, 500, 600]
+    for r in rows:
+        assert r["grad_steps"] == r["env_steps"] - 99
+        assert r["wall_time"] > 0 and r["steps_per_second"] > 0
+        for name in ("q_loss", "v_loss", "policy_loss", "alpha", "entropy", "episode_return"):
+            assert len(r[name]) == 2 and all(v is None or math.isfinite(v) for v in r[name]), name
+    evals = [r for r in rows if "eval_return_mean" in r]
+    assert [r["env_steps"] for r in evals] == [300, 600]
+    assert all(len(r["eval_return_mean"]) == len(r["eval_return_std"]) == 2 for r in evals)
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["300", "600"]
+    assert _not_blank(_decode_png(run / "curves.png"))
+
+    evaluated = run_cli(["eval", run, "--episodes", "2"], env, tmp_path)
+    assert evaluated.returncode == 0, evaluated.stderr
+    report = json.loads((run / "eval.json").read_text())
+    assert report["env_steps"] == 600 and report["episodes_per_seed"] == 2
+    # Evaluation is deterministic: the same episodes as the run's own final evaluation.
+    np.testing.assert_allclose(report["eval_return_mean"], evals[-1]["eval_return_mean"], rtol=1e-6)
+    assert "eval at env step 600 over 2 episodes per seed" in evaluated.stdout
+
+    plot = run_cli(["plot", run, run, "--labels", "first", "second", "--out", tmp_path / "cmp.png"], env, tmp_path)
+    assert plot.returncode == 0, plot.stderr
+    assert _not_blank(_decode_png(tmp_path / "cmp.png"))
+
+    render = run_cli(["render", run, "--seed", "1", "--out", tmp_path / "episode.gif"], env, tmp_path)
+    assert render.returncode == 0, render.stderr
+    with Image.open(tmp_path / "episode.gif") as gif:
+        assert gif.format == "GIF" and gif.n_frames == 51  # the reset state and 50 steps
+        gif.seek(25)
+        assert _not_blank(np.asarray(gif.convert("RGB"), np.float32)) or np.asarray(gif.convert("L")).std() > 5
+    ret = float(re.search(r"return (-?[\d.]+)\)", render.stdout).group(1))
+    assert ret == pytest.approx(report["eval_returns"][1][0], abs=0.06)  # eval episode 0 of seed 1
+
+
+def test_brax_render_writes_an_html_viewer(tmp_path):
+    from jaxsac.normalization import RunningStats
+    from jaxsac.render import render_state
+    from jaxsac.train import TrainState, make_train
+
+    cfg = TrainConfig(env="inverted_pendulum", backend="generalized", episode_length=10, hidden_sizes=(8, 8),
+                      total_steps=100, log_every=100, batch_size=8, eval_episodes=1)
+    trainer = make_train(cfg)
+    # Only what the rollout reads; an untrained policy is enough to test the writer.
+    state = TrainState(
+        agent=jax.vmap(trainer.algo.init)(trainer.seed_keys()),
+        buffer=None,
+        env_state=None,
+        obs_stats=jax.vmap(lambda _: RunningStats.create(trainer.env.observation_size))(jnp.arange(1)),
+        key=trainer.seed_keys(),
+        eval_key=trainer.seed_keys(),
+        env_steps=jnp.zeros((1,), jnp.int32),
+        iteration=jnp.zeros((1,), jnp.int32),
+    )
+    path, ret = render_state(trainer, state, str(tmp_path / "viewer.html"))
+    text = (tmp_path / "viewer.html").read_text()
+    assert text.startswith("<!DOCTYPE html>") and "Brax visualizer" in text and np.isfinite(ret)
+    payload = re.search(r'system = "([A-Za-z0-9+/=]+)"', text).group(1)
+    system = json.loads(zlib.decompress(base64.b64decode(payload)))
+    frames = len(system["states"]["x"])
+    assert 2 <= frames <= 11  # the reset state and up to 10 steps (fewer if the pole fell)
+    with pytest.raises(ValueError, match="use an --out ending in .html"):
+        render_state(trainer, state, str(tmp_path / "viewer.gif"))
+
+
+def test_default_train_is_the_pendulum_v1_preset():
+    cfg, args = _parse_train([])
+    assert cfg == TrainConfig(**presets.resolve("pendulum-v1"))
+    assert (cfg.env, cfg.algo, cfg.total_steps, cfg.hidden_sizes, cfg.reward_scale) == (
+        "Pendulum-v1", "v1", 20_000, (64, 64), 10.0)
+    assert args.out is None and args.resume is None
+    # --algo v2 on Pendulum picks that variant's tuned settings.
+    assert _parse_train(["--algo", "v2"])[0] == TrainConfig(**presets.resolve("pendulum-v2"))
+    # Other envs start from the library defaults.
+    assert _parse_train(["--env", "hopper"])[0] == TrainConfig(env="hopper")
+
+
+def test_presets_resolve_per_env_and_flags_override_them():
+    brax, _ = _parse_train(["--preset", "brax-halfcheetah", "--batch-size", "64", "--num-envs=16"])
+    assert (brax.env, brax.backend, brax.algo, brax.updates_per_iteration, brax.normalize_obs) == (
+        "halfcheetah", "generalized", "v2", 32, True)
+    assert (brax.batch_size, brax.num_envs, brax.buffer_size, brax.learning_starts) == (64, 16, 1_048_576, 8192)
+    assert brax.policy_lr == brax.q_lr == brax.alpha_lr == 6e-4
+
+    v1 = _parse_train(["--preset", "v1-paper"])[0]
+    assert (v1.env, v1.algo, v1.reward_scale, v1.alpha, v1.hidden_sizes, v1.batch_size) == (
+        "halfcheetah", "v1", 5.0, 1.0, (256, 256), 256)
+    assert (v1.buffer_size, v1.tau, v1.gamma, v1.updates_per_iteration, v1.q_lr) == (10**6, 0.005, 0.99, 1, 3e-4)
+    assert _parse_train(["--preset", "v1-paper", "--env", "humanoid"])[0].reward_scale == 20.0
+    v2 = _parse_train(["--env=humanoid", "--preset=v2-paper"])[0]
+    assert (v2.env, v2.algo, v2.reward_scale, v2.learn_alpha, v2.target_entropy) == ("humanoid", "v2", 1.0, True, None)
+    assert _parse_train(["--preset", "pendulum-v2", "--hidden-sizes", "32", "32", "32"])[0].hidden_sizes == (32, 32, 32)
+
+
+def test_lr_sets_every_rate_unless_one_is_given():
+    cfg = _parse_train(["--lr", "0.01", "--q-lr", "0.5"])[0]
+    assert (cfg.policy_lr, cfg.q_lr, cfg.v_lr, cfg.alpha_lr) == (0.01, 0.5, 0.01, 0.01)
+    cfg = _parse_train(["--preset", "v2-paper", "--lr=0.002"])[0]
+    assert {cfg.policy_lr, cfg.q_lr, cfg.v_lr, cfg.alpha_lr} == {0.002}
+
+
+def test_config_file_reruns_a_saved_config(tmp_path):
+    cfg = TrainConfig(env="hopper", algo="v2", hidden_sizes=(32, 32), total_steps=1234)
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}))
+    assert _parse_train(["--config", str(path)])[0] == cfg
+    assert _parse_train(["--config", str(path), "--seed", "7"])[0] == cfg.replace(seed=7)
+
+
+def _collapse(text: str) -> str:
+    return " ".join(re.sub(r"[│╭╮╰╯─]", " ", text).split())
+
+
+def test_help_lists_every_config_field_with_a_help_text(capsys):
+    assert main(["train", "--help"]) == 0
+    help_text = _collapse(capsys.readouterr().out)
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        match = re.search(re.escape(flag) + r"(?:, --no-\S+)? (?:\S*[A-Z]\S*|\{\S*\}\|\S+)? ?(.*?)\(default:", help_text)
+        assert match and len(match.group(1).split()) >= 2, f"{flag} has no help text"
+    for flag in ("--preset", "--out", "--resume", "--lr", "--config"):
+        assert flag in help_text
+    for name in presets.names():
+        assert name in help_text
+    assert main(["--help"]) == 0
+    usage = capsys.readouterr().out
+    assert all(command in usage for command in ("train", "eval", "plot", "render"))
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input: one line, exit status 2, nothing written
+
+
+def _fails(capsys, argv, message) -> str:
+    capsys.readouterr()
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("jaxsac: error: ") and "Traceback" not in captured.err
+    assert re.search(message, lines[0]), lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env", "CartPole-v9"], r"unknown env 'CartPole-v9'; valid names: .*Pendulum-v1.*halfcheetah"),
+        (["--env", "hopper", "--backend", "warp"], r"unknown backend 'warp'; valid backends: generalized, positional, spring, mjx"),
+        (["--backend", "mjx"], r"--backend is for Brax envs; Pendulum-v1 has none"),
+        (["--preset", "cheetah-fast"], r"unknown preset 'cheetah-fast'; choose one of pendulum-v1, pendulum-v2, v1-paper, v2-paper, brax-halfcheetah"),
+        (["--algo", "v3"], r"unknown algo 'v3'; choose one of v1, v2"),
+        (["--total-steps", "0"], r"total_steps must be > 0, got 0"),
+        (["--num-envs", "-4"], r"num_envs must be > 0, got -4"),
+        (["--batch-size", "0"], r"batch_size must be > 0, got 0"),
+        (["--num-seeds", "0"], r"num_seeds must be > 0, got 0"),
+        (["--buffer-size", "-1"], r"buffer_size must be > 0, got -1"),
+        (["--hidden-sizes", "64", "0"], r"hidden_sizes must be non-empty positive widths, got \(64, 0\)"),
+        (["--episode-length", "0"], r"episode_length must be > 0"),
+        (["--lr", "0"], r"lr must be > 0, got 0.0"),
+        (["--q-lr", "-0.001"], r"q_lr must be > 0, got -0.001"),
+        (["--alpha-lr", "0"], r"alpha_lr must be > 0, got 0.0"),
+        (["--tau", "0"], r"tau must be in \(0, 1\], got 0.0"),
+        (["--gamma", "1.5"], r"gamma must be in \[0, 1\], got 1.5"),
+        (["--reward-scale", "-1"], r"reward_scale must be > 0, got -1.0"),
+        (["--checkpoint-every", "0"], r"checkpoint_every must be > 0, got 0"),
+        (["--batch-size", "512", "--buffer-size", "100"], r"batch_size \(512\) is larger than buffer_size \(100\)"),
+        (["--buffer-size", str(10**12), "--total-steps", "2000000000", "--num-seeds", "64"],
+         r"the replay buffer \(2,000,000,000 transitions x 64 seeds\) needs 4\.6 TB, more than the .* of "
+         r"(host RAM|free .* memory); lower --buffer-size"),
+        (["--preset", "v1-paper", "--config", "x.json"], r"--preset and --config cannot be combined"),
+    ],
+)
+def test_bad_train_flags_are_one_line_errors(tmp_path, monkeypatch, capsys, flags, message):
+    monkeypatch.chdir(tmp_path)
+    _fails(capsys, ["train", *flags, "--out", str(tmp_path / "run")], message)
+    assert list(tmp_path.iterdir()) == []  # no run directory, no runs/
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    run = tmp_path_factory.mktemp("trained") / "run"
+    assert main(["train", *TINY, "--total-steps", "300", "--checkpoint-every", "200", "--out", str(run)]) == 0
+    return run
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--batch-size", "64"], r"--batch-size 64 conflicts with the saved config of .*run \(32\); a resumed run may only change --total-steps"),
+        (["--lr", "0.5"], r"--lr 0.5 conflicts with the saved config of .*run \(0.001\)"),
+        (["--algo", "v2"], r"--algo v2 conflicts with the saved config"),
+        (["--env", "hopper"], r"--env hopper conflicts with the saved config"),
+        (["--total-steps", "200"], r"--total-steps can only grow on resume \(saved 300, given 200\)"),
+        (["--preset", "pendulum-v1"], r"--resume continues with the run's own config.json; drop --preset"),
+        (["--out", "elsewhere"], r"--resume continues in .*run; drop --out"),
+    ],
+)
+def test_resume_with_a_conflicting_config_changes_nothing(trained, capsys, flags, message):
+    before = snapshot(trained)
+    _fails(capsys, ["train", "--resume", str(trained), *flags], message)
+    assert snapshot(trained) == before
+
+
+def test_resume_from_a_missing_or_damaged_run_is_a_one_line_error(trained, tmp_path, capsys):
+    _fails(capsys, ["train", "--resume", str(tmp_path / "nowhere")], r"run directory .*nowhere does not exist")
+
+    (tmp_path / "empty").mkdir()
+    _fails(capsys, ["train", "--resume", str(tmp_path / "empty")], r"empty has no config.json; is it a jaxsac run directory\?")
+
+    no_ckpt = tmp_path / "no_ckpt"
+    no_ckpt.mkdir()
+    shutil.copy(trained / "config.json", no_ckpt / "config.json")
+    _fails(capsys, ["train", "--resume", str(no_ckpt)], r"cannot resume: no checkpoints in .*no_ckpt/checkpoints")
+
+    bad_json = shutil.copytree(trained, tmp_path / "bad_json")
+    (bad_json / "config.json").write_text("{not json")
+    before = snapshot(bad_json)
+    _fails(capsys, ["train", "--resume", str(bad_json)], r"config.json is not a readable JSON config")
+    assert snapshot(bad_json) == before
+
+    for damage in ("arrays", "meta"):
+        run = shutil.copytree(trained, tmp_path / f"bad_{damage}")
+        step = run / "checkpoints" / "300"
+        if damage == "arrays":
+            for blob in (step / "state").rglob("d/*"):
+                if blob.is_file():
+                    blob.write_bytes(b"\0" * 7)
+        else:
+            (step / "meta" / "metadata").write_text("garbage")
+        before = snapshot(run)
+        _fails(capsys, ["train", "--resume", str(run)], rf"cannot resume: checkpoint .*bad_{damage}/checkpoints/300 cannot be (restored|read) \(")
+        assert snapshot(run) == before
+        _fails(capsys, ["eval", str(run)], rf"checkpoint .*bad_{damage}/checkpoints/300 cannot be")
+
+
+def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
+    _fails(capsys, ["frobnicate"], r"unknown command 'frobnicate'; choose one of train, eval, plot, render")
+    _fails(capsys, ["eval", str(tmp_path / "nowhere")], r"run directory .*nowhere does not exist")
+    _fails(capsys, ["eval", str(trained), "--episodes", "0"], r"--episodes must be > 0")
+    _fails(capsys, ["eval", str(trained), "--step", "250"], r"no checkpoint at env step 250 .*saved steps: 200, 300")
+    _fails(capsys, ["plot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.png")], r"run directory .*nowhere does not exist")
+    _fails(capsys, ["plot", str(trained), "--labels", "a", "b", "--out", str(tmp_path / "x.png")], r"got 2 labels for 1 runs")
+    _fails(capsys, ["render", str(trained), "--seed", "3"], r"--seed must be in 0 .. 0, got 3")
+    _fails(capsys, ["render", str(trained), "--out", str(tmp_path / "x.html")], r"Pendulum renders to an animated GIF")
+    assert not (tmp_path / "x.png").exists() and not (tmp_path / "x.html").exists()
