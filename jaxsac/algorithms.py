@@ -88,6 +88,12 @@ def polyak(target: Params, online: Params, tau: jax.Array) -> Params:
     return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
 
 
+def _mean_over(tree, axis_name: str | None):
+    """Average over a mapped device axis, so data-parallel replicas take the same optimizer step
+    (each one's batch is a 1/D share of the global batch); no axis leaves `tree` untouched."""
+    return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+
+
 @dataclasses.dataclass(frozen=True)
 class Algorithm:
     """A SAC variant bound to one observation / action size.
@@ -130,10 +136,12 @@ def _init_state(cfg: SACConfig, nets: SACNetworks, obs_size: int, action_size: i
     q_params = nets.q.init(key_q, obs, action)
     if nets.v is not None:
         v_params = nets.v.init(key_v, obs)
-        target_params = v_params  # the target V starts equal to V, as in the seed
+        # The target starts equal to V, as in the seed; a copy, so the two never share a buffer
+        # (a donated state must not hold one buffer twice).
+        target_params = jax.tree.map(jnp.copy, v_params)
     else:
         v_params = None
-        target_params = q_params
+        target_params = jax.tree.map(jnp.copy, q_params)
     log_alpha = jnp.log(jnp.asarray(cfg.alpha, jnp.float32))
     return SACState(
         policy_params=policy_params,
@@ -150,7 +158,7 @@ def _init_state(cfg: SACConfig, nets: SACNetworks, obs_size: int, action_size: i
     )
 
 
-def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGKey):
+def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGKey, grad_axis: str | None = None):
     """SAC v1 in the seed's order: Q step; then V and policy, both with the updated Q and one
     shared sample a~ ~ pi(.|s); then Polyak on the target V."""
     hp = state.hparams
@@ -159,6 +167,7 @@ def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGK
     (_, q_aux), q_grads = jax.value_and_grad(losses.v1_q_loss, has_aux=True)(
         state.q_params, state.target_params, batch, nets=nets, gamma=hp.gamma, reward_scale=hp.reward_scale
     )
+    q_grads = _mean_over(q_grads, grad_axis)
     q_params, q_opt_state = adam_step(state.q_params, q_grads, state.q_opt_state, hp.q_lr)
 
     (_, v_aux), v_grads = jax.value_and_grad(losses.v1_v_loss, has_aux=True)(
@@ -167,6 +176,7 @@ def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGK
     (_, pi_aux), pi_grads = jax.value_and_grad(losses.policy_loss, has_aux=True)(
         state.policy_params, q_params, batch, key, nets=nets, alpha=alpha
     )
+    v_grads, pi_grads = _mean_over((v_grads, pi_grads), grad_axis)
     v_params, v_opt_state = adam_step(state.v_params, v_grads, state.v_opt_state, hp.v_lr)
     policy_params, policy_opt_state = adam_step(
         state.policy_params, pi_grads, state.policy_opt_state, hp.policy_lr
@@ -193,10 +203,12 @@ def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGK
         "entropy": -jnp.mean(pi_aux["log_prob"]),
         "alpha": alpha,
     }
-    return new_state, metrics
+    return new_state, _mean_over(metrics, grad_axis)
 
 
-def _v2_update(nets: SACNetworks, learn_alpha: bool, state: SACState, batch: Transition, key: PRNGKey):
+def _v2_update(
+    nets: SACNetworks, learn_alpha: bool, state: SACState, batch: Transition, key: PRNGKey, grad_axis: str | None = None
+):
     """SAC v2: Q step against the target Q; policy step with the updated Q; temperature step
     with that policy sample's log pi; then Polyak on the target Q. alpha in the Q target and
     the policy loss is the value before this update's temperature step."""
@@ -215,11 +227,13 @@ def _v2_update(nets: SACNetworks, learn_alpha: bool, state: SACState, batch: Tra
         alpha=alpha,
         reward_scale=hp.reward_scale,
     )
+    q_grads = _mean_over(q_grads, grad_axis)
     q_params, q_opt_state = adam_step(state.q_params, q_grads, state.q_opt_state, hp.q_lr)
 
     (_, pi_aux), pi_grads = jax.value_and_grad(losses.policy_loss, has_aux=True)(
         state.policy_params, q_params, batch, key_pi, nets=nets, alpha=alpha
     )
+    pi_grads = _mean_over(pi_grads, grad_axis)
     policy_params, policy_opt_state = adam_step(
         state.policy_params, pi_grads, state.policy_opt_state, hp.policy_lr
     )
@@ -227,6 +241,7 @@ def _v2_update(nets: SACNetworks, learn_alpha: bool, state: SACState, batch: Tra
     (alpha_loss, _), alpha_grad = jax.value_and_grad(losses.temperature_loss, has_aux=True)(
         state.log_alpha, pi_aux["log_prob"], hp.target_entropy
     )
+    alpha_grad = _mean_over(alpha_grad, grad_axis)
     if learn_alpha:
         log_alpha, alpha_opt_state = adam_step(state.log_alpha, alpha_grad, state.alpha_opt_state, hp.alpha_lr)
     else:
@@ -252,7 +267,7 @@ def _v2_update(nets: SACNetworks, learn_alpha: bool, state: SACState, batch: Tra
         "entropy": -jnp.mean(pi_aux["log_prob"]),
         "alpha": alpha,
     }
-    return new_state, metrics
+    return new_state, _mean_over(metrics, grad_axis)
 
 
 def _act(nets: SACNetworks, policy_params: Params, obs: jax.Array, key: PRNGKey, deterministic: bool = False):
@@ -263,16 +278,23 @@ def _act(nets: SACNetworks, policy_params: Params, obs: jax.Array, key: PRNGKey,
     return action
 
 
-def make_sac(cfg: SACConfig, observation_size: int, action_size: int) -> Algorithm:
+def make_sac(cfg: SACConfig, observation_size: int, action_size: int, grad_axis: str | None = None) -> Algorithm:
     """Bind a SAC variant to an env's sizes. `update` is the jitted pure update;
-    `update_fn` the same function un-jitted, for composing inside a larger jitted program."""
+    `update_fn` the same function un-jitted, for composing inside a larger jitted program.
+
+    `grad_axis` names a mapped device axis (shard_map / vmap axis_name) over which gradients and
+    metrics are averaged before each optimizer step: data parallelism, where every replica holds
+    the same parameters and a share of the batch. `update_fn` must then run inside that axis
+    (`update` is only usable when `grad_axis` is None)."""
     if observation_size < 1 or action_size < 1:
         raise ValueError(f"observation_size and action_size must be >= 1, got {observation_size}, {action_size}")
     nets = make_networks(cfg, action_size)
     if cfg.algo == "v1":
-        update_fn = lambda state, batch, key: _v1_update(nets, state, batch, key)  # noqa: E731
+        update_fn = lambda state, batch, key: _v1_update(nets, state, batch, key, grad_axis)  # noqa: E731
     else:
-        update_fn = lambda state, batch, key: _v2_update(nets, cfg.learn_alpha, state, batch, key)  # noqa: E731
+        update_fn = lambda state, batch, key: _v2_update(  # noqa: E731
+            nets, cfg.learn_alpha, state, batch, key, grad_axis
+        )
 
     def init(key: PRNGKey) -> SACState:
         return _init_state(cfg, nets, observation_size, action_size, key)

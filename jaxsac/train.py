@@ -77,11 +77,16 @@ def _chunking(cfg: TrainConfig) -> tuple[int, int]:
     return iterations_per_chunk, num_chunks
 
 
-def make_train(cfg: TrainConfig, env=None) -> Trainer:
-    """Build the pure functions of a run. `env` overrides `envs.make(cfg.env, ...)`."""
+def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> Trainer:
+    """Build the pure functions of a run. `env` overrides `envs.make(cfg.env, ...)`.
+
+    `grad_axis` (see `make_sac`) averages gradients over a mapped device axis: `run_chunk` is then
+    one data-parallel replica and must run inside that axis (`jaxsac.parallel` does this)."""
     if env is None:
         env = envs.make(cfg.env, backend=cfg.backend, episode_length=cfg.episode_length)
-    algo = make_sac(cfg, env.observation_size, env.action_size)
+    algo = make_sac(cfg, env.observation_size, env.action_size, grad_axis=grad_axis)
+    # Shapes are traced outside any mapped axis, where a collective would have no axis to bind.
+    shape_algo = algo if grad_axis is None else make_sac(cfg, env.observation_size, env.action_size)
     iterations_per_chunk, num_chunks = _chunking(cfg)
     num_envs, action_size = cfg.num_envs, env.action_size
     # A buffer larger than the run would never fill: allocate only what the run can write.
@@ -112,7 +117,7 @@ def make_train(cfg: TrainConfig, env=None) -> Trainer:
         )
 
     metric_shapes = jax.eval_shape(
-        lambda s, b, k: algo.update_fn(s, b, k)[1],
+        lambda s, b, k: shape_algo.update_fn(s, b, k)[1],
         jax.eval_shape(algo.init, jax.random.key(0)),
         jax.tree.map(lambda x: jax.ShapeDtypeStruct((cfg.batch_size, *x.shape), x.dtype), example),
         jax.random.key(0),
@@ -137,7 +142,7 @@ def make_train(cfg: TrainConfig, env=None) -> Trainer:
         policy_action = algo.act(ts.agent.policy_params, normalize(ts.obs_stats, obs), key_act)
         random_action = jax.random.uniform(key_random, (num_envs, action_size), jnp.float32, -1.0, 1.0)
         action = jnp.where(ts.env_steps < cfg.learning_starts, random_action, policy_action)
-        env_state, step = jax.vmap(env.step)(ts.env_state, action)
+        env_state, step = env.step_batch(ts.env_state, action)
         # Truncated transitions keep terminated = 0 and their true next_obs: they bootstrap.
         buffer = ts.buffer.add(Transition(obs, action, step.reward, step.next_obs, step.terminated))
         stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats
@@ -190,7 +195,7 @@ def make_train(cfg: TrainConfig, env=None) -> Trainer:
         def body(carry, _):
             states, returns, alive = carry
             action = act(ts.agent, ts.obs_stats, states.obs)
-            states, step = jax.vmap(env.step)(states, action)
+            states, step = env.step_batch(states, action)
             returns = returns + alive * step.reward
             alive = alive * (1.0 - step.done)
             return (states, returns, alive), None
@@ -224,6 +229,8 @@ class TrainResult:
     trainer: Trainer
     state: TrainState
     history: list[dict]
+    stopped: bool = False
+    """True when `should_stop` ended the run before `total_steps`."""
 
     def policy(self, obs, seed: int = 0, deterministic: bool = True, key=None) -> jax.Array:
         """Action in [-1, 1] for `obs` ([obs_size] or [batch, obs_size]) from agent `seed`."""
@@ -247,17 +254,24 @@ def train(
     callback: Optional[Callable[[dict], Any]] = None,
     trainer: Optional[Trainer] = None,
     state: Optional[TrainState] = None,
+    state_callback: Optional[Callable[[TrainState, dict], Any]] = None,
+    should_stop: Optional[Callable[[], bool]] = None,
 ) -> TrainResult:
     """Train `config.num_seeds` agents to `config.total_steps` env steps each.
 
     `callback(row)` is called after every chunk with that chunk's metrics (lists over seeds).
     An evaluation runs whenever a multiple of `eval_every` env steps was crossed, and at the end.
     `state` resumes a run from a saved TrainState.
+    `state_callback(state, row)` follows `callback` and is the only place the state between
+    chunks can be read (e.g. to checkpoint it): the next chunk donates its buffers. An exception
+    it raises ends the run. `should_stop()` is polled after every chunk; when it returns True
+    the run ends there with `stopped=True`.
     """
     trainer = trainer or make_train(config)
     if state is None:
         state = trainer.init_seeds(trainer.seed_keys())
     history: list[dict] = []
+    stopped = False
     start = time.perf_counter()
     done_steps = int(np.asarray(jax.device_get(state.env_steps)).reshape(-1)[0])
     last_eval_bucket = done_steps // config.eval_every
@@ -273,4 +287,9 @@ def train(
         history.append(row)
         if callback is not None:
             callback(row)
-    return TrainResult(config=config, trainer=trainer, state=state, history=history)
+        if state_callback is not None:
+            state_callback(state, row)
+        if should_stop is not None and done_steps < trainer.total_steps and should_stop():
+            stopped = True
+            break
+    return TrainResult(config=config, trainer=trainer, state=state, history=history, stopped=stopped)
