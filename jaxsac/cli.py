@@ -1,6 +1,7 @@
-"""The `jaxsac` command: train, eval, plot and render.
+"""The `jaxsac` command: train, sweep, eval, plot and render.
 
     jaxsac train [--preset NAME] [--env ENV] [--algo v1|v2] [--out DIR] [flags...]
+    jaxsac sweep --grid lr=1e-4,3e-4 [--num-seeds K] [--out DIR] [flags...]
     jaxsac train --resume RUN_DIR [--total-steps N]
     jaxsac eval RUN_DIR [--episodes N]
     jaxsac plot RUN_DIR... --out FILE.png
@@ -40,12 +41,13 @@ RESUMABLE_CHANGES = ("total_steps", "checkpoint_every", "keep_checkpoints", "che
 LR_FIELDS = ("policy_lr", "q_lr", "v_lr", "alpha_lr")
 
 USAGE = """\
-usage: jaxsac {train,eval,plot,render} ...
+usage: jaxsac {train,sweep,eval,plot,render} ...
 
 Soft Actor-Critic (v1 and v2) in JAX.
 
 commands:
   train    train agents into a run directory; jaxsac train --help lists every flag
+  sweep    a hyperparameter grid x seeds in one program: jaxsac sweep --grid lr=1e-4,3e-4
   eval     evaluate a run's latest checkpoint: jaxsac eval RUN_DIR [--episodes N]
   plot     learning curves of runs: jaxsac plot RUN_DIR... --out FILE.png
   render   a deterministic episode: jaxsac render RUN_DIR [--out FILE.html|FILE.gif]
@@ -644,8 +646,15 @@ def _render_command(argv: Sequence[str]) -> int:
     return 0
 
 
+def _sweep_command(argv: Sequence[str]) -> int:
+    from jaxsac.sweep import main as sweep_main
+
+    return sweep_main(list(argv))
+
+
 COMMANDS = {
     "train": _train_command,
+    "sweep": _sweep_command,
     "eval": _eval_command,
     "plot": _plot_command,
     "render": _render_command,

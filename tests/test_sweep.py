@@ -1,0 +1,174 @@
+"""Hyperparameter sweeps in one program: members equal their single runs, the run directory,
+validation of the grid, and the `jaxsac sweep` command."""
+
+import csv
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxsac import sweep
+from jaxsac.config import ConfigError, TrainConfig
+from jaxsac.train import train
+
+# Every sweep here shares these static settings (and 8 agents), so they share one compilation.
+TINY = dict(algo="v2", hidden_sizes=(16, 16), total_steps=400, log_every=100, eval_every=200,
+            eval_episodes=2, learning_starts=100, batch_size=32, episode_length=50)
+LRS = [1e-3, 3e-4, 1e-4, 3e-3]
+
+
+def _params(agent, k=None):
+    tree = agent.policy_params, agent.q_params, agent.target_params, agent.log_alpha, agent.hparams
+    return jax.tree.map(lambda x: np.asarray(x if k is None else x[k]), tree)
+
+
+def _assert_same_agents(result, member, single, num_seeds):
+    for k in range(num_seeds):
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
+                     _params(result.agent(member, k)), _params(single.state.agent, k))
+        np.testing.assert_allclose(result.final_eval[member, k], single.final_eval["eval_return_mean"][k],
+                                   rtol=1e-5, atol=1e-3)
+
+
+def test_a_sweep_of_four_learning_rates_equals_each_member_run_alone(tmp_path):
+    base = TrainConfig(num_seeds=2, seed=3, **TINY)
+    result = sweep.sweep(base, grid={"lr": LRS}, out=str(tmp_path), checkpoint_every=0)
+    assert result.members == [{"lr": lr} for lr in LRS] and result.padding == 0
+    for m, lr in enumerate(LRS):
+        alone = TrainConfig(num_seeds=2, seed=3, **{**TINY, "policy_lr": lr, "q_lr": lr, "v_lr": lr, "alpha_lr": lr})
+        assert sweep.member_config(base, {"lr": lr}, 1) == alone.replace(seed=4, num_seeds=1)
+        _assert_same_agents(result, m, train(alone), 2)  # seeds 3 and 4, as members' seeds 0 and 1
+    # Different learning rates really trained differently.
+    kernels = [np.asarray(result.agent(m, 0).policy_params["params"]["mean"]["kernel"]) for m in range(4)]
+    assert all(not np.allclose(kernels[0], kernels[m]) for m in range(1, 4))
+
+    # The run directory.
+    record = json.loads((tmp_path / "config.json").read_text())
+    assert record["num_members"] == 4 and record["num_seeds"] == 2 and record["grid"] == {"lr": LRS}
+    assert record["config"]["seed"] == 3
+    assert json.loads((tmp_path / "members.json").read_text()) == {str(m): {"lr": lr} for m, lr in enumerate(LRS)}
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 4 * 8  # 4 chunks x 4 members x 2 seeds
+    assert {(r["member"], r["seed"]) for r in rows} == {(m, s) for m in range(4) for s in (3, 4)}
+    last = [r for r in rows if r["chunk"] == 3]
+    assert all(r["env_steps"] == 400 and len(r["eval_returns"]) == 2 for r in last)
+    for r in last:
+        assert r["eval_return_mean"] == pytest.approx(float(result.final_eval[r["member"], r["seed"] - 3]))
+    with open(tmp_path / "summary.csv") as f:
+        table = list(csv.DictReader(f))
+    means = [float(row["eval_return_mean"]) for row in table]
+    assert [int(row["rank"]) for row in table] == [1, 2, 3, 4] and means == sorted(means, reverse=True)
+    expected = np.mean(result.final_eval, axis=1)
+    assert int(table[0]["member"]) == int(np.argmax(expected))
+    best = int(table[0]["member"])
+    assert float(table[0]["eval_return_std"]) == pytest.approx(np.std(result.final_eval[best]), abs=0.01)
+    summary_md = (tmp_path / "summary.md").read_text()
+    assert summary_md.count("\n| ") == 5 and "±" in summary_md  # header + 4 members
+    png = (tmp_path / "ranking.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    assert result.summary[0]["member"] == int(table[0]["member"])
+
+
+def test_every_traced_hyperparameter_is_applied_per_member():
+    base = TrainConfig(num_seeds=4, **TINY)  # 2 members x 4 seeds: the same 8-agent program
+    every = {"alpha": 0.5, "tau": 0.02, "gamma": 0.9, "reward_scale": 5.0, "target_entropy": -2.0,
+             "lr": 5e-4, "q_lr": 2e-3}
+    result = sweep.sweep(base, members=[every, {"alpha": 2.0, "policy_lr": 1e-4}])
+    _assert_same_agents(result, 0, train(sweep.member_config(base, every).replace(num_seeds=4)), 4)
+    for k in range(4):
+        hp, other = result.agent(0, k).hparams, result.agent(1, k).hparams
+        assert (float(hp.q_lr), float(hp.policy_lr), float(hp.v_lr), float(hp.alpha_lr)) == tuple(
+            float(np.float32(x)) for x in (2e-3, 5e-4, 5e-4, 5e-4))
+        assert (float(hp.gamma), float(hp.tau), float(hp.reward_scale), float(hp.target_entropy)) == tuple(
+            float(np.float32(x)) for x in (0.9, 0.02, 5.0, -2.0))
+        assert float(other.policy_lr) == float(np.float32(1e-4)) and float(other.target_entropy) == -1.0
+        assert float(other.q_lr) == float(np.float32(base.q_lr)) and float(other.tau) == float(np.float32(base.tau))
+    # The initial temperature: log alpha before any update (the updates then move it).
+    fresh = sweep._population(sweep._static_config(base), result.mesh)
+    inputs = sweep.population_inputs(base, result.members, 1, 8)
+    np.testing.assert_allclose(np.exp(inputs[2]), [0.5] * 4 + [2.0] * 4, rtol=1e-6)
+    assert fresh is result.population  # sweeps of the same static config share one compilation
+
+
+def test_members_expand_from_a_grid_or_a_list():
+    base = TrainConfig(**TINY)
+    assert sweep.expand_members(base, grid={"lr": [1e-3, 1e-4], "tau": [0.01, 0.02]}) == [
+        {"lr": 1e-3, "tau": 0.01}, {"lr": 1e-3, "tau": 0.02}, {"lr": 1e-4, "tau": 0.01}, {"lr": 1e-4, "tau": 0.02}]
+    assert sweep.expand_members(base, members=[{"gamma": 0.9}, {"alpha": 2}]) == [{"gamma": 0.9}, {"alpha": 2.0}]
+    assert sweep.expand_members(base) == [{}]
+    cfg = sweep.member_config(base, {"lr": 1e-3, "q_lr": 5e-3}, seed_index=2)
+    assert (cfg.policy_lr, cfg.q_lr, cfg.v_lr, cfg.alpha_lr, cfg.seed, cfg.num_seeds) == (1e-3, 5e-3, 1e-3, 1e-3, 2, 1)
+
+
+@pytest.mark.parametrize(
+    "base, kwargs, message",
+    [
+        ({}, {"grid": {"foo": [1.0]}},
+         r"unknown hyperparameter 'foo'; sweepable: policy_lr, q_lr, v_lr, alpha_lr, lr, gamma"),
+        ({}, {"grid": {"hidden_sizes": [(8, 8)]}}, r"cannot sweep hidden_sizes: it is static"),
+        ({}, {"grid": {"num_envs": [1, 2]}}, r"cannot sweep num_envs: it is static"),
+        ({}, {"members": [{"algo": "v1"}]}, r"cannot sweep algo: it is static"),
+        ({}, {"members": [{"env": "ant"}]}, r"cannot sweep env: it is static"),
+        ({}, {"grid": {"lr": [1e-3, 0.0]}}, r"member 1: lr must be > 0, got 0"),
+        ({}, {"grid": {"q_lr": [-1e-3]}}, r"member 0 \(q_lr=-0.001\): q_lr must be > 0, got -0.001"),
+        ({}, {"grid": {"gamma": [0.99, 1.5]}}, r"member 1 \(gamma=1.5\): gamma must be in \[0, 1\], got 1.5"),
+        ({}, {"grid": {"tau": [0.0]}}, r"tau must be in \(0, 1\]"),
+        ({}, {"grid": {"alpha": [-0.1]}}, r"alpha must be > 0"),
+        ({}, {"grid": {"reward_scale": [float("nan")]}}, r"reward_scale must be finite"),
+        ({}, {"grid": {"tau": [True]}}, r"tau values must be numbers, got True"),
+        ({}, {"grid": {"tau": "0.01"}}, r"grid values of tau must be a non-empty list"),
+        ({}, {"grid": {"tau": []}}, r"grid values of tau must be a non-empty list"),
+        ({}, {"grid": {}}, r"grid must be a non-empty mapping"),
+        ({}, {"members": []}, r"members must be a non-empty list"),
+        ({}, {"members": [0.1]}, r"member 0 must be a mapping"),
+        ({}, {"grid": {"lr": [1e-3]}, "members": [{}]}, r"either a grid or a list of members"),
+        ({}, {"grid": {"v_lr": [1e-3]}}, r"cannot sweep v_lr: v_lr only trains the V network of algo v1"),
+        ({"algo": "v1"}, {"grid": {"target_entropy": [-1.0]}}, r"cannot sweep target_entropy: .*only affects algo v2"),
+        ({"learn_alpha": False}, {"grid": {"alpha_lr": [1e-3]}}, r"alpha_lr has no effect with learn_alpha off"),
+    ],
+)
+def test_invalid_sweeps_fail_with_one_line_messages(base, kwargs, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        sweep.sweep(TrainConfig(**{**TINY, **base}), **kwargs)
+    assert "\n" not in str(info.value)
+
+
+def test_sweep_command(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["--algo", "v2", "--hidden-sizes", "16", "16", "--total-steps", "400", "--log-every", "100",
+            "--eval-every", "200", "--eval-episodes", "2", "--learning-starts", "100", "--batch-size", "32",
+            "--episode-length", "50", "--num-seeds", "2", "--out", str(out)]
+    assert sweep.main(argv + ["--grid", "lr=1e-3,3e-4", "tau=0.005,0.01"]) == 0
+    printed = capsys.readouterr().out
+    assert "| rank | member | lr | tau | eval return |" in printed
+    members = json.loads((out / "members.json").read_text())
+    assert members["3"] == {"lr": 3e-4, "tau": 0.01}
+    for name in ("config.json", "metrics.jsonl", "summary.md", "summary.csv", "ranking.png"):
+        assert (out / name).is_file()
+    # Resuming the finished run trains nothing more and rewrites the same ranking.
+    summary = (out / "summary.csv").read_text()
+    assert sweep.main(argv + ["--grid", "lr=1e-3,3e-4", "tau=0.005,0.01", "--resume"]) == 0
+    assert (out / "summary.csv").read_text() == summary
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 4 * 8
+    capsys.readouterr()
+    # A different sweep cannot resume this directory.
+    assert sweep.main(argv + ["--grid", "lr=1e-3,1e-4", "--resume"]) == 2
+    assert "written by a different sweep configuration" in capsys.readouterr().err
+
+    members_file = tmp_path / "members.json"
+    members_file.write_text(json.dumps([{"gamma": 0.9}, {"gamma": 0.95, "alpha": 0.5}]))
+    for args, message in [
+        (["--grid", "hidden_sizes=8"], "cannot sweep hidden_sizes: it is static"),
+        (["--grid", "lr"], "grid entries are NAME=V1,V2,..., got 'lr'"),
+        (["--grid", "lr=fast"], "grid values of lr must be numbers"),
+        (["--grid", "lr=1e-3", "--members", str(members_file)], "either --grid or --members"),
+        (["--members", "nope.json"], "--members is neither a JSON list nor an existing file"),
+        (["--members", "[{\"gamma\": 2}]"], "member 0 (gamma=2): gamma must be in [0, 1], got 2.0"),
+        (["--total-steps", "0", "--grid", "lr=1e-3"], "total_steps must be > 0"),
+    ]:
+        assert sweep.main(argv + args) == 2, args
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert sweep.expand_members(TrainConfig(**TINY), members=sweep.parse_members(str(members_file)))[1] == {
+        "gamma": 0.95, "alpha": 0.5}
