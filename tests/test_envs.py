@@ -482,3 +482,34 @@ def test_step_batch_equals_vmapped_step():
     np.testing.assert_array_equal(np.asarray(a[1][0].done), np.asarray(b[1][0].done))
     np.testing.assert_array_equal(plain(a[0].key), plain(b[0].key))
     assert float(jnp.sum(a[1][0].done)) == 4 * 4  # resets happened inside the compared window
+
+
+def test_pendulum_float64_equals_gymnasium_over_whole_open_loop_episodes():
+    # The same dynamics in float64 (gymnasium's own precision): whole 200-step episodes of
+    # random actions from the same initial state agree to 1e-5 (measured <= 3e-7: even float64
+    # round-off grows along the chaotic swing, from 1e-16 at the start).
+    with jax.enable_x64(True):
+        env = envs.make("Pendulum-v1", dtype=jnp.float64)
+        keys = jax.random.split(jax.random.key(3), 4)
+        actions = jax.random.uniform(jax.random.key(4), (4, 200, 1), jnp.float64, -1.0, 1.0)
+
+        def episode(key, acts):
+            s0 = env.reset(key)
+            return s0, jax.lax.scan(lambda s, a: env.step(s, a), s0, acts)[1]
+
+        s0, results = jax.jit(jax.vmap(episode))(keys, actions)
+        assert results.next_obs.dtype == jnp.float64
+        for e in range(4):
+            g = _gym_pendulum()
+            g.reset(seed=0)
+            g.unwrapped.state = np.asarray(s0.inner[e], np.float64)
+            obs, rew, trunc = [], [], []
+            for t in range(200):
+                o, r, _, tr, _ = g.step(2.0 * np.asarray(actions[e, t]))
+                obs.append(o)
+                rew.append(r)
+                trunc.append(tr)
+            np.testing.assert_allclose(np.asarray(results.next_obs[e]), np.asarray(obs), rtol=0, atol=1e-5)
+            np.testing.assert_allclose(np.asarray(results.reward[e]), np.asarray(rew), rtol=0, atol=1e-5)
+            np.testing.assert_array_equal(np.asarray(results.truncated[e]), np.asarray(trunc, np.float64))
+            assert trunc[-1] and not any(trunc[:-1])

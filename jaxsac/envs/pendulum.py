@@ -25,37 +25,41 @@ def angle_normalize(x: jax.Array) -> jax.Array:
 
 
 class Pendulum(RawEnv):
-    """Inner state is `[theta, theta_dot]` (float32); the episode never terminates."""
+    """Inner state is `[theta, theta_dot]`; the episode never terminates.
+
+    `dtype` is float32 for training; float64 (with `jax.enable_x64`) reproduces gymnasium's
+    float64 trajectories to rounding over whole episodes, where float32 round-off grows along
+    the chaotic swing."""
 
     backend = None
     observation_size = 3
     action_size = 1
     default_episode_length = 200
 
-    def __init__(self, name: str = "Pendulum-v1", g: float = 10.0):
+    def __init__(self, name: str = "Pendulum-v1", g: float = 10.0, dtype=jnp.float32):
         self.name = name
         self.g = float(g)
+        self.dtype = jnp.dtype(dtype)
         self.action_low = np.full((1,), -MAX_TORQUE, np.float32)
         self.action_high = np.full((1,), MAX_TORQUE, np.float32)
 
-    @staticmethod
-    def _obs(state: jax.Array) -> jax.Array:
+    def _obs(self, state: jax.Array) -> jax.Array:
         th, thdot = state[0], state[1]
-        return jnp.stack([jnp.cos(th), jnp.sin(th), thdot]).astype(jnp.float32)
+        return jnp.stack([jnp.cos(th), jnp.sin(th), thdot]).astype(self.dtype)
 
     def reset(self, key):
-        high = jnp.asarray(INIT_HIGH, jnp.float32)
-        state = jax.random.uniform(key, (2,), jnp.float32, -high, high)
+        high = jnp.asarray(INIT_HIGH, self.dtype)
+        state = jax.random.uniform(key, (2,), self.dtype, -high, high)
         return state, self._obs(state)
 
     def step(self, inner, action):
         th, thdot = inner[0], inner[1]
-        u = jnp.clip(jnp.asarray(action, jnp.float32).reshape(-1)[0], -MAX_TORQUE, MAX_TORQUE)
+        u = jnp.clip(jnp.asarray(action, self.dtype).reshape(-1)[0], -MAX_TORQUE, MAX_TORQUE)
         # gymnasium scores the state the action is taken in, not the one it leads to.
         costs = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * u**2
         g, m, l, dt = self.g, MASS, LENGTH, DT
         newthdot = thdot + (3 * g / (2 * l) * jnp.sin(th) + 3.0 / (m * l**2) * u) * dt
         newthdot = jnp.clip(newthdot, -MAX_SPEED, MAX_SPEED)
         newth = th + newthdot * dt
-        state = jnp.stack([newth, newthdot]).astype(jnp.float32)
-        return state, self._obs(state), (-costs).astype(jnp.float32), jnp.zeros((), jnp.float32)
+        state = jnp.stack([newth, newthdot]).astype(self.dtype)
+        return state, self._obs(state), (-costs).astype(self.dtype), jnp.zeros((), self.dtype)

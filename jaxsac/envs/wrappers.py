@@ -35,6 +35,8 @@ class AutoResetEnv:
         self.episode_length = int(episode_length)
         self.action_low = np.asarray(raw.action_low, np.float32).reshape(self.action_size)
         self.action_high = np.asarray(raw.action_high, np.float32).reshape(self.action_size)
+        # Observations and rewards keep the simulator's float type (float32 unless it says).
+        self.dtype = jnp.dtype(getattr(raw, "dtype", jnp.float32))
         # Centre/half-width form keeps a unit range an exact identity map.
         self._centre = (self.action_low + self.action_high) / 2
         self._half = (self.action_high - self.action_low) / 2
@@ -45,7 +47,7 @@ class AutoResetEnv:
 
     def scale_action(self, action: jax.Array) -> jax.Array:
         """Maps an action in [-1, 1] (clipped to it) onto [action_low, action_high]."""
-        a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        a = jnp.clip(jnp.asarray(action, self.dtype), -1.0, 1.0)
         return jnp.asarray(self._centre) + jnp.asarray(self._half) * a
 
     def reset(self, key: jax.Array) -> EnvState:
@@ -53,17 +55,17 @@ class AutoResetEnv:
         inner, obs = self.raw.reset(reset_key)
         return EnvState(
             inner=inner,
-            obs=jnp.asarray(obs, jnp.float32),
+            obs=jnp.asarray(obs, self.dtype),
             step_count=jnp.zeros((), jnp.int32),
-            episode_return=jnp.zeros((), jnp.float32),
+            episode_return=jnp.zeros((), self.dtype),
             key=key,
         )
 
     def _advance(self, state: EnvState, action: jax.Array):
         """The step without its reset: the stepped state, the transition and the reset key."""
         inner, next_obs, reward, terminated = self.raw.step(state.inner, self.scale_action(action))
-        next_obs = jnp.asarray(next_obs, jnp.float32)
-        reward = jnp.asarray(reward, jnp.float32)
+        next_obs = jnp.asarray(next_obs, self.dtype)
+        reward = jnp.asarray(reward, self.dtype)
         terminated = (jnp.asarray(terminated) > 0).astype(jnp.float32)
         step_count = state.step_count + 1
         episode_return = state.episode_return + reward
@@ -95,9 +97,9 @@ class AutoResetEnv:
 
         return EnvState(
             inner=jax.tree_util.tree_map(select, reset_inner, stepped.inner),
-            obs=jnp.where(is_done, jnp.asarray(reset_obs, jnp.float32), stepped.obs),
+            obs=jnp.where(is_done, jnp.asarray(reset_obs, self.dtype), stepped.obs),
             step_count=jnp.where(is_done, 0, stepped.step_count).astype(jnp.int32),
-            episode_return=jnp.where(is_done, 0.0, stepped.episode_return).astype(jnp.float32),
+            episode_return=jnp.where(is_done, 0.0, stepped.episode_return).astype(self.dtype),
             key=stepped.key,
         )
 
