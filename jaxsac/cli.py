@@ -218,7 +218,7 @@ def load_config(path: str) -> TrainConfig:
     values = _config_values(path)
     try:
         return TrainConfig(**values)
-    except (ConfigError, TypeError) as error:
+    except (ConfigError, TypeError, ValueError) as error:
         raise UsageError(f"{path}: {error}") from None
 
 
@@ -380,6 +380,7 @@ def _parse_train(argv: Sequence[str]) -> tuple[TrainConfig, TrainArgs]:
     if pre.preset is not None and pre.config is not None:
         raise UsageError("--preset and --config cannot be combined")
     if pre.config is not None:
+        load_config(pre.config)  # a bad value fails here, in one line, before flags are parsed
         values = _config_values(pre.config)
     elif pre.preset is not None:
         values = presets.resolve(pre.preset, pre.env)

@@ -64,7 +64,33 @@ class SACConfig:
         return dataclasses.replace(self, **changes)
 
 
+_SAC_NUMBERS = ("policy_lr", "q_lr", "v_lr", "alpha_lr", "gamma", "tau", "alpha", "reward_scale",
+                "log_std_min", "log_std_max")
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def validate_sac(cfg: SACConfig) -> None:
+    # Types first, so a config read from JSON with a string or list in the wrong place fails
+    # with the field's name rather than deep inside a comparison.
+    for name in _SAC_NUMBERS:
+        if not _is_number(getattr(cfg, name)):
+            raise ConfigError(f"{name} must be a number, got {getattr(cfg, name)!r}")
+    if cfg.target_entropy is not None and not _is_number(cfg.target_entropy):
+        raise ConfigError(f"target_entropy must be a number or None, got {cfg.target_entropy!r}")
+    for name in ("algo", "activation"):
+        if not isinstance(getattr(cfg, name), str):
+            raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
+    if not isinstance(cfg.hidden_sizes, (tuple, list)) or not all(
+        isinstance(h, int) and not isinstance(h, bool) for h in cfg.hidden_sizes
+    ):
+        raise ConfigError(f"hidden_sizes must be a sequence of integers, got {cfg.hidden_sizes!r}")
+    if isinstance(cfg.num_critics, bool) or not isinstance(cfg.num_critics, int):
+        raise ConfigError(f"num_critics must be an integer, got {cfg.num_critics!r}")
+    if not isinstance(cfg.learn_alpha, bool):
+        raise ConfigError(f"learn_alpha must be true or false, got {cfg.learn_alpha!r}")
     if cfg.algo not in ALGOS:
         raise ConfigError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(ALGOS)}")
     if cfg.activation not in ACTIVATIONS:
@@ -108,7 +134,7 @@ class TrainConfig(SACConfig):
     batch_size: int = 256
     """Transitions per gradient step."""
     buffer_size: int = 1_000_000
-    """Replay buffer capacity in transitions (never more than total_steps are allocated)."""
+    """Replay buffer capacity in transitions (at most the run's length, rounded up to whole chunks, is allocated)."""
     learning_starts: int = 1_000
     """Env steps of uniform random actions before the policy acts and updates begin."""
     updates_per_iteration: int = 1
@@ -134,6 +160,18 @@ class TrainConfig(SACConfig):
 
 
 def validate_train(cfg: TrainConfig) -> None:
+    for name in ("env",):
+        if not isinstance(getattr(cfg, name), str):
+            raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
+    if cfg.backend is not None and not isinstance(cfg.backend, str):
+        raise ConfigError(f"backend must be a string, got {cfg.backend!r}")
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
+    if cfg.episode_length is not None and (isinstance(cfg.episode_length, bool) or not isinstance(cfg.episode_length, int)):
+        raise ConfigError(f"episode_length must be an integer, got {cfg.episode_length!r}")
+    for name in ("normalize_obs", "checkpoint_buffer"):
+        if not isinstance(getattr(cfg, name, False), bool):
+            raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size",
                  "updates_per_iteration", "eval_every", "eval_episodes", "log_every"):
         value = getattr(cfg, name)

@@ -100,3 +100,18 @@ def test_config_errors_are_one_line(changes, message):
     with pytest.raises(ConfigError, match=message) as info:
         SACConfig(**changes)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"policy_lr": "fast"}, "policy_lr must be a number, got 'fast'"),
+        ({"gamma": True}, "gamma must be a number"),
+        ({"hidden_sizes": ("a",)}, "hidden_sizes must be a sequence of integers"),
+        ({"target_entropy": "low"}, "target_entropy must be a number or None"),
+        ({"algo": ["v1"]}, "algo must be a string"),
+    ],
+)
+def test_config_type_errors_name_the_field(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        SACConfig(**changes)

@@ -284,7 +284,7 @@ def test_resume_from_a_missing_or_damaged_run_is_a_one_line_error(trained, tmp_p
 
 
 def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
-    _fails(capsys, ["frobnicate"], r"unknown command 'frobnicate'; choose one of train, eval, plot, render")
+    _fails(capsys, ["frobnicate"], r"unknown command 'frobnicate'; choose one of train, sweep, eval, plot, render")
     _fails(capsys, ["eval", str(tmp_path / "nowhere")], r"run directory .*nowhere does not exist")
     _fails(capsys, ["eval", str(trained), "--episodes", "0"], r"--episodes must be > 0")
     _fails(capsys, ["eval", str(trained), "--step", "250"], r"no checkpoint at env step 250 .*saved steps: 200, 300")

@@ -160,3 +160,8 @@ def test_train_config_errors(changes, message):
 def test_unknown_env_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown env 'CartPole-v9'; valid names: .*Pendulum-v1"):
         make_train(TrainConfig(env="CartPole-v9"))
+
+
+def test_negative_seed_is_refused():
+    with pytest.raises(ConfigError, match="seed must be a non-negative integer, got -1"):
+        TrainConfig(seed=-1)
