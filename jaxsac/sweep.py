@@ -473,6 +473,13 @@ def sweep(
     record = _run_record(base, grid, members, expanded, mesh, size)
     ckpt_dir = os.path.join(out, CHECKPOINT_DIR) if out else None
 
+    # A fresh sweep into an old run directory would mix its files with the old checkpoints.
+    # Every process looks before any of them writes (the barrier), so all of them agree.
+    occupied = bool(out and not resume and os.path.isdir(out) and os.listdir(out))
+    parallel.barrier("jaxsac-sweep-out-check")
+    if occupied:
+        raise ConfigError(f"{out} already exists and is not empty; choose another --out or pass --resume")
+
     state, history, restored_step = None, [], None
     if resume:
         config_path, members_path = os.path.join(out, CONFIG_FILE), os.path.join(out, MEMBERS_FILE)
@@ -657,7 +664,7 @@ def main(argv: Optional[list[str]] = None) -> int:
 
     try:
         result = sweep(base, grid, members, out=args.out, mesh=mesh, resume=args.resume, callback=report)
-    except ConfigError as error:
+    except (ConfigError, ValueError) as error:  # bad config, unknown env or backend, bad checkpoint
         print(f"jaxsac sweep: error: {error}", file=sys.stderr)
         return 2
     if parallel.is_primary():

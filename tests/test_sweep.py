@@ -155,6 +155,14 @@ def test_sweep_command(tmp_path, capsys):
     # A different sweep cannot resume this directory.
     assert sweep.main(argv + ["--grid", "lr=1e-3,1e-4", "--resume"]) == 2
     assert "written by a different sweep configuration" in capsys.readouterr().err
+    # Nor can a fresh sweep write into it (its old checkpoints would be mixed in); nothing changes.
+    assert sweep.main(argv + ["--grid", "lr=1e-3,1e-4"]) == 2
+    assert "already exists and is not empty" in capsys.readouterr().err
+    assert (out / "summary.csv").read_text() == summary
+    # An unknown env is a one-line error too.
+    assert sweep.main(argv[:-1] + [str(tmp_path / "other"), "--env", "nope", "--grid", "lr=1e-3"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown env 'nope'" in err and err.count("\n") == 1, err
 
     members_file = tmp_path / "members.json"
     members_file.write_text(json.dumps([{"gamma": 0.9}, {"gamma": 0.95, "alpha": 0.5}]))
