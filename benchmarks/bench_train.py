@@ -57,7 +57,9 @@ def run_jaxsac(args, seeds: int) -> dict:
         total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
         updates_per_iteration=args.updates_per_iteration, normalize_obs=True, gamma=0.99,
-        policy_lr=lr, q_lr=lr, alpha_lr=lr, log_every=args.chunk_steps, eval_every=args.total_steps,
+        policy_lr=lr, q_lr=lr, alpha_lr=lr if args.alpha_lr is None else args.alpha_lr,
+        target_entropy=args.target_entropy, log_std_min=args.log_std_min,
+        log_every=args.chunk_steps, eval_every=args.total_steps,
         eval_episodes=args.eval_episodes,
     )
     t0 = time.perf_counter()
@@ -203,6 +205,11 @@ def main(argv=None) -> int:
     p.add_argument("--num-seeds", type=int, nargs="+", default=[1], help="jaxsac: agents vmapped in one run")
     p.add_argument("--brax-seeds", type=int, nargs="+", default=[0])
     p.add_argument("--seed", type=int, default=0)
+    # Where jaxsac's defaults differ from Brax's SAC (for A/B runs): Brax uses target entropy
+    # -|A|/2, a fixed alpha learning rate of 3e-4 and std = softplus(x) + 0.001 (>= 1e-3).
+    p.add_argument("--target-entropy", type=float, default=None, help="jaxsac: default -|A|")
+    p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default --lr")
+    p.add_argument("--log-std-min", type=float, default=-20.0, help="jaxsac: lower log-std clamp")
     p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
