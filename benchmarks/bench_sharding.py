@@ -19,11 +19,8 @@ Default: SAC v2 on Pendulum-v1, 32 agents, batch 256, 2x256 networks, 1 env per 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
-import shlex
 import statistics
 import sys
 import time
@@ -33,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks.common import environment  # noqa: E402
 from jaxsac import parallel, sweep  # noqa: E402
 from jaxsac.config import TrainConfig  # noqa: E402
 from jaxsac.train import make_train  # noqa: E402
@@ -54,30 +52,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--mesh-devices", type=int, default=1, help="devices of the sharded path's mesh")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     return p.parse_args(argv)
-
-
-def environment() -> dict:
-    device = jax.devices()[0]
-    return {
-        "device": getattr(device, "device_kind", device.platform),
-        "platform": device.platform,
-        "device_count": jax.device_count(),
-        "jax": jax.__version__,
-        "jaxlib": _version("jaxlib"),
-        "python": platform.python_version(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join(shlex.quote(a) for a in ["python", *sys.argv]),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
-
-
-def _version(name: str):
-    from importlib import metadata
-
-    try:
-        return metadata.version(name)
-    except metadata.PackageNotFoundError:
-        return None
 
 
 def _sync(out) -> None:
@@ -174,7 +148,7 @@ def main(argv=None) -> dict:
         "grad_steps_per_agent_at_end": grads,
     }
 
-    print(f"{payload['environment']['device']} ({payload['environment']['platform']}), jax {jax.__version__}: "
+    print(f"{payload['environment']['card']} ({payload['environment']['platform']}), jax {jax.__version__}: "
           f"{cfg.num_seeds} agents x {trainer.steps_per_chunk} env steps per chunk, "
           f"{args.repeats} timed chunks per path")
     print("| path | mesh devices | median s / chunk | min s | env steps / s | compile + 1st chunk s |")
