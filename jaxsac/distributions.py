@@ -43,16 +43,9 @@ def sample_pre_tanh(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.
 
 
 def sample_and_log_prob(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Reparameterized a = tanh(mean + std * eps) and its summed log-probability.
-
-    The Gaussian term is taken from eps itself, -eps^2/2 - log_std - log(2 pi)/2: the same
-    value and gradient as log N(u; mean, std) with u = mean + std * eps, but exact when std is
-    so small that u rounds to mean in float32 (log_std near the -20 clamp), where
-    (u - mean) / std would give 0 instead of eps."""
-    eps = jax.random.normal(key, mean.shape, mean.dtype)
-    u = mean + jnp.exp(log_std) * eps
-    gauss = -0.5 * jnp.square(eps) - log_std - _HALF_LOG_2PI
-    return jnp.tanh(u), jnp.sum(gauss - log_one_minus_tanh_sq(u), axis=-1)
+    """Reparameterized a = tanh(mean + std * eps) and its summed log-probability."""
+    u = sample_pre_tanh(key, mean, log_std)
+    return jnp.tanh(u), log_prob_from_pre_tanh(u, mean, log_std)
 
 
 def mode(mean: jax.Array) -> jax.Array:

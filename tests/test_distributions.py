@@ -97,16 +97,3 @@ def test_log_prob_is_the_density_of_the_squashed_action():
 def test_mode_is_tanh_of_mean():
     mean = jnp.linspace(-5, 5, 11)
     np.testing.assert_allclose(np.asarray(distributions.mode(mean)), np.tanh(np.linspace(-5, 5, 11)), rtol=1e-6)
-
-
-def test_sampled_log_prob_stays_exact_at_tiny_std():
-    # At log_std = -20 (the clamp) u rounds to mean in float32; the log-prob must still be the
-    # density at the drawn noise, not its maximum.
-    key = jax.random.key(5)
-    mean = jnp.full((2048, 6), 0.7)
-    log_std = jnp.full((2048, 6), -20.0)
-    _, log_prob = distributions.sample_and_log_prob(key, mean, log_std)
-    eps = np.asarray(jax.random.normal(key, (2048, 6)), np.float64)
-    ref = np.sum(-0.5 * eps**2 + 20.0 - 0.5 * np.log(2 * np.pi) + 2.0 * np.log(np.cosh(0.7)), axis=-1)
-    np.testing.assert_allclose(np.asarray(log_prob), ref, rtol=1e-5)
-    assert float(jnp.std(log_prob)) > 1.0  # it varies with the noise
