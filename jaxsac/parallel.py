@@ -32,7 +32,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxsac.config import ConfigError, TrainConfig
-from jaxsac.train import Trainer, TrainState, make_train
+from jaxsac.train import Trainer, TrainState, chunking, make_train
 
 POP_AXIS = "pop"
 DATA_AXIS = "data"
@@ -286,8 +286,7 @@ def replica_config(cfg: TrainConfig, num_replicas: int) -> TrainConfig:
         # policies would act and learn on different inputs.
         raise ConfigError("normalize_obs is not supported with data parallelism")
     # The global run's chunking, so every replica runs the same number of iterations.
-    iterations_per_chunk = max(1, math.ceil(cfg.log_every / cfg.num_envs))
-    num_chunks = max(1, math.ceil(cfg.total_steps / (iterations_per_chunk * cfg.num_envs)))
+    iterations_per_chunk, num_chunks = chunking(cfg)
     local_envs = cfg.num_envs // d
     return cfg.replace(
         num_envs=local_envs,

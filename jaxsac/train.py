@@ -70,7 +70,8 @@ class Trainer(NamedTuple):
         return jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
 
 
-def _chunking(cfg: TrainConfig) -> tuple[int, int]:
+def chunking(cfg: TrainConfig) -> tuple[int, int]:
+    """(iterations per chunk, number of chunks) of a run: whole chunks of >= log_every env steps."""
     iterations_per_chunk = max(1, math.ceil(cfg.log_every / cfg.num_envs))
     steps_per_chunk = iterations_per_chunk * cfg.num_envs
     num_chunks = max(1, math.ceil(cfg.total_steps / steps_per_chunk))
@@ -87,7 +88,7 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
     algo = make_sac(cfg, env.observation_size, env.action_size, grad_axis=grad_axis)
     # Shapes are traced outside any mapped axis, where a collective would have no axis to bind.
     shape_algo = algo if grad_axis is None else make_sac(cfg, env.observation_size, env.action_size)
-    iterations_per_chunk, num_chunks = _chunking(cfg)
+    iterations_per_chunk, num_chunks = chunking(cfg)
     num_envs, action_size = cfg.num_envs, env.action_size
     # A buffer larger than the run would never fill: allocate only what the run can write.
     capacity = min(cfg.buffer_size, num_chunks * iterations_per_chunk * num_envs)
