@@ -117,16 +117,32 @@ def _is_key(x) -> bool:
 def to_host(tree):
     """The full value of every leaf as numpy on every process (typed keys become key data).
 
-    Leaves spread over other processes' devices are all-gathered, so keep this for small
-    results (metrics, a few parameters), not replay buffers.
+    Leaves spread over other processes' devices are all-gathered, in one compiled program for
+    the whole tree, so keep this for small results (metrics, a few parameters), not replay
+    buffers.
     """
     tree = jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
-    leaves = jax.tree.leaves(tree)
-    if any(isinstance(x, jax.Array) and not x.is_fully_addressable for x in leaves):
-        from jax.experimental import multihost_utils
+    leaves, treedef = jax.tree.flatten(tree)
+    spread = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array) and not x.is_fully_addressable]
+    if spread:
+        shardings = [leaves[i].sharding for i in spread]
+        if not all(isinstance(s, NamedSharding) for s in shardings):
+            raise ValueError("to_host gathers arrays with NamedSharding only")
+        gathered = jax.jit(lambda xs: xs, out_shardings=[s.update(spec=PartitionSpec()) for s in shardings])(
+            [leaves[i] for i in spread])
+        for i, x in zip(spread, gathered):
+            leaves[i] = x.addressable_data(0)
+    return jax.tree.unflatten(treedef, [np.asarray(x) for x in jax.device_get(leaves)])
 
-        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
-    return jax.tree.map(np.asarray, jax.device_get(tree))
+
+def row_to_host(tree, index: int):
+    """Row `index` of every leaf's leading axis, as numpy on every process.
+
+    Slices on the devices first, in one compiled program, so only that row is gathered: eager
+    indexing leaf by leaf would put many small collective programs in flight at once, which
+    CPU collectives can pair up wrongly and deadlock on.
+    """
+    return to_host(jax.jit(lambda t: jax.tree.map(lambda x: x[index], t))(tree))
 
 
 def barrier(name: str) -> None:

@@ -245,7 +245,7 @@ class SweepResult:
     def agent(self, member: int, seed_index: int = 0):
         """That agent's `SACState` as numpy arrays (gathered from whichever device holds it)."""
         i = self.index(member, seed_index)
-        return parallel.to_host(jax.tree.map(lambda x: x[i], self.state.agent))
+        return parallel.row_to_host(self.state.agent, i)
 
     @property
     def final_eval(self) -> np.ndarray:

@@ -10,6 +10,7 @@ by the caller. Results are written as JSON for the test to check.
 from __future__ import annotations
 
 import builtins
+import faulthandler
 import hashlib
 import json
 import os
@@ -236,6 +237,8 @@ MODES = {
 
 def main(argv: list[str]) -> int:
     mode, result_path, tmp, *rest = argv
+    # A hung worker prints every thread's stack to its log before the test's timeout kills it.
+    faulthandler.dump_traceback_later(float(os.environ.get("JAXSAC_WORKER_DUMP_S", "300")), exit=False)
     result = MODES[mode](result_path, tmp, *rest)
     with open(result_path, "w") as f:
         json.dump(result, f, indent=1)

@@ -41,16 +41,21 @@ def _start(mode: str, tmp_path, devices: int, *args, name: str = "result"):
 
 
 def _finish(started, timeout: float) -> list[dict]:
-    outs = []
+    outs, timed_out = [], False
     try:
         for proc, _, _ in started:
             proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        timed_out = True
     finally:
         for proc, _, log in started:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
             log.close()
+    if timed_out:  # the workers dump their stacks to their logs before this timeout
+        logs = "\n".join(f"--- {log.name}:\n{open(log.name).read()[-6000:]}" for _, _, log in started)
+        pytest.fail(f"workers still running after {timeout} s:\n{logs}")
     for proc, result, log in started:
         text = open(log.name).read()
         assert proc.returncode == 0, f"worker failed ({proc.returncode}):\n{text[-4000:]}"
