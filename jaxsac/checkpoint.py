@@ -35,6 +35,10 @@ class CheckpointError(Exception):
     """A checkpoint is missing, incomplete or does not match the run; the message is one line."""
 
 
+class DamagedCheckpoint(CheckpointError):
+    """A checkpoint's files cannot be read back (as opposed to one that does not fit the run)."""
+
+
 def _one_line(error: BaseException) -> str:
     text = " ".join(str(error).split())
     text = text if len(text) <= 160 else text[:157] + "..."
@@ -210,11 +214,11 @@ class Checkpointer:
         try:
             meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         except Exception as error:  # orbax raises many types for a damaged directory
-            raise CheckpointError(
+            raise DamagedCheckpoint(
                 f"checkpoint {self.directory}/{step} cannot be read ({_one_line(error)})"
             ) from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise CheckpointError(f"checkpoint {self.directory}/{step} has no valid metadata")
+            raise DamagedCheckpoint(f"checkpoint {self.directory}/{step} has no valid metadata")
         return step, meta
 
     def _resolve(self, step: Optional[int]) -> int:
@@ -254,7 +258,7 @@ class Checkpointer:
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(**items))
         except Exception as error:  # orbax raises many types for a damaged or mismatched directory
-            raise CheckpointError(f"{where} cannot be restored ({_one_line(error)})") from None
+            raise DamagedCheckpoint(f"{where} cannot be restored ({_one_line(error)})") from None
         tree = dict(restored.state)
         tree["buffer"] = restored.buffer if want_buffer else to_tree(template.buffer)
         try:
@@ -269,3 +273,35 @@ class Checkpointer:
         else:
             state = state.replace(buffer=None)
         return state, meta
+
+    def restore_latest_good(self, template: TrainState) -> tuple[TrainState, dict, list[tuple[int, str]]]:
+        """Like `restore` of the latest step, but a damaged checkpoint (files that cannot be read
+        back) gives way to the next older one. Returns (state, meta, skipped), `skipped` being
+        the newer damaged steps with their errors. A checkpoint that does not fit the run stops
+        the search: the older ones were written by the same run."""
+        skipped: list[tuple[int, str]] = []
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"no checkpoints in {self.directory}")
+        for step in reversed(steps):
+            try:
+                state, meta = self.restore(template, step)
+            except DamagedCheckpoint as error:
+                skipped.append((step, str(error)))
+                continue
+            return state, meta, skipped
+        newest = skipped[0][1]
+        more = f" (and the {len(skipped) - 1} older one{'s' if len(skipped) > 2 else ''})" if len(skipped) > 1 else ""
+        raise DamagedCheckpoint(f"{newest}{more}")
+
+
+def set_aside(directory: str, step: int) -> str:
+    """Rename the damaged checkpoint `directory/step` to `directory/damaged-<step>[-n]`, out of
+    the way of the checkpoint manager (which ignores it) but kept for inspection. Returns the
+    new path."""
+    source = os.path.join(directory, str(step))
+    target, n = os.path.join(directory, f"damaged-{step}"), 1
+    while os.path.exists(target):
+        target, n = os.path.join(directory, f"damaged-{step}-{n}"), n + 1
+    os.rename(source, target)
+    return target

@@ -408,16 +408,31 @@ def _train_command(argv: Sequence[str]) -> int:
             f"{run_dir} already exists and is not empty; continue it with --resume {run_dir} "
             "or choose another --out"
         )
+    from jaxsac import runlog
+
     os.makedirs(run_dir, exist_ok=True)
-    _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
-    print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {trainer.total_steps:,} env steps "
-          f"x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}; run directory {run_dir}",
-          file=sys.stderr, flush=True)
-    return _run(cfg, trainer, run_dir)
+    with _locked(run_dir):
+        if any(name != runlog.LOCK_FILE for name in os.listdir(run_dir)):  # another new run got here first
+            raise UsageError(f"{run_dir} is being filled by another run; choose another --out")
+        _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
+        print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {trainer.total_steps:,} env steps "
+              f"x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}; run directory {run_dir}",
+              file=sys.stderr, flush=True)
+        return _run(cfg, trainer, run_dir)
+
+
+def _locked(run_dir: str):
+    """The run directory's lock (held), or a one-line error when another process holds it."""
+    from jaxsac.runlog import RunLock, RunLocked
+
+    try:
+        return RunLock(run_dir).acquire()
+    except RunLocked as error:
+        raise UsageError(str(error)) from None
 
 
 def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
-    from jaxsac.checkpoint import CheckpointError, Checkpointer, abstract_state
+    from jaxsac.checkpoint import CheckpointError, Checkpointer, abstract_state, set_aside
 
     run_dir = pre.resume
     saved = load_run_config(run_dir)
@@ -447,24 +462,31 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
     ckpt_dir = os.path.join(run_dir, CHECKPOINT_DIR)
     try:
         with Checkpointer(ckpt_dir, read_only=True) as reader:
-            state, meta = reader.restore(abstract_state(trainer))
+            state, meta, damaged = reader.restore_latest_good(abstract_state(trainer))
     except CheckpointError as error:
         raise UsageError(f"cannot resume: {error}") from None
     step = int(meta["env_steps"])
-    # Everything is checked: from here on the run directory changes.
-    if cfg != saved:
-        _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
-    from jaxsac.runlog import truncate_metrics
+    # Everything is checked (reading changed nothing): from here on the run directory changes,
+    # under its lock. A damaged newer checkpoint is renamed, not deleted, so that the run can
+    # save that step again.
+    with _locked(run_dir):
+        for bad_step, error in damaged:
+            kept = set_aside(ckpt_dir, bad_step)
+            print(f"jaxsac: warning: {error}; it is kept as {kept} and the run resumes from env step {step:,}",
+                  file=sys.stderr, flush=True)
+        if cfg != saved:
+            _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
+        from jaxsac.runlog import truncate_metrics
 
-    truncate_metrics(run_dir, step)
-    if step >= trainer.total_steps:
-        print(f"jaxsac: {run_dir} is already at env step {step:,} of {trainer.total_steps:,}; "
-              f"extend it with --resume {run_dir} --total-steps N", file=sys.stderr)
-        return 0
-    note = "" if meta["has_buffer"] else " (its checkpoint has no replay buffer: it refills from here)"
-    print(f"jaxsac: resuming {run_dir} at env step {step:,} of {trainer.total_steps:,}{note}",
-          file=sys.stderr, flush=True)
-    return _run(cfg, trainer, run_dir, state=state, meta=meta)
+        truncate_metrics(run_dir, step)
+        if step >= trainer.total_steps:
+            print(f"jaxsac: {run_dir} is already at env step {step:,} of {trainer.total_steps:,}; "
+                  f"extend it with --resume {run_dir} --total-steps N", file=sys.stderr)
+            return 0
+        note = "" if meta["has_buffer"] else " (its checkpoint has no replay buffer: it refills from here)"
+        print(f"jaxsac: resuming {run_dir} at env step {step:,} of {trainer.total_steps:,}{note}",
+              file=sys.stderr, flush=True)
+        return _run(cfg, trainer, run_dir, state=state, meta=meta)
 
 
 def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dict] = None) -> int:
@@ -575,13 +597,19 @@ def _write_curves(run_dir: str) -> None:
 
 
 def _restore_for_inference(run_dir: str, step: Optional[int], cfg: TrainConfig):
-    from jaxsac.checkpoint import CheckpointError, Checkpointer, abstract_state
+    from jaxsac.checkpoint import CheckpointError, Checkpointer, DamagedCheckpoint, abstract_state
 
     _import_quietly()
     trainer = _make_trainer(cfg)
     try:
         with Checkpointer(os.path.join(run_dir, CHECKPOINT_DIR), read_only=True) as reader:
-            state, meta = reader.restore(abstract_state(trainer), step, with_buffer=False)
+            try:
+                state, meta = reader.restore(abstract_state(trainer), step, with_buffer=False)
+            except DamagedCheckpoint as error:
+                failed = step if step is not None else reader.latest_step()
+                older = [s for s in reader.steps() if s < failed]
+                hint = f"; older checkpoints: {', '.join(map(str, older))} (choose one with --step)" if older else ""
+                raise UsageError(f"{error}{hint}") from None
     except CheckpointError as error:
         raise UsageError(str(error)) from None
     return trainer, state, meta

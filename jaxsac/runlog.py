@@ -16,6 +16,7 @@ import numpy as np
 
 METRICS_FILE = "metrics.jsonl"
 TB_DIR = "tb"
+LOCK_FILE = ".lock"
 
 # Counters are equal over seeds, so a row stores them once; everything else is a list per seed.
 COUNTERS = ("env_steps", "grad_steps", "wall_time", "steps_per_second")
@@ -33,6 +34,52 @@ def _clean(value: Any) -> Any:
     if isinstance(value, (np.integer,)):
         return int(value)
     return value
+
+
+class RunLocked(Exception):
+    """Another live process is training in the run directory; the message is one line."""
+
+
+class RunLock:
+    """An exclusive lock on a run directory for as long as one process trains in it.
+
+    An advisory `flock` on RUN_DIR/.lock: the kernel drops it when the holder exits, however
+    it exits (SIGKILL included), so a killed run never leaves a stale lock behind. The file
+    holds the holder's pid, for the message the second process prints.
+    """
+
+    def __init__(self, run_dir: str):
+        self.path = os.path.join(run_dir, LOCK_FILE)
+        self._fd: Optional[int] = None
+
+    def acquire(self) -> "RunLock":
+        try:
+            import fcntl
+        except ImportError:  # no flock on this platform: run unlocked
+            return self
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunLocked(f"another process (pid {holder}) is training in {os.path.dirname(self.path)}; "
+                            "wait for it to finish or stop it first") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+    def __enter__(self) -> "RunLock":
+        return self if self._fd is not None else self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
 
 
 def metrics_row(row: dict, *, wall_time: float, steps_per_second: float) -> dict:

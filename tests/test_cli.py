@@ -7,8 +7,11 @@ import base64
 import dataclasses
 import json
 import math
+import os
 import re
 import shutil
+import subprocess
+import sys
 import zlib
 
 import jax
@@ -268,19 +271,64 @@ def test_resume_from_a_missing_or_damaged_run_is_a_one_line_error(trained, tmp_p
     _fails(capsys, ["train", "--resume", str(bad_json)], r"config.json is not a readable JSON config")
     assert snapshot(bad_json) == before
 
+    # Every checkpoint damaged: nothing to resume from, and nothing changes.
     for damage in ("arrays", "meta"):
         run = shutil.copytree(trained, tmp_path / f"bad_{damage}")
-        step = run / "checkpoints" / "300"
-        if damage == "arrays":
-            for blob in (step / "state").rglob("d/*"):
-                if blob.is_file():
-                    blob.write_bytes(b"\0" * 7)
-        else:
-            (step / "meta" / "metadata").write_text("garbage")
+        for step in ("200", "300"):
+            _damage(run / "checkpoints" / step, damage)
         before = snapshot(run)
-        _fails(capsys, ["train", "--resume", str(run)], rf"cannot resume: checkpoint .*bad_{damage}/checkpoints/300 cannot be (restored|read) \(")
+        _fails(capsys, ["train", "--resume", str(run)],
+               rf"cannot resume: checkpoint .*bad_{damage}/checkpoints/300 cannot be (restored|read) \(.*\) \(and the 1 older one\)$")
         assert snapshot(run) == before
-        _fails(capsys, ["eval", str(run)], rf"checkpoint .*bad_{damage}/checkpoints/300 cannot be")
+        _fails(capsys, ["eval", str(run)], rf"checkpoint .*bad_{damage}/checkpoints/300 cannot be .*older checkpoints: 200 \(choose one with --step\)")
+
+
+def _damage(step_dir, how: str) -> None:
+    if how == "arrays":
+        for blob in (step_dir / "state").rglob("d/*"):
+            if blob.is_file():
+                blob.write_bytes(b"\0" * 7)
+    else:
+        (step_dir / "meta" / "metadata").write_text("garbage")
+
+
+def test_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(trained, tmp_path, capsys):
+    run = shutil.copytree(trained, tmp_path / "run")
+    _damage(run / "checkpoints" / "300", "arrays")
+    damaged = snapshot(run / "checkpoints" / "300")
+    good = snapshot(run / "checkpoints" / "200")
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run)]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"warning: checkpoint .*checkpoints/300 cannot be restored .*; it is kept as "
+                     r".*checkpoints/damaged-300 and the run resumes from env step 200", err), err
+    assert "resuming" in err and "at env step 200 of 300" in err
+    # The damaged files are kept as they were, the good one untouched, and step 300 saved anew.
+    assert snapshot(run / "checkpoints" / "damaged-300") == damaged
+    assert snapshot(run / "checkpoints" / "200") == good
+    assert sorted(os.listdir(run / "checkpoints")) == ["200", "300", "damaged-300"]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rows] == [100, 200, 300]
+    assert main(["eval", str(run), "--episodes", "1"]) == 0
+
+
+def test_a_run_directory_is_trained_by_one_process_at_a_time(trained, tmp_path, capsys):
+    run = shutil.copytree(trained, tmp_path / "run")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from jaxsac.runlog import RunLock; RunLock(sys.argv[1]).acquire(); "
+         "print('held', flush=True); sys.stdin.read()", str(run)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = snapshot(run)
+        _fails(capsys, ["train", "--resume", str(run), "--total-steps", "400"],
+               rf"another process \(pid {holder.pid}\) is training in .*run; wait for it to finish or stop it first")
+        assert snapshot(run) == before
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+    # Once the holder has exited, however it exited, the directory is free again.
+    assert main(["train", "--resume", str(run), "--total-steps", "400"]) == 0
 
 
 def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
