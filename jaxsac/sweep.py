@@ -650,7 +650,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         parallel.initialize(args.coordinator, args.num_processes, args.process_id)
         mesh = parallel.make_mesh(args.devices, axis=parallel.POP_AXIS)
     except ConfigError as error:
-        print(f"jaxsac sweep: error: {error}", file=sys.stderr)
+        print(f"jaxsac: error: {error}", file=sys.stderr)
         return 2
 
     def report(chunk: int, row: dict) -> None:
@@ -665,7 +665,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         result = sweep(base, grid, members, out=args.out, mesh=mesh, resume=args.resume, callback=report)
     except (ConfigError, ValueError) as error:  # bad config, unknown env or backend, bad checkpoint
-        print(f"jaxsac sweep: error: {error}", file=sys.stderr)
+        print(f"jaxsac: error: {error}", file=sys.stderr)
         return 2
     if parallel.is_primary():
         with open(os.path.join(args.out, SUMMARY_MD)) as f:

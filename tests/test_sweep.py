@@ -163,6 +163,7 @@ def test_sweep_command(tmp_path, capsys):
     assert sweep.main(argv[:-1] + [str(tmp_path / "other"), "--env", "nope", "--grid", "lr=1e-3"]) == 2
     err = capsys.readouterr().err
     assert "unknown env 'nope'" in err and err.count("\n") == 1, err
+    assert err.startswith("jaxsac: error: "), err  # the same prefix as every other command
 
     members_file = tmp_path / "members.json"
     members_file.write_text(json.dumps([{"gamma": 0.9}, {"gamma": 0.95, "alpha": 0.5}]))
