@@ -23,7 +23,6 @@ import dataclasses
 import math
 import os
 import re
-import time
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
@@ -32,7 +31,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxsac.config import ConfigError, TrainConfig
-from jaxsac.train import Trainer, TrainState, chunking, make_train
+from jaxsac.train import Trainer, TrainState, chunking, make_train, run_chunks
 
 POP_AXIS = "pop"
 DATA_AXIS = "data"
@@ -428,18 +427,12 @@ def train_data_parallel(
     if state is None:
         state = dp.init(dp.seed_keys())
     history: list[dict] = []
-    start = time.perf_counter()
     done = int(to_host(state.env_steps).reshape(-1)[0]) * dp.num_replicas
-    last_bucket = done // cfg.eval_every
-    while done < dp.total_steps:
-        state, metrics = dp.run_chunk(state)
-        row = _rows(jax.tree.map(lambda x: x[0], to_host(metrics)))
-        done = int(row["env_steps"][0])
-        bucket = done // cfg.eval_every
-        if bucket > last_bucket or done >= dp.total_steps:
-            last_bucket = bucket
-            row.update(_rows(to_host(dp.evaluate(state))))
-        row["wall_time"] = time.perf_counter() - start
+    # Training metrics come once per replica, already reduced over replicas: keep the first.
+    first_replica = lambda tree: _rows(jax.tree.map(lambda x: x[0], to_host(tree)))  # noqa: E731
+    for state, row in run_chunks(state, dp.run_chunk, dp.evaluate, done=done, total_steps=dp.total_steps,
+                                 eval_every=cfg.eval_every, to_row=first_replica,
+                                 eval_to_row=lambda tree: _rows(to_host(tree))):
         history.append(row)
         if callback is not None:
             callback(row)

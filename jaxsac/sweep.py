@@ -26,7 +26,6 @@ import json
 import math
 import os
 import sys
-import time
 from functools import lru_cache
 from typing import Any, Callable, Optional, Sequence
 
@@ -37,6 +36,7 @@ import numpy as np
 from jaxsac import parallel
 from jaxsac.algorithms import HParams
 from jaxsac.config import ConfigError, SACConfig, TrainConfig
+from jaxsac.train import run_chunks
 
 LR_NAMES = ("policy_lr", "q_lr", "v_lr", "alpha_lr")
 # What a member may set; "lr" sets all four learning rates (a specific rate in the same member
@@ -513,20 +513,14 @@ def sweep(
 
     n = num_members * num_seeds
     shape = lambda x: np.asarray(x)[:n].reshape(num_members, num_seeds, *np.shape(x)[1:])  # noqa: E731
-    start = time.perf_counter()
     done = int(parallel.to_host(state.env_steps)[0])
-    last_eval, last_ckpt = done // base.eval_every, done // checkpoint_every if checkpoint_every else 0
+    last_ckpt = done // checkpoint_every if checkpoint_every else 0
     chunk = len(history)
-    while done < trainer.total_steps:
-        state, metrics = pop.run_chunk(state)
-        host = parallel.to_host(metrics)
-        done = int(host["env_steps"][0])
-        row = {k: shape(v) for k, v in host.items()}
+    for state, row in run_chunks(state, pop.run_chunk, pop.evaluate, done=done, total_steps=trainer.total_steps,
+                                 eval_every=base.eval_every,
+                                 to_row=lambda tree: {k: shape(v) for k, v in parallel.to_host(tree).items()}):
+        done = int(row["env_steps"].reshape(-1)[0])
         final = done >= trainer.total_steps
-        if done // base.eval_every > last_eval or final:
-            last_eval = done // base.eval_every
-            row.update({k: shape(v) for k, v in parallel.to_host(pop.evaluate(state)).items()})
-        row["wall_time"] = time.perf_counter() - start
         history.append(row)
         if out and primary:
             with open(os.path.join(out, METRICS_FILE), "a") as f:

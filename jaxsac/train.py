@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, Callable, Iterator, NamedTuple, Optional
 
 import flax.struct
 import jax
@@ -249,6 +249,39 @@ def _to_host(tree) -> dict:
     return {k: np.asarray(v).tolist() for k, v in jax.device_get(tree).items()}
 
 
+def run_chunks(
+    state,
+    run_chunk: Callable,
+    evaluate: Callable,
+    *,
+    done: int,
+    total_steps: int,
+    eval_every: int,
+    to_row: Callable[[Any], dict],
+    eval_to_row: Optional[Callable[[Any], dict]] = None,
+) -> Iterator[tuple[Any, dict]]:
+    """The host side of every training loop (single runs, populations, data parallel): run the
+    compiled chunk until `total_steps` env steps, evaluating whenever a multiple of
+    `eval_every` was crossed and after the last chunk.
+
+    Yields `(state, row)` after each chunk; `row` is `to_row(metrics)` (host values, with
+    `env_steps` first along every axis), plus `eval_to_row(evaluate(state))` (default
+    `to_row`) when an evaluation ran, plus `wall_time` since the first chunk started. Read the state before asking for the next
+    chunk: it donates its buffers. `done` is the env-step count the state starts at.
+    """
+    start = time.perf_counter()
+    last_bucket = done // eval_every
+    while done < total_steps:
+        state, metrics = run_chunk(state)
+        row = to_row(metrics)
+        done = int(np.asarray(row["env_steps"]).reshape(-1)[0])
+        if done // eval_every > last_bucket or done >= total_steps:
+            last_bucket = done // eval_every
+            row.update((eval_to_row or to_row)(evaluate(state)))
+        row["wall_time"] = time.perf_counter() - start
+        yield state, row
+
+
 def train(
     config: TrainConfig,
     *,
@@ -273,24 +306,15 @@ def train(
         state = trainer.init_seeds(trainer.seed_keys())
     history: list[dict] = []
     stopped = False
-    start = time.perf_counter()
     done_steps = int(np.asarray(jax.device_get(state.env_steps)).reshape(-1)[0])
-    last_eval_bucket = done_steps // config.eval_every
-    while done_steps < trainer.total_steps:
-        state, metrics = trainer.run_chunk_seeds(state)
-        row = _to_host(metrics)
-        done_steps = int(row["env_steps"][0])
-        bucket = done_steps // config.eval_every
-        if bucket > last_eval_bucket or done_steps >= trainer.total_steps:
-            last_eval_bucket = bucket
-            row.update(_to_host(trainer.evaluate_seeds(state)))
-        row["wall_time"] = time.perf_counter() - start
+    for state, row in run_chunks(state, trainer.run_chunk_seeds, trainer.evaluate_seeds, done=done_steps,
+                                 total_steps=trainer.total_steps, eval_every=config.eval_every, to_row=_to_host):
         history.append(row)
         if callback is not None:
             callback(row)
         if state_callback is not None:
             state_callback(state, row)
-        if should_stop is not None and done_steps < trainer.total_steps and should_stop():
+        if should_stop is not None and row["env_steps"][0] < trainer.total_steps and should_stop():
             stopped = True
             break
     return TrainResult(config=config, trainer=trainer, state=state, history=history, stopped=stopped)
