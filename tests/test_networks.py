@@ -45,7 +45,6 @@ def test_twin_q_is_one_vmapped_ensemble_with_different_members():
     assert abs(float(out[0, 0] - out[1, 0])) > 0
     # One batched matmul per layer (3 layers), not one per critic and layer.
     jaxpr = jax.make_jaxpr(q.apply)(params, obs, act)
-    dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
     def count(j):
         n = 0
         for e in j.eqns:
