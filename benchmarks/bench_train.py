@@ -87,6 +87,8 @@ def run_jaxsac(args, seeds: int) -> dict:
         # A few scalars per chunk, so a run that does not learn shows where it went wrong.
         curve.append({k: np.asarray(metrics[k]).tolist() for k in
                       ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy") if k in metrics})
+        print("chunk", {k: np.round(np.mean(v), 4).item() for k, v in curve[-1].items()},
+              f"{chunk_times[-1]:.1f}s", flush=True)
     t = time.perf_counter()
     ev = jax.device_get(evaluate(state))
     eval_s = time.perf_counter() - t
