@@ -213,8 +213,14 @@ def main(argv=None) -> int:
     p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default --lr")
     p.add_argument("--log-std-min", type=float, default=-20.0, help="jaxsac: lower log-std clamp")
     p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
+    # On NVIDIA GPUs XLA may run float32 matmuls in TF32 by default; the CPU runs them in full
+    # float32. "highest" forces full float32 for both implementations of the run.
+    p.add_argument("--matmul-precision", default=None, choices=["default", "high", "highest"],
+                   help="jax_default_matmul_precision for every implementation in the run")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    if args.matmul_precision is not None:
+        jax.config.update("jax_default_matmul_precision", args.matmul_precision)
     rows = []
     if "floor" in args.impl:
         rows.append(run_floor(args))
