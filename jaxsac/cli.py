@@ -421,14 +421,19 @@ def _train_command(argv: Sequence[str]) -> int:
         return _run(cfg, trainer, run_dir)
 
 
+@contextlib.contextmanager
 def _locked(run_dir: str):
-    """The run directory's lock (held), or a one-line error when another process holds it."""
+    """Hold the run directory's lock; a one-line error when another process holds it."""
     from jaxsac.runlog import RunLock, RunLocked
 
     try:
-        return RunLock(run_dir).acquire()
+        lock = RunLock(run_dir).acquire()
     except RunLocked as error:
         raise UsageError(str(error)) from None
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:

@@ -141,7 +141,12 @@ def row_to_host(tree, index: int):
     indexing leaf by leaf would put many small collective programs in flight at once, which
     CPU collectives can pair up wrongly and deadlock on.
     """
-    return to_host(jax.jit(lambda t: jax.tree.map(lambda x: x[index], t))(tree))
+    return to_host(_take_row(tree, index))
+
+
+@jax.jit
+def _take_row(tree, index):
+    return jax.tree.map(lambda x: x[index], tree)
 
 
 def barrier(name: str) -> None:

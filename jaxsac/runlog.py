@@ -76,7 +76,7 @@ class RunLock:
             self._fd = None
 
     def __enter__(self) -> "RunLock":
-        return self if self._fd is not None else self.acquire()
+        return self.acquire()
 
     def __exit__(self, *exc) -> None:
         self.release()
