@@ -125,13 +125,18 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
     )
 
     def updates(agent: SACState, buffer: ReplayBuffer, stats: RunningStats, key: PRNGKey):
-        def one(agent, key):
-            key_sample, key_update = jax.random.split(key)
-            batch = buffer.sample(key_sample, cfg.batch_size)
-            batch = batch._replace(obs=normalize(stats, batch.obs), next_obs=normalize(stats, batch.next_obs))
+        # All of the iteration's batches in one gather and one normalization (the updates see
+        # the same buffer and statistics), then the updates in sequence over them.
+        key_sample, key_updates = jax.random.split(key)
+        batches = buffer.sample_batches(key_sample, cfg.updates_per_iteration, cfg.batch_size)
+        batches = batches._replace(obs=normalize(stats, batches.obs), next_obs=normalize(stats, batches.next_obs))
+
+        def one(agent, xs):
+            batch, key_update = xs
             return algo.update_fn(agent, batch, key_update)
 
-        agent, metrics = jax.lax.scan(one, agent, jax.random.split(key, cfg.updates_per_iteration))
+        keys = jax.random.split(key_updates, cfg.updates_per_iteration)
+        agent, metrics = jax.lax.scan(one, agent, (batches, keys))
         return agent, jax.tree.map(jnp.mean, metrics)
 
     def no_updates(agent, buffer, stats, key):
@@ -216,9 +221,23 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
         evaluate=evaluate,
         act=act,
         init_seeds=jax.jit(jax.vmap(init)),
-        run_chunk_seeds=jax.jit(jax.vmap(run_chunk), donate_argnums=0),
-        evaluate_seeds=jax.jit(jax.vmap(evaluate)),
+        run_chunk_seeds=jax.jit(_over_seeds(run_chunk, cfg.num_seeds), donate_argnums=0),
+        evaluate_seeds=jax.jit(_over_seeds(evaluate, cfg.num_seeds)),
     )
+
+
+def _over_seeds(fn: Callable, num_seeds: int) -> Callable:
+    """`fn` over a leading seed axis. A single seed runs without `jax.vmap`: under vmap every
+    `lax.cond` of the chunk becomes a select that runs both branches (the envs' reset on every
+    step, the updates during warm-up); the seed axis is then only a reshape."""
+    if num_seeds != 1:
+        return jax.vmap(fn)
+
+    def one_seed(tree):
+        out = fn(jax.tree.map(lambda x: x[0], tree))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return one_seed
 
 
 @dataclasses.dataclass
