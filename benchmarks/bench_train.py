@@ -146,6 +146,8 @@ def run_brax(args, seed: int) -> dict:
         "without_compile_s": total_s - compile_est if compile_est is not None else None,
         "eval_return_mean": float(metrics["eval/episode_reward"]),
         "epoch_training_s": epochs,
+        "curve": [{"env_steps": step, "eval_return": m["eval/episode_reward"]}
+                  for _, step, m in stamps if "eval/episode_reward" in m],
         "env_steps_per_s": float(metrics.get("training/sps", np.nan)),
     }
 

@@ -1,0 +1,111 @@
+"""Plots of the benchmark JSON files in benchmarks/results.
+
+    python benchmarks/plot_results.py benchmarks/results/train_*.json benchmarks/results/update_*.json
+
+A train file gives `<name>.png`: per chunk, each jaxsac seed's mean training episode return
+and critic loss against env steps, with Brax's evaluation returns where the file has them.
+An update file gives `<name>.png`: agent-updates/s of every configuration, jaxsac against the
+PyTorch reference. Each PNG is written beside its JSON unless `--out-dir` says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _series(curve: list[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(env steps, values [points, seeds]) of one per-chunk curve."""
+    steps = np.asarray([np.mean(c["env_steps"]) for c in curve], float)
+    values = np.asarray([np.atleast_1d(np.asarray(c.get(key, np.nan), float)) for c in curve], float)
+    return steps, values
+
+
+def plot_train(data: dict, path: str) -> None:
+    fig, (ax_ret, ax_q) = plt.subplots(1, 2, figsize=(11, 4))
+    for row in data["rows"]:
+        if row["impl"] == "jaxsac" and row.get("curve"):
+            steps, ret = _series(row["curve"], "episode_return")
+            _, q = _series(row["curve"], "q_loss")
+            label = f"jaxsac ({row['seeds']} seed{'s' if row['seeds'] > 1 else ''})"
+            for k in range(ret.shape[1]):
+                # A chunk in which no episode ended has no training return (NaN): skip it.
+                ok = np.isfinite(ret[:, k])
+                ax_ret.plot(steps[ok], ret[ok, k], ".-", color="C0", alpha=0.7, label=label if k == 0 else None)
+                ax_q.plot(steps, q[:, k], color="C0", alpha=0.7, label=label if k == 0 else None)
+            final = np.atleast_1d(row.get("eval_returns", []))
+            if final.size:
+                ax_ret.plot([row["env_steps"]] * final.size, final, "*", color="C2", markersize=9,
+                            label="jaxsac final deterministic eval")
+        elif row["impl"] == "brax" and row.get("curve"):
+            steps = [c["env_steps"] for c in row["curve"]]
+            ax_ret.plot(steps, [c["eval_return"] for c in row["curve"]], "o-", color="C1",
+                        label=f"Brax SAC (seed {row.get('seed', 0)}, eval)")
+    ax_ret.set(xlabel="env steps", ylabel="episode return", title="return (jaxsac: training episodes)")
+    ax_ret.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+    ax_q.set(xlabel="env steps", ylabel="critic loss", yscale="log", title="jaxsac critic loss per chunk")
+    for ax in (ax_ret, ax_q):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    env = data.get("environment", {})
+    fig.suptitle(f"{data.get('args', {}).get('env', '')} on {env.get('card', '?')}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_update(data: dict, path: str) -> None:
+    rows = data["rows"]
+    labels = [f"{r['impl']}\n{r['algo']} b{r['batch']} x{r['seeds']}" for r in rows]
+    values = [r["agent_updates_per_s"] for r in rows]
+    colors = ["C0" if r["impl"] == "jaxsac" else "C3" for r in rows]
+    fig, ax = plt.subplots(figsize=(max(6, 0.55 * len(rows)), 4))
+    ax.bar(range(len(rows)), values, color=colors)
+    ax.set_xticks(range(len(rows)), labels, fontsize=6, rotation=90)
+    ax.set(ylabel="agent-updates / s", yscale="log",
+           title=f"gradient updates per second on {data.get('environment', {}).get('card', '?')}")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("files", nargs="+")
+    p.add_argument("--out-dir", default=None)
+    args = p.parse_args(argv)
+    for name in args.files:
+        try:
+            with open(name) as f:
+                data = json.load(f)
+        except (OSError, ValueError) as e:
+            print(f"plot_results: error: cannot read {name}: {e}", file=sys.stderr)
+            return 2
+        kind = data.get("benchmark")
+        base = os.path.splitext(os.path.basename(name))[0] + ".png"
+        out_dir = args.out_dir or os.path.dirname(os.path.abspath(name))
+        os.makedirs(out_dir, exist_ok=True)
+        out = os.path.join(out_dir, base)
+        if kind == "train":
+            plot_train(data, out)
+        elif kind == "update":
+            plot_update(data, out)
+        else:
+            print(f"plot_results: skipping {name}: not a train or update result", file=sys.stderr)
+            continue
+        print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
