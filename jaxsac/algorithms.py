@@ -170,10 +170,12 @@ def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGK
     q_grads = _mean_over(q_grads, grad_axis)
     q_params, q_opt_state = adam_step(state.q_params, q_grads, state.q_opt_state, hp.q_lr)
 
-    (_, vp_aux), (v_grads, pi_grads) = jax.value_and_grad(losses.v1_v_and_policy_loss, has_aux=True)(
-        (state.v_params, state.policy_params), q_params, batch, key, nets=nets, alpha=alpha
+    (_, v_aux), v_grads = jax.value_and_grad(losses.v1_v_loss, has_aux=True)(
+        state.v_params, state.policy_params, q_params, batch, key, nets=nets, alpha=alpha
     )
-    v_aux = pi_aux = vp_aux
+    (_, pi_aux), pi_grads = jax.value_and_grad(losses.policy_loss, has_aux=True)(
+        state.policy_params, q_params, batch, key, nets=nets, alpha=alpha
+    )
     v_grads, pi_grads = _mean_over((v_grads, pi_grads), grad_axis)
     v_params, v_opt_state = adam_step(state.v_params, v_grads, state.v_opt_state, hp.v_lr)
     policy_params, policy_opt_state = adam_step(

@@ -111,31 +111,6 @@ def policy_loss(
     return loss, aux
 
 
-def v1_v_and_policy_loss(
-    params: tuple[Params, Params],
-    q_params: Params,
-    batch: Transition,
-    key: PRNGKey,
-    *,
-    nets: SACNetworks,
-    alpha: jax.Array | float = 1.0,
-):
-    """`v1_v_loss + policy_loss` over `params = (v_params, policy_params)` with one forward pass
-    of the policy and the twin Q at (s, a~) shared by both. The V target is held fixed and Q's
-    parameters are not differentiated, so the sum separates: its gradient with respect to V is
-    J_V's and with respect to the policy is J_pi's, exactly as the two losses computed apart."""
-    v_params, policy_params = params
-    action, log_prob = sample_policy(nets, policy_params, batch.obs, key)
-    q = min_q(nets, q_params, batch.obs, action)
-    v_target = jax.lax.stop_gradient(q - alpha * log_prob)
-    v = nets.v.apply(v_params, batch.obs)
-    v_loss = 0.5 * jnp.mean(jnp.square(v - v_target))
-    pi_loss = jnp.mean(alpha * log_prob - q)
-    aux = {"v_loss": v_loss, "v_mean": jnp.mean(v), "policy_loss": pi_loss,
-           "log_prob": jax.lax.stop_gradient(log_prob)}
-    return v_loss + pi_loss, aux
-
-
 # ----------------------------------------------------------------------------- SAC v2
 
 

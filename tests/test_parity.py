@@ -169,28 +169,6 @@ def test_losses_equal_reference_at_identical_weights(cfg):
     assert abs(float(pi_loss) - float(ref_pi)) <= 1e-5 * abs(float(ref_pi))
 
 
-def test_v1_shared_v_and_policy_loss_has_the_separate_losses_gradients():
-    # The v1 update differentiates V's and the policy's loss in one pass that shares the
-    # sample a~ and Q(s, a~); its gradients must be each loss's own, to float64 rounding.
-    with jax.enable_x64(True):
-        algo, state, _ = make_pair(V1, dtype=torch.float64)
-        batch = Transition(*(jnp.asarray(x, jnp.float64) for x in make_batch(3)))
-        key, nets, alpha = jax.random.key(11), algo.nets, 0.3
-        (total, aux), (g_v, g_pi) = jax.value_and_grad(losses.v1_v_and_policy_loss, has_aux=True)(
-            (state.v_params, state.policy_params), state.q_params, batch, key, nets=nets, alpha=alpha)
-        (v_loss, _), want_v = jax.value_and_grad(losses.v1_v_loss, has_aux=True)(
-            state.v_params, state.policy_params, state.q_params, batch, key, nets=nets, alpha=alpha)
-        (pi_loss, _), want_pi = jax.value_and_grad(losses.policy_loss, has_aux=True)(
-            state.policy_params, state.q_params, batch, key, nets=nets, alpha=alpha)
-    np.testing.assert_allclose(float(aux["v_loss"]), float(v_loss), rtol=1e-12)
-    np.testing.assert_allclose(float(aux["policy_loss"]), float(pi_loss), rtol=1e-12)
-    np.testing.assert_allclose(float(total), float(v_loss + pi_loss), rtol=1e-12)
-    for got, want in ((g_v, want_v), (g_pi, want_pi)):
-        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-            assert np.abs(np.asarray(b)).max() > 0
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
-
-
 @pytest.mark.parametrize("cfg", [V1, V2], ids=["v1", "v2"])
 def test_one_update_equals_reference_float64(cfg):
     # In float64 rounding is negligible, so every parameter must match element-wise.
