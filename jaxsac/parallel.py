@@ -507,16 +507,27 @@ def restore_state(path: str, like, sharding: Optional[jax.sharding.Sharding] = N
     for name, leaf in flat.items():
         if getattr(leaf, "sharding", None) is None:
             raise ValueError(f"restore_state needs a sharding for every leaf; {paths[int(name)]} has none")
+    from jaxsac.checkpoint import DamagedCheckpoint, _one_line
+
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        layout = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
+        try:
+            layout = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
+        except Exception as error:  # orbax raises many types for a damaged directory
+            raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({_one_line(error)})") from None
+        if not (isinstance(layout, dict) and isinstance(layout.get("paths"), list)
+                and isinstance(layout.get("key_impls"), dict)):
+            raise DamagedCheckpoint(f"checkpoint {path} has no valid layout")
         if layout["paths"] != paths:
             raise ValueError(
                 f"checkpoint {path} holds a different state structure ({len(layout['paths'])} leaves, "
                 f"expected {len(paths)}); was it written by another config?"
             )
-        restored = ckptr.restore(
-            os.path.abspath(path), args=ocp.args.Composite(state=ocp.args.StandardRestore(flat))
-        )["state"]
+        try:
+            restored = ckptr.restore(
+                os.path.abspath(path), args=ocp.args.Composite(state=ocp.args.StandardRestore(flat))
+            )["state"]
+        except Exception as error:
+            raise DamagedCheckpoint(f"checkpoint {path} cannot be restored ({_one_line(error)})") from None
     leaves = []
     for name in sorted(flat):
         leaf = restored[name]
@@ -546,3 +557,48 @@ def list_checkpoints(directory: str) -> list[tuple[int, str]]:
 def latest_checkpoint(directory: str) -> Optional[str]:
     found = list_checkpoints(directory)
     return found[-1][1] if found else None
+
+
+def all_processes(flag: bool) -> bool:
+    """True when `flag` is true in every process (each passes its own; a collective in a
+    multi-process run, so every process must call it)."""
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax.experimental import multihost_utils
+
+    return bool(np.all(multihost_utils.process_allgather(np.asarray(int(bool(flag)), np.int32))))
+
+
+def restore_latest_good(directory: str, like, sharding: Optional[jax.sharding.Sharding] = None):
+    """`restore_state` of the newest checkpoint under `directory` that every process can read:
+    a damaged one (files that cannot be read back) gives way to the next older one, by the
+    agreement of all processes. Returns (state, metadata, skipped) with `skipped` the newer
+    damaged (step, path, error), or (None, None, []) when there is no checkpoint. Raises
+    `jaxsac.checkpoint.DamagedCheckpoint` when every checkpoint is damaged."""
+    from jaxsac.checkpoint import DamagedCheckpoint
+
+    skipped = []
+    for step, path in reversed(list_checkpoints(directory)):
+        try:
+            state, meta = restore_state(path, like, sharding)
+            error = None
+        except DamagedCheckpoint as damaged:
+            state, meta, error = None, None, str(damaged)
+        if all_processes(error is None):
+            return state, meta, skipped
+        skipped.append((step, path, error or f"checkpoint {path} cannot be restored by another process"))
+    if not skipped:
+        return None, None, []
+    more = f" (and the {len(skipped) - 1} older one{'s' if len(skipped) > 2 else ''})" if len(skipped) > 1 else ""
+    raise DamagedCheckpoint(f"{skipped[0][2]}{more}")
+
+
+def set_aside(path: str) -> str:
+    """Rename the damaged checkpoint `path` (`.../step_<n>`) to `.../damaged-step_<n>[-k]`: out
+    of `list_checkpoints`' sight, kept for inspection. Returns the new path."""
+    head, name = os.path.split(os.path.abspath(path))
+    target, k = os.path.join(head, f"damaged-{name}"), 1
+    while os.path.exists(target):
+        target, k = os.path.join(head, f"damaged-{name}-{k}"), k + 1
+    os.rename(path, target)
+    return target

@@ -488,17 +488,28 @@ def sweep(
         with open(config_path) as f, open(members_path) as g:
             if not _same_run(json.load(f), json.load(g), record, expanded):
                 raise ConfigError(f"cannot resume {out}: it was written by a different sweep configuration")
-        latest = parallel.latest_checkpoint(ckpt_dir)
-        if latest is not None:
+        if parallel.list_checkpoints(ckpt_dir):
+            from jaxsac.checkpoint import DamagedCheckpoint
+
             like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
-            state, meta = parallel.restore_state(latest, like, pop.sharding)
+            try:
+                state, meta, damaged = parallel.restore_latest_good(ckpt_dir, like, pop.sharding)
+            except DamagedCheckpoint as error:  # nothing was changed
+                raise ConfigError(f"cannot resume: {error}") from None
             restored_step = int(meta["env_steps"])
             rows = [r for r in _read_rows(os.path.join(out, METRICS_FILE)) if r["env_steps"] <= restored_step]
             history = _history_from_rows(rows, num_members, num_seeds)
             parallel.barrier("jaxsac-sweep-resume-read")
-            if primary:  # drop rows of chunks after the checkpoint: they are run again
+            if primary:
+                # A damaged newer checkpoint is renamed, not deleted; its step is saved anew.
+                for _, path, error in damaged:
+                    kept = parallel.set_aside(path)
+                    print(f"jaxsac: warning: {error}; it is kept as {kept} and the sweep resumes from "
+                          f"env step {restored_step:,}", file=sys.stderr, flush=True)
+                # Drop rows of chunks after the checkpoint: they are run again.
                 with open(os.path.join(out, METRICS_FILE), "w") as f:
                     f.writelines(json.dumps(_jsonable(r)) + "\n" for r in rows)
+            parallel.barrier("jaxsac-sweep-resume-set-aside")
 
     if out and primary:
         os.makedirs(out, exist_ok=True)

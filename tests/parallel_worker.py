@@ -213,6 +213,25 @@ def multihost(result_path: str, tmp: str, process_id: str, port: str) -> dict:
     out["agent_1_1_digest"] = digest(params(result.agent(1, 1)))
     out["agent_1_1_is_row_3"] = all(np.array_equal(a, b[3]) for a, b in zip(params(result.agent(1, 1)), leaves))
     np.savez(os.path.join(tmp, f"params_{process_id}.npz"), *leaves)
+    # Agreement across processes, then a resume whose only checkpoint is damaged: both
+    # processes must refuse it alike (no hang, nothing renamed).
+    out["agree_all"] = parallel.all_processes(True)
+    out["agree_mixed"] = parallel.all_processes(jax.process_index() == 0)
+    parallel.barrier("test-damage-before")
+    if jax.process_index() == 0:
+        for root, _, files in os.walk(os.path.join(run, "checkpoints", "step_300", "state")):
+            if os.path.basename(root) == "d":
+                for name in files:
+                    with open(os.path.join(root, name), "wb") as f:
+                        f.write(b"\0" * 7)
+    parallel.barrier("test-damage-after")
+    from jaxsac.config import ConfigError
+
+    try:
+        sweep.sweep(multihost_base(), {"lr": LRS[:2]}, out=run, checkpoint_every=300, resume=True)
+        out["damaged_resume"] = "resumed"
+    except ConfigError as error:
+        out["damaged_resume"] = str(error)
     return out
 
 

@@ -7,6 +7,7 @@ before JAX starts its backends.
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -230,3 +231,7 @@ def test_two_processes_run_a_sharded_population(tmp_path):
     assert len(rows) == 3 * 4  # 3 chunks x 2 members x 2 seeds
     # One checkpoint, holding the shards of both processes.
     assert [s for s, _ in parallel.list_checkpoints(str(run / "checkpoints"))] == [300]
+    for p in (p0, p1):
+        assert p["agree_all"] is True and p["agree_mixed"] is False
+        assert re.match(r"cannot resume: checkpoint \S*step_300 cannot be (read|restored) \(", p["damaged_resume"]), p
+    assert sorted(os.listdir(run / "checkpoints")) == ["step_300"]

@@ -2,6 +2,7 @@
 validation of the grid, and the `jaxsac sweep` command."""
 
 import csv
+import re
 import json
 
 import jax
@@ -181,3 +182,46 @@ def test_sweep_command(tmp_path, capsys):
         assert message in err and err.count("\n") == 1, err
     assert sweep.expand_members(TrainConfig(**TINY), members=sweep.parse_members(str(members_file)))[1] == {
         "gamma": 0.95, "alpha": 0.5}
+
+
+def _snapshot(root):
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _damage_arrays(step_dir):
+    blobs = [p for p in (step_dir / "state").rglob("*") if p.is_file() and p.parent.name == "d"]
+    assert blobs, sorted(str(p) for p in step_dir.rglob("*"))
+    for blob in blobs:
+        blob.write_bytes(b"\0" * 7)
+
+
+def test_sweep_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(tmp_path, capsys):
+    base = TrainConfig(num_seeds=2, seed=3, **TINY)
+    run, grid = tmp_path / "run", {"lr": LRS}
+    full = sweep.sweep(base, grid=grid, out=str(run), checkpoint_every=100, keep_checkpoints=2)
+    ckpts = run / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["step_300", "step_400"]
+    _damage_arrays(ckpts / "step_400")
+    damaged = _snapshot(ckpts / "step_400")
+    capsys.readouterr()
+
+    resumed = sweep.sweep(base, grid=grid, out=str(run), checkpoint_every=100, keep_checkpoints=2, resume=True)
+    err = capsys.readouterr().err
+    assert re.search(r"^jaxsac: warning: checkpoint \S*step_400 cannot be (read|restored) \(.*\); it is kept as "
+                     r"\S*damaged-step_400 and the sweep resumes from env step 300\n$", err), err
+    # The last chunk ran again from step 300: the same agents as the uninterrupted sweep.
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
+                 _params(resumed.state.agent), _params(full.state.agent))
+    assert _snapshot(ckpts / "damaged-step_400") == damaged
+    assert sorted(p.name for p in ckpts.iterdir()) == ["damaged-step_400", "step_300", "step_400"]
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == 4 * 8
+
+    # Every checkpoint damaged: a one-line error, and nothing in the run directory changes.
+    _damage_arrays(ckpts / "step_300")
+    _damage_arrays(ckpts / "step_400")
+    before = _snapshot(run)
+    with pytest.raises(ConfigError, match=r"^cannot resume: checkpoint \S*step_400 cannot be .* "
+                                          r"\(and the 1 older one\)$") as info:
+        sweep.sweep(base, grid=grid, out=str(run), checkpoint_every=100, keep_checkpoints=2, resume=True)
+    assert "\n" not in str(info.value)
+    assert _snapshot(run) == before
