@@ -8,6 +8,9 @@ gamma 0.99, observation normalization, buffer 1,048,576, 8192 warm-up transition
     python benchmarks/bench_train.py --impl jaxsac brax --out benchmarks/results/train_h100.json
     python benchmarks/bench_train.py --impl floor          # the env alone at the same num_envs
     python benchmarks/bench_train.py --impl jaxsac --num-seeds 32 --total-steps 200000
+    python benchmarks/bench_train.py --impl floor jaxsac --num-envs 128 512 2048 4096   # env scaling
+    python benchmarks/bench_train.py --impl jaxsac --num-seeds 1 8 32 64                # seed scaling
+    python benchmarks/bench_train.py --impl jaxsac --profile /tmp/trace   # trace of one chunk
 
 Wall-clock includes compilation; jaxsac's compile time is measured exactly (ahead-of-time
 `lower().compile()` of each program), Brax's is estimated as its first epoch minus a later one.
@@ -79,10 +82,16 @@ def run_jaxsac(args, seeds: int) -> dict:
     state = init(keys)
     jax.block_until_ready(state)
     chunk_times, curve = [], []
-    for _ in range(trainer.num_chunks):
+    for i in range(trainer.num_chunks):
         t = time.perf_counter()
-        state, metrics = run_chunk(state)
-        jax.block_until_ready(metrics)
+        if args.profile and i == min(1, trainer.num_chunks - 1):
+            # A chunk past warm-up, where every iteration updates.
+            with jax.profiler.trace(args.profile):
+                state, metrics = run_chunk(state)
+                jax.block_until_ready(metrics)
+        else:
+            state, metrics = run_chunk(state)
+            jax.block_until_ready(metrics)
         chunk_times.append(time.perf_counter() - t)
         # A few scalars per chunk, so a run that does not learn shows where it went wrong.
         curve.append({k: np.asarray(metrics[k]).tolist() for k in
@@ -103,6 +112,9 @@ def run_jaxsac(args, seeds: int) -> dict:
         "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
         "eval_return_mean": float(np.mean(returns)), "eval_returns": returns,
         "chunk_times_s": chunk_times, "curve": curve, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,
+        "buffer_overhead": buffer_bytes / ideal - 1.0,
+        # The traced chunk runs slower: leave it out when comparing chunk times.
+        "profiled_chunk": min(1, trainer.num_chunks - 1) if args.profile else None,
         "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
     }
 
@@ -195,9 +207,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--impl", nargs="+", default=["jaxsac", "brax"], choices=["jaxsac", "brax", "floor"])
     p.add_argument("--env", default="halfcheetah")
-    p.add_argument("--backend", default="generalized")
+    p.add_argument("--backend", default="generalized", help="Brax physics backend; 'none' for envs without one")
     p.add_argument("--total-steps", type=int, default=1_000_000)
-    p.add_argument("--num-envs", type=int, default=128)
+    p.add_argument("--num-envs", type=int, nargs="+", default=[128],
+                   help="envs per agent; several values make a scaling sweep at fixed total steps")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--updates-per-iteration", type=int, default=32)
     p.add_argument("--lr", type=float, default=6e-4)
@@ -219,25 +232,32 @@ def main(argv=None) -> int:
     # float32. "highest" forces full float32 for both implementations of the run.
     p.add_argument("--matmul-precision", default=None, choices=["default", "high", "highest"],
                    help="jax_default_matmul_precision for every implementation in the run")
+    p.add_argument("--profile", default=None,
+                   help="jaxsac: write a jax.profiler trace of the second training chunk here")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    if args.backend == "none":
+        args.backend = None
     if args.matmul_precision is not None:
         jax.config.update("jax_default_matmul_precision", args.matmul_precision)
     rows = []
-    if "floor" in args.impl:
-        rows.append(run_floor(args))
-        print(rows[-1], flush=True)
-    if "jaxsac" in args.impl:
-        for seeds in args.num_seeds:
-            rows.append(run_jaxsac(args, seeds))
-            print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve")}, flush=True)
-    if "brax" in args.impl:
-        for seed in args.brax_seeds:
-            rows.append(run_brax(args, seed))
+    for num_envs in args.num_envs:
+        one = argparse.Namespace(**{**vars(args), "num_envs": num_envs})
+        if "floor" in args.impl:
+            rows.append(run_floor(one))
             print(rows[-1], flush=True)
+        if "jaxsac" in args.impl:
+            for seeds in args.num_seeds:
+                rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds)})
+                one.profile = args.profile = None  # one trace is enough
+                print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve")}, flush=True)
+        if "brax" in args.impl:
+            for seed in args.brax_seeds:
+                rows.append({"num_envs": num_envs, **run_brax(one, seed)})
+                print(rows[-1], flush=True)
     table = markdown_table([r for r in rows if r["impl"] != "floor"],
-                           ["impl", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
-                            "env_steps_per_s", "eval_return_mean"])
+                           ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
+                            "env_steps_per_s", "eval_return_mean", "buffer_overhead"])
     print(table)
     write_json(args.out, {"benchmark": "train", "environment": environment(), "args": vars(args),
                           "rows": rows, "table": table})
