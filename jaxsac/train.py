@@ -1,8 +1,9 @@
 """The training loop as pure functions: act in N envs, store, sample, update, in one XLA program.
 
 `make_train(config)` returns a `Trainer` whose `init(key)` and `run_chunk(state)` are pure and
-act on one agent; `init_seeds` / `run_chunk_seeds` / `evaluate_seeds` are those functions
-vmapped over `num_seeds` agents and jit-compiled once (the chunk's state is donated, so the
+act on one agent; `init_seeds` / `run_chunk_seeds` / `evaluate_seeds` are those functions over
+a leading axis of `num_seeds` agents (vmapped; a single seed's chunk and evaluation run
+unmapped on that axis of size 1), jit-compiled once (the chunk's state is donated, so the
 replay buffer is updated in place). `train(config)` drives the chunks from Python.
 """
 
