@@ -279,29 +279,37 @@ class Checkpointer:
         back) gives way to the next older one. Returns (state, meta, skipped), `skipped` being
         the newer damaged steps with their errors. A checkpoint that does not fit the run stops
         the search: the older ones were written by the same run."""
-        skipped: list[tuple[int, str]] = []
         steps = self.steps()
         if not steps:
             raise CheckpointError(f"no checkpoints in {self.directory}")
-        for step in reversed(steps):
-            try:
-                state, meta = self.restore(template, step)
-            except DamagedCheckpoint as error:
-                skipped.append((step, str(error)))
-                continue
-            return state, meta, skipped
-        newest = skipped[0][1]
-        more = f" (and the {len(skipped) - 1} older one{'s' if len(skipped) > 2 else ''})" if len(skipped) > 1 else ""
-        raise DamagedCheckpoint(f"{newest}{more}")
+        (state, meta), skipped = restore_newest(reversed(steps), lambda step: self.restore(template, step))
+        return state, meta, skipped
 
 
-def set_aside(directory: str, step: int) -> str:
-    """Rename the damaged checkpoint `directory/step` to `directory/damaged-<step>[-n]`, out of
-    the way of the checkpoint manager (which ignores it) but kept for inspection. Returns the
+def restore_newest(candidates, restore):
+    """`restore(c)` of the first of `candidates` (newest first) that is not damaged: returns
+    (its result, [(c, error) of each newer damaged one]). Raises `DamagedCheckpoint` naming the
+    newest one's error when every candidate is damaged; other errors pass through."""
+    skipped: list[tuple[Any, str]] = []
+    for candidate in candidates:
+        try:
+            return restore(candidate), skipped
+        except DamagedCheckpoint as error:
+            skipped.append((candidate, str(error)))
+    if not skipped:
+        raise CheckpointError("no checkpoints to restore")
+    more = f" (and the {len(skipped) - 1} older one{'s' if len(skipped) > 2 else ''})" if len(skipped) > 1 else ""
+    raise DamagedCheckpoint(f"{skipped[0][1]}{more}")
+
+
+def set_aside(path: str) -> str:
+    """Rename the damaged checkpoint directory `path` to `damaged-<name>[-n]` beside it: out of
+    the way of whatever lists checkpoints (neither orbax's manager nor
+    `jaxsac.parallel.list_checkpoints` matches that name) but kept for inspection. Returns the
     new path."""
-    source = os.path.join(directory, str(step))
-    target, n = os.path.join(directory, f"damaged-{step}"), 1
+    head, name = os.path.split(os.path.abspath(path))
+    target, n = os.path.join(head, f"damaged-{name}"), 1
     while os.path.exists(target):
-        target, n = os.path.join(directory, f"damaged-{step}-{n}"), n + 1
-    os.rename(source, target)
+        target, n = os.path.join(head, f"damaged-{name}-{n}"), n + 1
+    os.rename(path, target)
     return target

@@ -476,7 +476,7 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
     # save that step again.
     with _locked(run_dir):
         for bad_step, error in damaged:
-            kept = set_aside(ckpt_dir, bad_step)
+            kept = set_aside(os.path.join(ckpt_dir, str(bad_step)))
             print(f"jaxsac: warning: {error}; it is kept as {kept} and the run resumes from env step {step:,}",
                   file=sys.stderr, flush=True)
         if cfg != saved:

@@ -573,32 +573,18 @@ def restore_latest_good(directory: str, like, sharding: Optional[jax.sharding.Sh
     """`restore_state` of the newest checkpoint under `directory` that every process can read:
     a damaged one (files that cannot be read back) gives way to the next older one, by the
     agreement of all processes. Returns (state, metadata, skipped) with `skipped` the newer
-    damaged (step, path, error), or (None, None, []) when there is no checkpoint. Raises
-    `jaxsac.checkpoint.DamagedCheckpoint` when every checkpoint is damaged."""
-    from jaxsac.checkpoint import DamagedCheckpoint
+    damaged (path, error). Raises `jaxsac.checkpoint.DamagedCheckpoint` when every checkpoint
+    is damaged."""
+    from jaxsac.checkpoint import DamagedCheckpoint, restore_newest
 
-    skipped = []
-    for step, path in reversed(list_checkpoints(directory)):
+    def agreed(path):
         try:
-            state, meta = restore_state(path, like, sharding)
-            error = None
+            restored, error = restore_state(path, like, sharding), None
         except DamagedCheckpoint as damaged:
-            state, meta, error = None, None, str(damaged)
-        if all_processes(error is None):
-            return state, meta, skipped
-        skipped.append((step, path, error or f"checkpoint {path} cannot be restored by another process"))
-    if not skipped:
-        return None, None, []
-    more = f" (and the {len(skipped) - 1} older one{'s' if len(skipped) > 2 else ''})" if len(skipped) > 1 else ""
-    raise DamagedCheckpoint(f"{skipped[0][2]}{more}")
+            restored, error = None, damaged
+        if not all_processes(error is None):
+            raise error or DamagedCheckpoint(f"checkpoint {path} cannot be restored by another process")
+        return restored
 
-
-def set_aside(path: str) -> str:
-    """Rename the damaged checkpoint `path` (`.../step_<n>`) to `.../damaged-step_<n>[-k]`: out
-    of `list_checkpoints`' sight, kept for inspection. Returns the new path."""
-    head, name = os.path.split(os.path.abspath(path))
-    target, k = os.path.join(head, f"damaged-{name}"), 1
-    while os.path.exists(target):
-        target, k = os.path.join(head, f"damaged-{name}-{k}"), k + 1
-    os.rename(path, target)
-    return target
+    (state, meta), skipped = restore_newest([path for _, path in reversed(list_checkpoints(directory))], agreed)
+    return state, meta, skipped

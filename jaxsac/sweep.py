@@ -489,7 +489,7 @@ def sweep(
             if not _same_run(json.load(f), json.load(g), record, expanded):
                 raise ConfigError(f"cannot resume {out}: it was written by a different sweep configuration")
         if parallel.list_checkpoints(ckpt_dir):
-            from jaxsac.checkpoint import DamagedCheckpoint
+            from jaxsac.checkpoint import DamagedCheckpoint, set_aside
 
             like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
             try:
@@ -502,8 +502,8 @@ def sweep(
             parallel.barrier("jaxsac-sweep-resume-read")
             if primary:
                 # A damaged newer checkpoint is renamed, not deleted; its step is saved anew.
-                for _, path, error in damaged:
-                    kept = parallel.set_aside(path)
+                for path, error in damaged:
+                    kept = set_aside(path)
                     print(f"jaxsac: warning: {error}; it is kept as {kept} and the sweep resumes from "
                           f"env step {restored_step:,}", file=sys.stderr, flush=True)
                 # Drop rows of chunks after the checkpoint: they are run again.
