@@ -181,14 +181,16 @@ class ReplayBuffer:
         Sampling an empty buffer is the caller's responsibility: it cannot raise under jit and
         would return the zero-filled slot 0 repeatedly.
         """
-        return self.sample_batches(key, (), batch_size)
+        return self._draw(key, (batch_size,))
 
-    def sample_batches(self, key: jax.Array, num_batches: int | tuple[int, ...], batch_size: int) -> Transition:
+    def sample_batches(self, key: jax.Array, num_batches: int, batch_size: int) -> Transition:
         """`num_batches` independent batches in one gather: every leaf gets the leading shape
-        `(*num_batches, batch_size)`. One large gather instead of one per batch, for the
+        `(num_batches, batch_size)`. One large gather instead of one per batch, for the
         several updates of a training iteration. Same uniform draw as `sample`."""
-        lead = tuple(num_batches) if isinstance(num_batches, tuple) else (int(num_batches),)
-        idx = jax.random.randint(key, (*lead, batch_size), 0, jnp.maximum(self.size, 1), jnp.int32)
+        return self._draw(key, (num_batches, batch_size))
+
+    def _draw(self, key: jax.Array, shape: tuple[int, ...]) -> Transition:
+        idx = jax.random.randint(key, shape, 0, jnp.maximum(self.size, 1), jnp.int32)
         return jax.tree.map(lambda b: b.at[idx].get(mode="promise_in_bounds"), self.data)
 
     def nbytes(self) -> int:

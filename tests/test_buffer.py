@@ -109,6 +109,16 @@ def test_samples_only_written_slots():
     assert set(ids.astype(int)) == set(range(37))
 
 
+def test_sample_batches_draws_independent_batches_of_written_slots():
+    buf = fill(ReplayBuffer.create(100, EXAMPLE), total=37, chunk=5)
+    batches = jax.jit(lambda b, k: b.sample_batches(k, 32, 200))(buf, jax.random.key(2))
+    for got, ex in zip(batches, EXAMPLE):
+        assert got.shape == (32, 200, *ex.shape) and got.dtype == ex.dtype
+    ids = assert_consistent(jax.tree.map(lambda x: x.reshape(32 * 200, *x.shape[2:]), batches)).reshape(32, 200)
+    assert ids.min() >= 0 and ids.max() < 37 and set(ids.astype(int).ravel()) == set(range(37))
+    assert len({tuple(row) for row in ids.astype(int)}) == 32  # no two batches repeat
+
+
 def test_sample_shapes_and_dtypes():
     buf = fill(ReplayBuffer.create(20, EXAMPLE), total=25, chunk=4)
     batch = buf.sample(jax.random.key(1), 7)
