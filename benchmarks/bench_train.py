@@ -59,7 +59,7 @@ def run_jaxsac(args, seeds: int) -> dict:
         algo="v2", env=args.env, backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
         total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-        updates_per_iteration=args.updates_per_iteration, normalize_obs=True, gamma=0.99,
+        updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll, normalize_obs=True, gamma=0.99,
         policy_lr=lr, q_lr=lr, alpha_lr=lr if args.alpha_lr is None else args.alpha_lr,
         target_entropy=args.target_entropy, log_std_min=args.log_std_min,
         log_every=args.chunk_steps, eval_every=args.total_steps,
@@ -82,10 +82,11 @@ def run_jaxsac(args, seeds: int) -> dict:
     state = init(keys)
     jax.block_until_ready(state)
     chunk_times, curve = [], []
+    # The traced chunk is the first that starts past warm-up, where every iteration updates.
+    profiled = min(trainer.num_chunks - 1, -(-cfg.learning_starts // trainer.steps_per_chunk)) if args.profile else None
     for i in range(trainer.num_chunks):
         t = time.perf_counter()
-        if args.profile and i == min(1, trainer.num_chunks - 1):
-            # A chunk past warm-up, where every iteration updates.
+        if i == profiled:
             with jax.profiler.trace(args.profile):
                 state, metrics = run_chunk(state)
                 jax.block_until_ready(metrics)
@@ -114,9 +115,19 @@ def run_jaxsac(args, seeds: int) -> dict:
         "chunk_times_s": chunk_times, "curve": curve, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,
         "buffer_overhead": buffer_bytes / ideal - 1.0,
         # The traced chunk runs slower: leave it out when comparing chunk times.
-        "profiled_chunk": min(1, trainer.num_chunks - 1) if args.profile else None,
+        "profiled_chunk": profiled,
         "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
+        "profile": profile_of(args.profile, trainer.iterations_per_chunk) if args.profile else None,
     }
+
+
+def profile_of(trace_dir: str, iterations: int) -> dict:
+    """The trace's summary (device busy and idle time, top kernels), per loop iteration too."""
+    from benchmarks.profile_summary import print_summary, summarize
+
+    summary = summarize(trace_dir, per_iteration=iterations)
+    print_summary(summary)
+    return summary
 
 
 def buffer_ideal_bytes(state) -> int:
@@ -213,6 +224,7 @@ def main(argv=None) -> int:
                    help="envs per agent; several values make a scaling sweep at fixed total steps")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--updates-per-iteration", type=int, default=32)
+    p.add_argument("--update-unroll", type=int, default=1, help="jaxsac: unroll of the loop over an iteration's updates")
     p.add_argument("--lr", type=float, default=6e-4)
     p.add_argument("--buffer-size", type=int, default=1_048_576)
     p.add_argument("--learning-starts", type=int, default=8192)
@@ -233,7 +245,7 @@ def main(argv=None) -> int:
     p.add_argument("--matmul-precision", default=None, choices=["default", "high", "highest"],
                    help="jax_default_matmul_precision for every implementation in the run")
     p.add_argument("--profile", default=None,
-                   help="jaxsac: write a jax.profiler trace of the second training chunk here")
+                   help="jaxsac: write a jax.profiler trace of the first chunk past warm-up here, and summarize it")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     if args.backend == "none":
@@ -250,7 +262,7 @@ def main(argv=None) -> int:
             for seeds in args.num_seeds:
                 rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds)})
                 one.profile = args.profile = None  # one trace is enough
-                print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve")}, flush=True)
+                print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve", "profile")}, flush=True)
         if "brax" in args.impl:
             for seed in args.brax_seeds:
                 rows.append({"num_envs": num_envs, **run_brax(one, seed)})

@@ -41,7 +41,7 @@ def random_batches(key, seeds: int, batch: int) -> Transition:
     )
 
 
-def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden) -> dict:
+def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden, unroll: int = 1) -> dict:
     algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=hidden), OBS, ACT)
     states = jax.vmap(algo.init)(jax.random.split(jax.random.key(0), seeds))
     data = random_batches(jax.random.key(1), seeds, batch)
@@ -53,7 +53,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
             keys = jax.random.split(jax.random.fold_in(key, i), seeds)
             states, metrics = update(states, b, keys)
             return states, metrics["q_loss"]
-        return jax.lax.scan(body, states, jnp.arange(updates))
+        return jax.lax.scan(body, states, jnp.arange(updates), unroll=unroll)
 
     run = jax.jit(run, donate_argnums=0)
     t = time.perf_counter()
@@ -71,7 +71,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     final_loss = float(np.asarray(once())[-1].mean())
     assert np.isfinite(final_loss), "non-finite loss in benchmark"
     return {
-        "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds,
+        "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds, "unroll": unroll,
         "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
         "us_per_update": 1e6 * t_med / updates, "compile_s": compile_s,
         "times_s": times,
@@ -134,6 +134,7 @@ def main(argv=None) -> int:
     p.add_argument("--hidden", nargs="+", type=int, default=[256, 256])
     p.add_argument("--updates", type=int, default=2000, help="updates per timed scan")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--unroll", nargs="+", type=int, default=[1], help="unroll factors of the update scan")
     p.add_argument("--torch-updates", type=int, default=300)
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
     p.add_argument("--out", default=None, help="JSON results file")
@@ -143,8 +144,9 @@ def main(argv=None) -> int:
     for algo in args.algos:
         for batch in args.batches:
             for seeds in args.seeds:
-                rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden))
-                print({k: v for k, v in rows[-1].items() if k != "times_s"}, flush=True)
+                for unroll in args.unroll:
+                    rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll))
+                    print({k: v for k, v in rows[-1].items() if k != "times_s"}, flush=True)
             for compiled in {"none": [], "eager": [False], "both": [False, True]}[args.torch]:
                 try:
                     rows.append(bench_torch(algo, batch, args.torch_updates, args.repeats, hidden, compiled))
@@ -157,7 +159,7 @@ def main(argv=None) -> int:
                     and r["batch"] == row["batch"] and "updates_per_s" in r), None)
         if ref and "updates_per_s" in row:
             row["vs_torch_eager"] = row["agent_updates_per_s"] / ref["updates_per_s"]
-    cols = ["impl", "algo", "batch", "seeds", "updates_per_s", "agent_updates_per_s", "us_per_update",
+    cols = ["impl", "algo", "batch", "seeds", "unroll", "updates_per_s", "agent_updates_per_s", "us_per_update",
             "vs_torch_eager", "compile_s"]
     table = markdown_table(rows, cols)
     print(table)

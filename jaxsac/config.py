@@ -139,6 +139,9 @@ class TrainConfig(SACConfig):
     """Env steps of uniform random actions before the policy acts and updates begin."""
     updates_per_iteration: int = 1
     """Gradient steps after each iteration (each step of all num_envs envs)."""
+    update_unroll: int = 1
+    """Updates per step of the compiled loop over an iteration's updates (lax.scan unroll;
+    results are the same, only the program's shape and speed change)."""
     normalize_obs: bool = False
     """Normalize observations by running mean and variance (the buffer keeps raw ones)."""
     eval_every: int = 5_000
@@ -173,7 +176,7 @@ def validate_train(cfg: TrainConfig) -> None:
         if not isinstance(getattr(cfg, name, False), bool):
             raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size",
-                 "updates_per_iteration", "eval_every", "eval_episodes", "log_every"):
+                 "updates_per_iteration", "update_unroll", "eval_every", "eval_episodes", "log_every"):
         value = getattr(cfg, name)
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{name} must be an integer, got {value!r}")

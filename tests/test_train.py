@@ -57,6 +57,15 @@ def test_seed_k_of_a_population_equals_a_single_run_with_seed_k(algo):
     assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
 
 
+def test_update_unroll_changes_the_program_not_the_result():
+    cfg = TrainConfig(algo="v2", updates_per_iteration=3, num_envs=2, **TINY)
+    rolled = train(cfg)
+    unrolled = train(cfg.replace(update_unroll=2))  # 3 updates in steps of 2: a remainder too
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+                 _params(rolled.state), _params(unrolled.state))
+    assert int(unrolled.state.agent.step[0]) == int(rolled.state.agent.step[0]) > 0
+
+
 def test_run_chunk_compiles_once_and_donates_its_state():
     trainer = make_train(TrainConfig(algo="v2", num_seeds=2, **TINY))
     traces = []
@@ -149,6 +158,7 @@ def test_observation_normalization_tracks_the_data():
         ({"batch_size": 512, "buffer_size": 100}, r"batch_size \(512\) is larger than buffer_size \(100\)"),
         ({"learning_starts": -1}, "learning_starts must be >= 0"),
         ({"updates_per_iteration": 0}, "updates_per_iteration must be > 0"),
+        ({"update_unroll": 0}, "update_unroll must be > 0"),
         ({"num_seeds": 1.5}, "num_seeds must be an integer"),
     ],
 )
