@@ -31,6 +31,7 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 
 from benchmarks.common import environment, markdown_table, write_json  # noqa: E402
+from jaxsac.config import ConfigError  # noqa: E402
 
 
 def install_brax_shim() -> None:
@@ -252,6 +253,22 @@ def main(argv=None) -> int:
         args.backend = None
     if args.matmul_precision is not None:
         jax.config.update("jax_default_matmul_precision", args.matmul_precision)
+    try:
+        rows = run_all(args)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    table = markdown_table([r for r in rows if r["impl"] != "floor"],
+                           ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
+                            "env_steps_per_s", "eval_return_mean", "buffer_overhead"])
+    print(table)
+    write_json(args.out, {"benchmark": "train", "environment": environment(), "args": vars(args),
+                          "rows": rows, "table": table})
+    return 0
+
+
+def run_all(args) -> list[dict]:
+    """Every requested implementation at every num_envs (and jaxsac at every seed count)."""
     rows = []
     for num_envs in args.num_envs:
         one = argparse.Namespace(**{**vars(args), "num_envs": num_envs})
@@ -267,13 +284,7 @@ def main(argv=None) -> int:
             for seed in args.brax_seeds:
                 rows.append({"num_envs": num_envs, **run_brax(one, seed)})
                 print(rows[-1], flush=True)
-    table = markdown_table([r for r in rows if r["impl"] != "floor"],
-                           ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
-                            "env_steps_per_s", "eval_return_mean", "buffer_overhead"])
-    print(table)
-    write_json(args.out, {"benchmark": "train", "environment": environment(), "args": vars(args),
-                          "rows": rows, "table": table})
-    return 0
+    return rows
 
 
 if __name__ == "__main__":

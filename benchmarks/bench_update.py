@@ -139,6 +139,14 @@ def main(argv=None) -> int:
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
     p.add_argument("--out", default=None, help="JSON results file")
     args = p.parse_args(argv)
+    for name in ("batches", "seeds", "hidden", "unroll"):
+        if min(getattr(args, name)) < 1:
+            print(f"error: --{name} must be >= 1, got {getattr(args, name)}", file=sys.stderr)
+            return 2
+    for name in ("updates", "repeats", "torch_updates"):
+        if getattr(args, name) < 1:
+            print(f"error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}", file=sys.stderr)
+            return 2
     hidden = tuple(args.hidden)
     rows = []
     for algo in args.algos:

@@ -1,0 +1,56 @@
+"""The benchmark scripts run end to end at toy sizes on the CPU (their numbers are not checked:
+timings belong to benchmarks/, not to tests), and write what their results files promise."""
+
+import json
+
+import pytest
+
+from benchmarks import bench_train, bench_update, profile_summary
+
+
+def test_union_of_intervals_counts_overlaps_once():
+    assert profile_summary._union_ns([(0, 10), (5, 15), (20, 30), (21, 22)]) == 25
+    assert profile_summary._union_ns([]) == 0
+
+
+def test_bench_update_rows_and_torch_ratio(tmp_path):
+    out = tmp_path / "update.json"
+    assert bench_update.main(["--algos", "v2", "--batches", "32", "--seeds", "1", "2", "--hidden", "16", "16",
+                              "--updates", "20", "--repeats", "2", "--unroll", "1", "2", "--torch", "eager",
+                              "--torch-updates", "5", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    jax_rows = [r for r in rows if r["impl"] == "jaxsac"]
+    assert [(r["seeds"], r["unroll"]) for r in jax_rows] == [(1, 1), (1, 2), (2, 1), (2, 2)]
+    assert all(r["updates_per_s"] > 0 and r["vs_torch_eager"] > 0 for r in jax_rows)
+    assert [r["impl"] for r in rows if r["impl"] != "jaxsac"] == ["torch-eager"]
+
+
+def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
+    out = tmp_path / "train.json"
+    assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "4",
+                             "--total-steps", "3000", "--chunk-steps", "1000", "--learning-starts", "1000",
+                             "--batch-size", "32", "--buffer-size", "4000", "--updates-per-iteration", "2",
+                             "--update-unroll", "2", "--eval-episodes", "2", "--profile", str(tmp_path / "trace"),
+                             "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["env_steps"] == 3000 and len(row["chunk_times_s"]) == 3
+    assert row["profiled_chunk"] == 1  # chunk 0 holds the 1,000 warm-up steps
+    assert row["buffer_overhead"] == 0.0
+    profile = row["profile"]
+    assert profile["per_iteration"]["iterations"] == 250
+    assert any(t["events"] > 0 and t["top"] for t in profile["timelines"])
+
+
+def test_bad_benchmark_input_is_one_line(capsys):
+    assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none",
+                             "--num-envs", "0"]) == 2
+    assert capsys.readouterr().err.strip().count("\n") == 0
+    assert profile_summary.main(["/nonexistent/trace"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: no *.xplane.pb") and "\n" not in err
+
+
+@pytest.mark.parametrize("argv", [["--unroll", "0"], ["--updates", "0"]])
+def test_bench_update_refuses_bad_sizes(argv, capsys):
+    assert bench_update.main(["--torch", "none", *argv]) == 2
+    assert "error:" in capsys.readouterr().err
