@@ -49,13 +49,13 @@ def summarize(trace_dir: str, top: int = 25, per_iteration: int | None = None) -
     timelines = []
     for plane in data.planes:
         is_device = plane.name.startswith("/device:")
-        for line in plane.lines:
-            # Device planes carry one line per stream plus derived lines ("XLA Ops", "XLA
-            # Modules", ...) that repeat the stream's time; keep the streams only.
-            if is_device and not line.name.startswith("Stream"):
-                continue
-            if not is_device and plane.name != "/host:CPU":
-                continue
+        if not is_device and plane.name != "/host:CPU":
+            continue
+        lines = list(plane.lines)
+        # Device planes carry one line per stream plus derived lines ("XLA Ops", "XLA
+        # Modules", ...) that repeat the stream's time; keep the streams where they are named.
+        streams = [line for line in lines if line.name.startswith("Stream")]
+        for line in streams if is_device and streams else lines:
             by_name: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
             intervals = []
             for event in line.events:
