@@ -137,8 +137,7 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
             return algo.update_fn(agent, batch, key_update)
 
         keys = jax.random.split(key_updates, cfg.updates_per_iteration)
-        unroll = min(cfg.update_unroll, cfg.updates_per_iteration)
-        agent, metrics = jax.lax.scan(one, agent, (batches, keys), unroll=unroll)
+        agent, metrics = jax.lax.scan(one, agent, (batches, keys), unroll=cfg.update_unroll)
         return agent, jax.tree.map(jnp.mean, metrics)
 
     def no_updates(agent, buffer, stats, key):

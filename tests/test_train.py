@@ -60,10 +60,12 @@ def test_seed_k_of_a_population_equals_a_single_run_with_seed_k(algo):
 def test_update_unroll_changes_the_program_not_the_result():
     cfg = TrainConfig(algo="v2", updates_per_iteration=3, num_envs=2, **TINY)
     rolled = train(cfg)
-    unrolled = train(cfg.replace(update_unroll=2))  # 3 updates in steps of 2: a remainder too
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
-                 _params(rolled.state), _params(unrolled.state))
-    assert int(unrolled.state.agent.step[0]) == int(rolled.state.agent.step[0]) > 0
+    # 3 updates in steps of 2 (a remainder too), and an unroll longer than the loop.
+    for unroll in (2, 5):
+        unrolled = train(cfg.replace(update_unroll=unroll))
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+                     _params(rolled.state), _params(unrolled.state))
+        assert int(unrolled.state.agent.step[0]) == int(rolled.state.agent.step[0]) > 0
 
 
 def test_run_chunk_compiles_once_and_donates_its_state():
