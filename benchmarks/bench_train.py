@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import statistics
 import sys
 import time
@@ -87,11 +88,7 @@ def run_jaxsac(args, seeds: int) -> dict:
     profiled = min(trainer.num_chunks - 1, -(-cfg.learning_starts // trainer.steps_per_chunk)) if args.profile else None
     for i in range(trainer.num_chunks):
         t = time.perf_counter()
-        if i == profiled:
-            with jax.profiler.trace(args.profile):
-                state, metrics = run_chunk(state)
-                jax.block_until_ready(metrics)
-        else:
+        with jax.profiler.trace(args.profile) if i == profiled else contextlib.nullcontext():
             state, metrics = run_chunk(state)
             jax.block_until_ready(metrics)
         chunk_times.append(time.perf_counter() - t)
@@ -270,15 +267,16 @@ def main(argv=None) -> int:
 def run_all(args) -> list[dict]:
     """Every requested implementation at every num_envs (and jaxsac at every seed count)."""
     rows = []
+    profile = args.profile  # one trace is enough: the first jaxsac run's
     for num_envs in args.num_envs:
-        one = argparse.Namespace(**{**vars(args), "num_envs": num_envs})
+        one = argparse.Namespace(**{**vars(args), "num_envs": num_envs, "profile": profile})
         if "floor" in args.impl:
             rows.append(run_floor(one))
             print(rows[-1], flush=True)
         if "jaxsac" in args.impl:
             for seeds in args.num_seeds:
                 rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds)})
-                one.profile = args.profile = None  # one trace is enough
+                profile = one.profile = None
                 print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve", "profile")}, flush=True)
         if "brax" in args.impl:
             for seed in args.brax_seeds:

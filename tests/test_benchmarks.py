@@ -32,7 +32,9 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
                              "--batch-size", "32", "--buffer-size", "4000", "--updates-per-iteration", "2",
                              "--update-unroll", "2", "--eval-episodes", "2", "--profile", str(tmp_path / "trace"),
                              "--out", str(out)]) == 0
-    (row,) = json.loads(out.read_text())["rows"]
+    result = json.loads(out.read_text())
+    assert result["args"]["profile"] == str(tmp_path / "trace")  # the file records how it was run
+    (row,) = result["rows"]
     assert row["env_steps"] == 3000 and len(row["chunk_times_s"]) == 3
     assert row["profiled_chunk"] == 1  # chunk 0 holds the 1,000 warm-up steps
     assert row["buffer_overhead"] == 0.0
