@@ -250,38 +250,50 @@ def main(argv=None) -> int:
         args.backend = None
     if args.matmul_precision is not None:
         jax.config.update("jax_default_matmul_precision", args.matmul_precision)
+    env_info = environment()
+
+    def save(rows: list[dict], complete: bool) -> str:
+        table = markdown_table([r for r in rows if r["impl"] != "floor"],
+                               ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
+                                "env_steps_per_s", "eval_return_mean", "buffer_overhead"])
+        write_json(args.out, {"benchmark": "train", "environment": env_info, "args": vars(args),
+                              "complete": complete, "rows": rows, "table": table})
+        return table
+
     try:
-        rows = run_all(args)
+        # The file is rewritten after every finished row: a run stopped part-way keeps those.
+        rows = run_all(args, on_row=lambda rows: save(rows, complete=False))
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    table = markdown_table([r for r in rows if r["impl"] != "floor"],
-                           ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
-                            "env_steps_per_s", "eval_return_mean", "buffer_overhead"])
-    print(table)
-    write_json(args.out, {"benchmark": "train", "environment": environment(), "args": vars(args),
-                          "rows": rows, "table": table})
+    print(save(rows, complete=True))
     return 0
 
 
-def run_all(args) -> list[dict]:
-    """Every requested implementation at every num_envs (and jaxsac at every seed count)."""
+def run_all(args, on_row=None) -> list[dict]:
+    """Every requested implementation at every num_envs (and jaxsac at every seed count).
+
+    `on_row(rows)` is called after each finished row with all the rows so far."""
     rows = []
+    done = on_row or (lambda rows: None)
     profile = args.profile  # one trace is enough: the first jaxsac run's
     for num_envs in args.num_envs:
         one = argparse.Namespace(**{**vars(args), "num_envs": num_envs, "profile": profile})
         if "floor" in args.impl:
             rows.append(run_floor(one))
             print(rows[-1], flush=True)
+            done(rows)
         if "jaxsac" in args.impl:
             for seeds in args.num_seeds:
                 rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds)})
                 profile = one.profile = None
                 print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve", "profile")}, flush=True)
+                done(rows)
         if "brax" in args.impl:
             for seed in args.brax_seeds:
                 rows.append({"num_envs": num_envs, **run_brax(one, seed)})
                 print(rows[-1], flush=True)
+                done(rows)
     return rows
 
 
