@@ -208,8 +208,10 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
         def body(carry, _):
             states, returns, alive = carry
             action = act(ts.agent, ts.obs_stats, states.obs)
-            states, step = env.step_batch(states, action)
-            returns = returns + alive * step.reward
+            # Every episode starts together and only its first end counts: no resets needed
+            # (what an env does after its end is masked, NaN included).
+            states, step = env.advance_batch(states, action)
+            returns = returns + jnp.where(alive > 0, step.reward, 0.0)
             alive = alive * (1.0 - step.done)
             return (states, returns, alive), None
 

@@ -484,6 +484,29 @@ def test_step_batch_equals_vmapped_step():
     assert float(jnp.sum(a[1][0].done)) == 4 * 4  # resets happened inside the compared window
 
 
+def test_advance_batch_equals_step_batch_until_each_episode_ends():
+    # The pole falls at different steps in different envs: up to and including each env's
+    # first end the two agree; advance_batch then keeps stepping instead of resetting.
+    env = envs.make("inverted_pendulum", backend="generalized", episode_length=40)
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 6))
+    actions = jax.random.uniform(jax.random.key(1), (40, 6, env.action_size), minval=-1, maxval=1)
+
+    def rollout(step_fn):
+        return jax.lax.scan(step_fn, states, actions)[1]
+
+    a = jax.jit(lambda: rollout(env.step_batch))()
+    b = jax.jit(lambda: rollout(env.advance_batch))()
+    done = np.asarray(a.done)
+    first = np.argmax(done > 0, axis=0)
+    assert done.any(axis=0).all() and len(set(first.tolist())) > 1  # ends at several steps
+    live = np.arange(40)[:, None] <= first[None, :]
+    for name in ("reward", "next_obs", "terminated", "truncated", "done"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(x[live], y[live], rtol=1e-5, atol=1e-5, err_msg=name)
+    # After its end an env was reset by step_batch (step count restarts), not by advance_batch.
+    assert (np.asarray(b.episode_length)[-1] == 40).all()
+
+
 def test_pendulum_float64_equals_gymnasium_over_whole_open_loop_episodes():
     # The same dynamics in float64 (gymnasium's own precision): whole 200-step episodes of
     # random actions from the same initial state agree to 1e-5 (measured <= 3e-7: even float64

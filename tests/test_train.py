@@ -94,6 +94,10 @@ class _NaNRewardAt:
         t = states.t + 1
         return _Counted(inner, t), step._replace(reward=jnp.where(t == self.at, jnp.nan, step.reward))
 
+    def advance_batch(self, states, actions):
+        inner, step = self.env.advance_batch(states.inner, actions)
+        return _Counted(inner, states.t + 1), step
+
 
 def test_overlap_updates_read_the_buffer_from_before_the_step():
     # One chunk of 100 iterations of 4 envs; the last stores 4 NaN rewards among 400 transitions.
@@ -110,6 +114,29 @@ def test_overlap_updates_read_the_buffer_from_before_the_step():
     # The first learning iteration waits one step for the buffer it reads: 16 fewer updates.
     assert int(after.state.agent.step[0]) - int(before.state.agent.step[0]) == 16 > 0
     assert np.isfinite(before.final_eval["eval_return_mean"][0])
+
+
+def test_evaluation_counts_each_episode_up_to_its_first_end():
+    # The evaluation steps without resets; the same episodes stepped with autoreset and summed
+    # up to each env's first end give the same returns (the pole falls at different steps).
+    cfg = TrainConfig(env="inverted_pendulum", backend="generalized", episode_length=30, eval_episodes=5,
+                      hidden_sizes=(8, 8), total_steps=100, log_every=100, eval_every=100)
+    trainer = make_train(cfg)
+    ts = trainer.init(jax.random.key(2))
+    got = trainer.evaluate(ts)
+    env = trainer.env
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.fold_in(ts.eval_key, ts.env_steps), 5))
+
+    def body(states, _):
+        states, step = env.step_batch(states, trainer.act(ts.agent, ts.obs_stats, states.obs))
+        return states, step
+
+    _, steps = jax.lax.scan(body, states, None, length=30)
+    done = np.asarray(steps.done)
+    alive = np.cumprod(np.vstack([np.ones((1, 5)), 1 - done[:-1]]), axis=0)
+    want = (alive * np.asarray(steps.reward)).sum(axis=0)
+    assert len(set(np.argmax(done > 0, axis=0).tolist())) > 1
+    np.testing.assert_allclose(np.asarray(got["eval_returns"]), want, rtol=1e-5)
 
 
 def test_run_chunk_compiles_once_and_donates_its_state():

@@ -103,6 +103,14 @@ class AutoResetEnv:
             key=stepped.key,
         )
 
+    def advance_batch(self, states: EnvState, actions: jax.Array) -> tuple[EnvState, StepResult]:
+        """`jax.vmap(step)` without the autoreset: an env whose episode ended keeps stepping on
+        from its last state (its results are meaningless from then on). For a fixed horizon
+        that masks everything after each episode's end, such as an evaluation; its program
+        holds no reset, which makes it a good deal faster to compile."""
+        stepped, result, _ = jax.vmap(self._advance)(states, actions)
+        return stepped, result
+
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         stepped, result, reset_key = self._advance(state, action)
         # Resetting unconditionally and selecting keeps the step branch-free, which vmap needs.
