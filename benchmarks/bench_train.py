@@ -73,14 +73,22 @@ def run_jaxsac(args, seeds: int) -> dict:
     keys = trainer.seed_keys()
     tc = time.perf_counter()
     state_shape = jax.eval_shape(trainer.init_seeds, keys)
-    jobs = [lambda: trainer.init_seeds.lower(keys).compile(),
-            lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
-            lambda: trainer.evaluate_seeds.lower(state_shape).compile()]
+    programs = {"init": lambda: trainer.init_seeds.lower(keys).compile(),
+                "chunk": lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
+                "eval": lambda: trainer.evaluate_seeds.lower(state_shape).compile()}
+
+    def timed(job):
+        t = time.perf_counter()
+        return job(), time.perf_counter() - t
+
     if args.parallel_compile:
-        with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
-            init, run_chunk, evaluate = pool.map(lambda job: job(), jobs)
+        with concurrent.futures.ThreadPoolExecutor(len(programs)) as pool:
+            compiled = list(pool.map(timed, programs.values()))
     else:
-        init, run_chunk, evaluate = (job() for job in jobs)
+        compiled = [timed(job) for job in programs.values()]
+    (init, _), (run_chunk, _), (evaluate, _) = compiled
+    # Each program's own compile time (overlapping ones when compiled in threads).
+    program_compile_s = {name: seconds for name, (_, seconds) in zip(programs, compiled)}
     compile_s = time.perf_counter() - tc
     state = init(keys)
     jax.block_until_ready(state)
@@ -107,7 +115,7 @@ def run_jaxsac(args, seeds: int) -> dict:
     ideal = buffer_ideal_bytes(state)
     return {
         "impl": "jaxsac", "seeds": seeds, "parallel_compile": args.parallel_compile, "env_steps": trainer.total_steps, "total_s": total_s,
-        "compile_s": compile_s, "train_s": sum(chunk_times), "eval_s": eval_s,
+        "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times), "eval_s": eval_s,
         "without_compile_s": total_s - compile_s,
         "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
         "eval_return_mean": float(np.mean(returns)), "eval_returns": returns,

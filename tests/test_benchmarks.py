@@ -38,6 +38,9 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     assert row["env_steps"] == 3000 and len(row["chunk_times_s"]) == 3
     assert row["profiled_chunk"] == 1  # chunk 0 holds the 1,000 warm-up steps
     assert row["buffer_overhead"] == 0.0
+    assert result["complete"] is True
+    assert set(row["program_compile_s"]) == {"init", "chunk", "eval"}
+    assert 0 < sum(row["program_compile_s"].values()) <= row["compile_s"] + 1e-6  # compiled one after another
     profile = row["profile"]
     assert profile["per_iteration"]["iterations"] == 250
     assert any(t["events"] > 0 and t["top"] for t in profile["timelines"])
