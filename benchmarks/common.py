@@ -54,6 +54,8 @@ def environment() -> dict:
         "python": platform.python_version(),
         "versions": {n: _version(n) for n in ("jax", "jaxlib", "flax", "optax", "brax", "mujoco", "mujoco-mjx", "torch")},
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # A persistent compilation cache turns compile times into cache reads: say so.
+        "compilation_cache_dir": jax.config.jax_compilation_cache_dir or None,
     }
 
 
