@@ -221,7 +221,7 @@ def run_floor(args) -> dict:
     return {"impl": "floor", "num_envs": args.num_envs, **rows}
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--impl", nargs="+", default=["jaxsac", "brax"], choices=["jaxsac", "brax", "floor"])
     p.add_argument("--env", default="halfcheetah")
@@ -256,7 +256,11 @@ def main(argv=None) -> int:
     p.add_argument("--profile", default=None,
                    help="jaxsac: write a jax.profiler trace of the first chunk past warm-up here, and summarize it")
     p.add_argument("--out", default=None)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     if args.backend == "none":
         args.backend = None
     if args.matmul_precision is not None:

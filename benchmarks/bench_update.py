@@ -126,7 +126,7 @@ def bench_torch(algo_name: str, batch: int, updates: int, repeats: int, hidden, 
     }
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algos", nargs="+", default=["v1", "v2"])
     p.add_argument("--batches", nargs="+", type=int, default=[256, 512])
@@ -138,7 +138,11 @@ def main(argv=None) -> int:
     p.add_argument("--torch-updates", type=int, default=300)
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
     p.add_argument("--out", default=None, help="JSON results file")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     for name in ("batches", "seeds", "hidden", "unroll"):
         if min(getattr(args, name)) < 1:
             print(f"error: --{name} must be >= 1, got {getattr(args, name)}", file=sys.stderr)

@@ -59,3 +59,33 @@ def test_bad_benchmark_input_is_one_line(capsys):
 def test_bench_update_refuses_bad_sizes(argv, capsys):
     assert bench_update.main(["--torch", "none", *argv]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_suite_stages_are_valid_benchmark_commands(capsys):
+    from benchmarks import suite
+
+    parsers = {"bench_train": bench_train.parser(), "bench_update": bench_update.parser()}
+    runs = [run for runs in suite.stages().values() for run in runs]
+    for run in runs:
+        args = parsers[run.script].parse_args(suite.command(run, "h100")[2:])
+        assert args.out == f"benchmarks/results/{run.name}_h100.json"
+    assert len({run.name for run in runs}) == len(runs)  # no two runs write the same file
+    assert suite.main(["all", "--dry-run", "--tag", "h100"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("== ") == len(runs) and "XLA_FLAGS=" in printed and "--overlap-updates" in printed
+
+
+@pytest.mark.parametrize("argv", [["nope"], [], ["ab", "--timeout", "0"], ["ab", "--tag", "a/b"]])
+def test_suite_refuses_bad_input_in_one_line(argv, capsys):
+    from benchmarks import suite
+
+    assert suite.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err
+
+
+def test_suite_stops_a_run_past_its_timeout_and_says_so(capsys):
+    from benchmarks import suite
+
+    assert suite.main(["profile", "--timeout", "2", "--tag", "test-timeout"]) == 1
+    assert "failed: profile_halfcheetah (timeout)" in capsys.readouterr().err

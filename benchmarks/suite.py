@@ -1,0 +1,134 @@
+"""The GPU measurements of benchmarks/results/ as named stages, each a list of benchmark runs.
+
+    python benchmarks/suite.py --list                      # the stages and their commands
+    python benchmarks/suite.py profile ab seeds --tag h100 # run stages in order
+    python benchmarks/suite.py all --dry-run               # print every command, run none
+
+Every run is its own process (XLA flags are read once per process), writes its JSON to
+benchmarks/results/<name>_<tag>.json, and is stopped after --timeout seconds if it runs
+longer (bench_train keeps the rows finished by then). The stages, in the order they answer
+the open questions:
+
+- profile: a jax.profiler trace of one training chunk, summarized (where the iteration goes).
+- ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,
+  CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling
+  with and without overlap_updates, overlap_updates alone, autotuning off, unroll 8.
+- seeds: the full run with 1 and with 32 agents vmapped, in one process.
+- update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
+- side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side.
+- num_envs: the env alone and jaxsac at 128 to 4096 envs, 1M steps.
+- seed_sweep: jaxsac with 1, 8, 32 and 64 agents, full run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+from typing import NamedTuple
+
+ROOT = __file__.rsplit("/benchmarks/", 1)[0]
+COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+CONCURRENT = COMMAND_BUFFERS + " --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
+SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000", "--eval-episodes", "16",
+         "--parallel-compile"]
+
+
+class Run(NamedTuple):
+    name: str  # the results file is <name>_<tag>.json
+    script: str  # bench_train or bench_update
+    argv: list[str]
+    xla_flags: str = ""
+
+
+def stages() -> dict[str, list[Run]]:
+    trace = os.path.join(tempfile.gettempdir(), "jaxsac-trace")
+    return {
+        "profile": [Run("profile_halfcheetah", "bench_train",
+                        ["--impl", "jaxsac", "--total-steps", "25600", "--chunk-steps", "6400", "--eval-episodes", "16",
+                         "--parallel-compile", "--profile", trace])],
+        "ab": [
+            Run("ab_default", "bench_train", SHORT),
+            Run("ab_command_buffers", "bench_train", SHORT, COMMAND_BUFFERS),
+            Run("ab_overlap_concurrent", "bench_train", [*SHORT, "--overlap-updates"], CONCURRENT),
+            Run("ab_concurrent", "bench_train", SHORT, CONCURRENT),
+            Run("ab_overlap", "bench_train", [*SHORT, "--overlap-updates"]),
+            Run("ab_autotune0", "bench_train", SHORT, "--xla_gpu_autotune_level=0"),
+            Run("ab_unroll8", "bench_train", [*SHORT, "--update-unroll", "8"]),
+        ],
+        "seeds": [Run("train_halfcheetah_seeds_1_32", "bench_train",
+                      ["--impl", "jaxsac", "--num-seeds", "1", "32", "--parallel-compile"])],
+        "update": [Run("update", "bench_update", [])],
+        "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
+                     ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
+                      "--parallel-compile"])],
+        "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
+                         ["--impl", "floor", "jaxsac", "--num-envs", "128", "512", "2048", "4096", "--parallel-compile"])],
+        "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train",
+                           ["--impl", "jaxsac", "--num-seeds", "1", "8", "32", "64", "--parallel-compile"])],
+    }
+
+
+def command(run: Run, tag: str) -> list[str]:
+    out = os.path.join("benchmarks", "results", f"{run.name}_{tag}.json")
+    return [sys.executable, os.path.join("benchmarks", f"{run.script}.py"), *run.argv, "--out", out]
+
+
+def describe(run: Run, tag: str) -> str:
+    flags = f"XLA_FLAGS={shlex.quote(run.xla_flags)} " if run.xla_flags else ""
+    return flags + " ".join(shlex.quote(a) for a in ["python", *command(run, tag)[1:]])
+
+
+def main(argv=None) -> int:
+    table = stages()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("stages", nargs="*", help=f"stages in order, or 'all': {', '.join(table)}")
+    p.add_argument("--tag", default="gpu", help="suffix of the results files, e.g. the card: h100")
+    p.add_argument("--timeout", type=float, default=None, help="seconds each run may take")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, run none")
+    p.add_argument("--list", action="store_true", help="print every stage's commands")
+    args = p.parse_args(argv)
+    if args.list:
+        for name, runs in table.items():
+            print(f"{name}:")
+            for run in runs:
+                print("  " + describe(run, args.tag))
+        return 0
+    chosen = list(table) if args.stages == ["all"] else args.stages
+    unknown = [s for s in chosen if s not in table]
+    if unknown or not chosen:
+        print(f"error: unknown stage {unknown[0]!r}; stages: {', '.join(table)}, all" if unknown
+              else f"error: name at least one stage: {', '.join(table)}, all", file=sys.stderr)
+        return 2
+    if args.timeout is not None and args.timeout <= 0:
+        print(f"error: --timeout must be > 0, got {args.timeout}", file=sys.stderr)
+        return 2
+    if not args.tag or any(c in args.tag for c in "/\\ "):
+        print(f"error: --tag must be a plain name, got {args.tag!r}", file=sys.stderr)
+        return 2
+    failed = []
+    for stage in chosen:
+        for run in table[stage]:
+            print(f"== {stage}: {describe(run, args.tag)}", flush=True)
+            if args.dry_run:
+                continue
+            env = dict(os.environ)
+            if run.xla_flags:
+                env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + run.xla_flags).strip()
+            try:
+                rc = subprocess.run(command(run, args.tag), cwd=ROOT, env=env, timeout=args.timeout).returncode
+            except subprocess.TimeoutExpired:
+                rc = "timeout"
+            if rc != 0:
+                failed.append(f"{run.name} ({rc})")
+    if failed:
+        print("failed: " + ", ".join(failed), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
