@@ -61,8 +61,7 @@ def run_jaxsac(args, seeds: int) -> dict:
         algo="v2", env=args.env, backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
         total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-        updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll,
-        overlap_updates=args.overlap_updates, normalize_obs=True, gamma=0.99,
+        updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll, normalize_obs=True, gamma=0.99,
         policy_lr=lr, q_lr=lr, alpha_lr=lr if args.alpha_lr is None else args.alpha_lr,
         target_entropy=args.target_entropy, log_std_min=args.log_std_min,
         log_every=args.chunk_steps, eval_every=args.total_steps,
@@ -232,8 +231,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--updates-per-iteration", type=int, default=32)
     p.add_argument("--update-unroll", type=int, default=1, help="jaxsac: unroll of the loop over an iteration's updates")
-    p.add_argument("--overlap-updates", action="store_true",
-                   help="jaxsac: updates read the buffer from before the iteration's env step")
     p.add_argument("--lr", type=float, default=6e-4)
     p.add_argument("--buffer-size", type=int, default=1_048_576)
     p.add_argument("--learning-starts", type=int, default=8192)

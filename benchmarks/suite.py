@@ -11,8 +11,8 @@ the open questions:
 
 - profile: a jax.profiler trace of one training chunk, summarized (where the iteration goes).
 - ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,
-  CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling
-  with and without overlap_updates, overlap_updates alone, autotuning off, unroll 8.
+  CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
+  autotuning off, unroll 8.
 - seeds: the full run with 1 and with 32 agents vmapped, in one process.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side.
@@ -53,9 +53,7 @@ def stages() -> dict[str, list[Run]]:
         "ab": [
             Run("ab_default", "bench_train", SHORT),
             Run("ab_command_buffers", "bench_train", SHORT, COMMAND_BUFFERS),
-            Run("ab_overlap_concurrent", "bench_train", [*SHORT, "--overlap-updates"], CONCURRENT),
             Run("ab_concurrent", "bench_train", SHORT, CONCURRENT),
-            Run("ab_overlap", "bench_train", [*SHORT, "--overlap-updates"]),
             Run("ab_autotune0", "bench_train", SHORT, "--xla_gpu_autotune_level=0"),
             Run("ab_unroll8", "bench_train", [*SHORT, "--update-unroll", "8"]),
         ],

@@ -142,10 +142,6 @@ class TrainConfig(SACConfig):
     update_unroll: int = 1
     """Updates per step of the compiled loop over an iteration's updates (lax.scan unroll;
     results are the same, only the program's shape and speed change)."""
-    overlap_updates: bool = False
-    """Each iteration's updates read the buffer and observation statistics as they were before
-    that iteration's env step, so the program's updates do not wait for its physics (the
-    transitions of the current step are first sampled in the next iteration)."""
     normalize_obs: bool = False
     """Normalize observations by running mean and variance (the buffer keeps raw ones)."""
     eval_every: int = 5_000
@@ -176,7 +172,7 @@ def validate_train(cfg: TrainConfig) -> None:
         raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
     if cfg.episode_length is not None and (isinstance(cfg.episode_length, bool) or not isinstance(cfg.episode_length, int)):
         raise ConfigError(f"episode_length must be an integer, got {cfg.episode_length!r}")
-    for name in ("normalize_obs", "checkpoint_buffer", "overlap_updates"):
+    for name in ("normalize_obs", "checkpoint_buffer"):
         if not isinstance(getattr(cfg, name, False), bool):
             raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size",

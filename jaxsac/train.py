@@ -154,14 +154,8 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
         buffer = ts.buffer.add(Transition(obs, action, step.reward, step.next_obs, step.terminated))
         stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats
         env_steps = ts.env_steps + num_envs
-        if cfg.overlap_updates:
-            # The updates see only what was stored before this step: no data flows from the
-            # physics into them, so the two can be scheduled side by side.
-            learning = (ts.env_steps >= cfg.learning_starts) & (ts.buffer.size >= cfg.batch_size)
-            agent, metrics = jax.lax.cond(learning, updates, no_updates, ts.agent, ts.buffer, ts.obs_stats, key_update)
-        else:
-            learning = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
-            agent, metrics = jax.lax.cond(learning, updates, no_updates, ts.agent, buffer, stats, key_update)
+        learning = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
+        agent, metrics = jax.lax.cond(learning, updates, no_updates, ts.agent, buffer, stats, key_update)
         ts = ts.replace(
             agent=agent,
             buffer=buffer,

@@ -72,7 +72,7 @@ def test_suite_stages_are_valid_benchmark_commands(capsys):
     assert len({run.name for run in runs}) == len(runs)  # no two runs write the same file
     assert suite.main(["all", "--dry-run", "--tag", "h100"]) == 0
     printed = capsys.readouterr().out
-    assert printed.count("== ") == len(runs) and "XLA_FLAGS=" in printed and "--overlap-updates" in printed
+    assert printed.count("== ") == len(runs) and "XLA_FLAGS=" in printed and "--update-unroll 8" in printed
 
 
 @pytest.mark.parametrize("argv", [["nope"], [], ["ab", "--timeout", "0"], ["ab", "--tag", "a/b"]])

@@ -1,6 +1,5 @@
 """The training loop: learning, seeds, compile count, time limits, donation, the Python API."""
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,53 +66,6 @@ def test_update_unroll_changes_the_program_not_the_result():
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
                      _params(rolled.state), _params(unrolled.state))
         assert int(unrolled.state.agent.step[0]) == int(rolled.state.agent.step[0]) > 0
-
-
-@flax.struct.dataclass
-class _Counted:
-    inner: jaxsac.envs.EnvState
-    t: jax.Array  # batched steps taken
-
-    @property
-    def obs(self):
-        return self.inner.obs
-
-
-class _NaNRewardAt:
-    """An env whose `at`-th batched step stores NaN rewards: shows which steps the updates read."""
-
-    def __init__(self, env, at: int):
-        self.env, self.at = env, at
-        self.observation_size, self.action_size, self.episode_length = env.observation_size, env.action_size, env.episode_length
-
-    def reset(self, key):
-        return _Counted(self.env.reset(key), jnp.zeros((), jnp.int32))
-
-    def step_batch(self, states, actions):
-        inner, step = self.env.step_batch(states.inner, actions)
-        t = states.t + 1
-        return _Counted(inner, t), step._replace(reward=jnp.where(t == self.at, jnp.nan, step.reward))
-
-    def advance_batch(self, states, actions):
-        inner, step = self.env.advance_batch(states.inner, actions)
-        return _Counted(inner, states.t + 1), step
-
-
-def test_overlap_updates_read_the_buffer_from_before_the_step():
-    # One chunk of 100 iterations of 4 envs; the last stores 4 NaN rewards among 400 transitions.
-    # Its 16 updates x 64 samples draw one of them almost surely (seeded: always the same) if
-    # they read the buffer after the step, and never if they read it from before.
-    cfg = TrainConfig(algo="v2", num_envs=4, total_steps=400, log_every=400, eval_every=400, eval_episodes=2,
-                      hidden_sizes=(16, 16), learning_starts=64, batch_size=64, updates_per_iteration=16,
-                      episode_length=50)
-    env = _NaNRewardAt(jaxsac.envs.make("Pendulum-v1", episode_length=50), at=100)
-    after = train(cfg, trainer=make_train(cfg, env=env))
-    before = train(cfg.replace(overlap_updates=True), trainer=make_train(cfg.replace(overlap_updates=True), env=env))
-    assert not all(np.isfinite(x).all() for x in jax.tree.leaves(_params(after.state)))
-    assert all(np.isfinite(x).all() for x in jax.tree.leaves(_params(before.state)))
-    # The first learning iteration waits one step for the buffer it reads: 16 fewer updates.
-    assert int(after.state.agent.step[0]) - int(before.state.agent.step[0]) == 16 > 0
-    assert np.isfinite(before.final_eval["eval_return_mean"][0])
 
 
 def test_evaluation_counts_each_episode_up_to_its_first_end():
@@ -232,7 +184,6 @@ def test_observation_normalization_tracks_the_data():
         ({"learning_starts": -1}, "learning_starts must be >= 0"),
         ({"updates_per_iteration": 0}, "updates_per_iteration must be > 0"),
         ({"update_unroll": 0}, "update_unroll must be > 0"),
-        ({"overlap_updates": 1}, "overlap_updates must be true or false"),
         ({"num_seeds": 1.5}, "num_seeds must be an integer"),
     ],
 )
