@@ -6,14 +6,16 @@
 
 Every run is its own process (XLA flags are read once per process), writes its JSON to
 benchmarks/results/<name>_<tag>.json, and is stopped after --timeout seconds if it runs
-longer (bench_train keeps the rows finished by then). The stages, in the order they answer
-the open questions:
+longer (bench_train keeps the rows finished by then). The stages:
 
 - profile: a jax.profiler trace of one training chunk, summarized (where the iteration goes).
 - ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,
   CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
   autotuning off, unroll 8.
-- seeds: the full run with 1 and with 32 agents vmapped, in one process.
+- seeds: the full run with 1 and with 32 agents vmapped, one process each.
+- divergence: the full run with 16 agents vmapped at the default temperature settings and at
+  Brax's (target entropy -|A|/2, temperature learning rate 3e-4, std at least 0.001): how
+  many seeds' critics diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side.
 - num_envs: the env alone and jaxsac at 128 to 4096 envs, 1M steps.
@@ -35,6 +37,7 @@ COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM
 CONCURRENT = COMMAND_BUFFERS + " --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000", "--eval-episodes", "16",
          "--parallel-compile"]
+DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "16", "--eval-episodes", "16", "--parallel-compile"]
 
 
 class Run(NamedTuple):
@@ -57,8 +60,13 @@ def stages() -> dict[str, list[Run]]:
             Run("ab_autotune0", "bench_train", SHORT, "--xla_gpu_autotune_level=0"),
             Run("ab_unroll8", "bench_train", [*SHORT, "--update-unroll", "8"]),
         ],
-        "seeds": [Run("train_halfcheetah_seeds_1_32", "bench_train",
-                      ["--impl", "jaxsac", "--num-seeds", "1", "32", "--parallel-compile"])],
+        "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
+                      ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile"]) for n in (1, 32)],
+        "divergence": [
+            Run("divergence_default_16seeds", "bench_train", DIVERGENCE),
+            Run("divergence_braxlike_16seeds", "bench_train",
+                [*DIVERGENCE, "--target-entropy", "-3", "--alpha-lr", "3e-4", "--log-std-min", "-6.9"]),
+        ],
         "update": [Run("update", "bench_update", [])],
         "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
