@@ -131,7 +131,9 @@ def profile_of(trace_dir: str, iterations: int) -> dict:
     """The trace's summary (device busy and idle time, top kernels), per loop iteration too."""
     from benchmarks.profile_summary import print_summary, summarize
 
-    summary = summarize(trace_dir, per_iteration=iterations)
+    # The top 1,000 event names per timeline (every kernel of a chunk): the JSON alone then
+    # splits the iteration into physics and learner kernels, without the (large) trace itself.
+    summary = summarize(trace_dir, top=1000, per_iteration=iterations)
     print_summary(summary)
     return summary
 

@@ -2,7 +2,7 @@
 
 Reads the newest `*.xplane.pb` under a trace directory and, for every device timeline (GPU
 stream) and the host threads, reports the busy time, the span from first to last event, the
-idle share of that span, and the events that took most time (kernels, memcpys) with counts.
+idle share of that span, the idle gaps over 10 us (the device waiting on the host), and the events that took most time (kernels, memcpys) with counts.
 A latency-bound program shows as a device that is idle for most of its span while the host
 launches many short kernels.
 
@@ -32,6 +32,22 @@ def _union_ns(intervals: list[tuple[int, int]]) -> int:
     return total
 
 
+def _gaps_ns(intervals: list[tuple[int, int]], threshold_ns: int) -> tuple[int, int]:
+    """(count, total length) of the idle gaps longer than `threshold_ns` between the union's pieces:
+    short gaps are kernel launch spacing, long ones the device waiting on the host."""
+    count = total = 0
+    end_max = None
+    for start, end in sorted(intervals):
+        if end_max is not None and start - end_max > threshold_ns:
+            count += 1
+            total += start - end_max
+        end_max = end if end_max is None else max(end_max, end)
+    return count, total
+
+
+LONG_GAP_NS = 10_000  # 10 us: several kernel launches' worth of device idle
+
+
 def newest_xplane(trace_dir: str) -> str:
     paths = glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True)
     if not paths:
@@ -39,8 +55,9 @@ def newest_xplane(trace_dir: str) -> str:
     return max(paths, key=os.path.getmtime)
 
 
-def summarize(trace_dir: str, top: int = 25, per_iteration: int | None = None) -> dict:
-    """Per timeline: events, busy and span (ms), idle share, the `top` events by total time.
+def summarize(trace_dir: str, top: int | None = 25, per_iteration: int | None = None) -> dict:
+    """Per timeline: events, busy and span (ms), idle share, long gaps, the `top` events by
+    total time (all of them if `top` is None).
     `per_iteration` divides the totals by that many loop iterations (e.g. a chunk's)."""
     from jax.profiler import ProfileData
 
@@ -68,10 +85,12 @@ def summarize(trace_dir: str, top: int = 25, per_iteration: int | None = None) -
                 continue
             span = max(e for _, e in intervals) - min(s for s, _ in intervals)
             busy = _union_ns(intervals)
+            long_gaps, long_gap_ns = _gaps_ns(intervals, LONG_GAP_NS)
             ranked = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:top]
             timelines.append({
                 "plane": plane.name, "line": line.name, "device": is_device, "events": len(intervals),
                 "busy_ms": busy / 1e6, "span_ms": span / 1e6, "idle_share": 1.0 - busy / span if span else 0.0,
+                "gaps_over_10us": long_gaps, "gaps_over_10us_ms": long_gap_ns / 1e6,
                 "top": [{"name": name[:160], "count": count, "total_ms": total / 1e6,
                          "mean_us": total / count / 1e3} for name, (count, total) in ranked],
             })
@@ -79,14 +98,13 @@ def summarize(trace_dir: str, top: int = 25, per_iteration: int | None = None) -
     out = {"xplane": path, "timelines": timelines,
            "device_events": sum(t["events"] for t in device),
            "device_busy_ms": sum(t["busy_ms"] for t in device),
-           "device_span_ms": max((t["span_ms"] for t in device), default=0.0)}
+           "device_span_ms": max((t["span_ms"] for t in device), default=0.0),
+           "device_gaps_over_10us": sum(t["gaps_over_10us"] for t in device),
+           "device_gaps_over_10us_ms": sum(t["gaps_over_10us_ms"] for t in device)}
     if per_iteration:
-        out["per_iteration"] = {
-            "iterations": per_iteration,
-            "device_events": out["device_events"] / per_iteration,
-            "device_busy_ms": out["device_busy_ms"] / per_iteration,
-            "device_span_ms": out["device_span_ms"] / per_iteration,
-        }
+        out["per_iteration"] = {"iterations": per_iteration, **{
+            key: out[key] / per_iteration for key in
+            ("device_events", "device_busy_ms", "device_span_ms", "device_gaps_over_10us", "device_gaps_over_10us_ms")}}
     return out
 
 
@@ -97,12 +115,14 @@ def print_summary(summary: dict, top: int = 12) -> None:
     if "per_iteration" in summary:
         it = summary["per_iteration"]
         print(f"per iteration ({it['iterations']}): {it['device_events']:.0f} device events, "
-              f"busy {it['device_busy_ms']:.3f} ms, span {it['device_span_ms']:.3f} ms")
+              f"busy {it['device_busy_ms']:.3f} ms, span {it['device_span_ms']:.3f} ms, "
+              f"{it['device_gaps_over_10us']:.1f} gaps over 10 us ({it['device_gaps_over_10us_ms']:.3f} ms)")
     for t in summary["timelines"]:
         if not t["device"] and t["busy_ms"] < 0.01 * summary["device_span_ms"]:
             continue
         print(f"{t['plane']} | {t['line']}: {t['events']} events, busy {t['busy_ms']:.1f} ms, "
-              f"span {t['span_ms']:.1f} ms, idle {100 * t['idle_share']:.0f}%")
+              f"span {t['span_ms']:.1f} ms, idle {100 * t['idle_share']:.0f}%, "
+              f"{t['gaps_over_10us']} gaps over 10 us ({t['gaps_over_10us_ms']:.1f} ms)")
         for e in t["top"][:top]:
             print(f"    {e['total_ms']:9.2f} ms {e['count']:8d} x {e['mean_us']:8.2f} us  {e['name'][:90]}")
 
@@ -110,12 +130,12 @@ def print_summary(summary: dict, top: int = 12) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("trace_dir", help="directory a jax.profiler trace was written to")
-    p.add_argument("--top", type=int, default=25, help="events kept per timeline")
+    p.add_argument("--top", type=int, default=25, help="events kept per timeline (0: all)")
     p.add_argument("--iterations", type=int, default=None, help="divide totals by this many loop iterations")
     p.add_argument("--out", default=None, help="JSON file for the summary")
     args = p.parse_args(argv)
     try:
-        summary = summarize(args.trace_dir, args.top, args.iterations)
+        summary = summarize(args.trace_dir, args.top or None, args.iterations)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -13,6 +13,14 @@ def test_union_of_intervals_counts_overlaps_once():
     assert profile_summary._union_ns([]) == 0
 
 
+def test_long_gaps_are_counted_between_the_union_pieces():
+    # pieces [0, 15) and [20, 30) and [60, 70): gaps of 5 and 30; (21, 22) sits inside a piece
+    intervals = [(0, 10), (5, 15), (20, 30), (21, 22), (60, 70)]
+    assert profile_summary._gaps_ns(intervals, 10) == (1, 30)
+    assert profile_summary._gaps_ns(intervals, 4) == (2, 35)
+    assert profile_summary._gaps_ns([], 10) == (0, 0)
+
+
 def test_bench_update_rows_and_torch_ratio(tmp_path):
     out = tmp_path / "update.json"
     assert bench_update.main(["--algos", "v2", "--batches", "32", "--seeds", "1", "2", "--hidden", "16", "16",
@@ -43,6 +51,7 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     assert 0 < sum(row["program_compile_s"].values()) <= row["compile_s"] + 1e-6  # compiled one after another
     profile = row["profile"]
     assert profile["per_iteration"]["iterations"] == 250
+    assert profile["per_iteration"]["device_gaps_over_10us"] >= 0
     assert any(t["events"] > 0 and t["top"] for t in profile["timelines"])
 
 
