@@ -177,6 +177,10 @@ def run_brax(args, seed: int) -> dict:
         "without_compile_s": total_s - compile_est if compile_est is not None else None,
         "eval_return_mean": float(metrics["eval/episode_reward"]),
         "epoch_training_s": epochs,
+        # Seconds from the start of train() to each progress call (one per evaluation), and the
+        # part of the wall-clock outside the training epochs (evaluations, their compile, setup).
+        "progress_s": [t - t0 for t, _, _ in stamps],
+        "outside_training_s": total_s - sum(epochs) if epochs else None,
         "curve": [{"env_steps": step, "eval_return": m["eval/episode_reward"]}
                   for _, step, m in stamps if "eval/episode_reward" in m],
         "env_steps_per_s": float(metrics.get("training/sps", np.nan)),

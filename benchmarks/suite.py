@@ -17,7 +17,8 @@ longer (bench_train keeps the rows finished by then). The stages:
   Brax's (target entropy -|A|/2, temperature learning rate 3e-4, std at least 0.001): how
   many seeds' critics diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
-- side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side.
+- side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
+  evaluating once at the end (Brax's default five evaluations are work jaxsac's run skips).
 - num_envs: the env alone and jaxsac at 128 to 4096 envs, 1M steps.
 - seed_sweep: jaxsac with 1, 8, 32 and 64 agents, full run.
 """
@@ -72,7 +73,7 @@ def stages() -> dict[str, list[Run]]:
         "update": [Run("update", "bench_update", [])],
         "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
-                      "--parallel-compile"])],
+                      "--brax-evals", "1", "--parallel-compile"])],
         "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
                          ["--impl", "floor", "jaxsac", "--num-envs", "128", "512", "2048", "4096", "--parallel-compile"])],
         "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train",

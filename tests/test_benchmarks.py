@@ -33,6 +33,20 @@ def test_bench_update_rows_and_torch_ratio(tmp_path):
     assert [r["impl"] for r in rows if r["impl"] != "jaxsac"] == ["torch-eager"]
 
 
+def test_bench_train_runs_brax_sac_and_times_what_lies_outside_its_epochs(tmp_path):
+    out = tmp_path / "brax.json"
+    assert bench_train.main(["--impl", "brax", "--env", "inverted_pendulum", "--total-steps", "2048",
+                             "--num-envs", "8", "--batch-size", "32", "--updates-per-iteration", "1",
+                             "--learning-starts", "256", "--buffer-size", "4096", "--eval-episodes", "2",
+                             "--brax-evals", "3", "--out", str(out)]) == 0
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["impl"] == "brax" and row["env_steps"] == 2048
+    assert len(row["progress_s"]) == 3 == len(row["curve"])  # one progress call per evaluation
+    assert row["progress_s"] == sorted(row["progress_s"]) and row["progress_s"][-1] <= row["total_s"]
+    assert 0 < row["outside_training_s"] < row["total_s"]
+    assert all(r == r for r in (c["eval_return"] for c in row["curve"]))  # finite, not NaN
+
+
 def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     out = tmp_path / "train.json"
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "4",
