@@ -3,6 +3,7 @@ timings belong to benchmarks/, not to tests), and write what their results files
 
 import json
 
+import jax
 import pytest
 
 from benchmarks import bench_train, bench_update, profile_summary
@@ -112,3 +113,36 @@ def test_suite_stops_a_run_past_its_timeout_and_says_so(capsys):
 
     assert suite.main(["profile", "--timeout", "2", "--tag", "test-timeout"]) == 1
     assert "failed: profile_halfcheetah (timeout)" in capsys.readouterr().err
+
+
+def test_bench_compile_times_each_program_with_the_real_and_a_stub_reset(tmp_path):
+    from benchmarks import bench_compile
+
+    out = tmp_path / "compile.json"
+    assert bench_compile.main(["--env", "pendulum", "--backend", "none", "--total-steps", "2000", "--num-envs", "4",
+                               "--batch-size", "32", "--updates-per-iteration", "2", "--buffer-size", "2000",
+                               "--learning-starts", "100", "--eval-episodes", "2", "--chunk-steps", "200",
+                               "--repeats", "1", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["reset"] for r in rows] == ["real", "stub"]
+    for r in rows:
+        assert r["init_s"] > 0 and r["chunk_s"] > 0 and r["eval_s"] > 0
+        assert abs(r["sum_s"] - (r["init_s"] + r["chunk_s"] + r["eval_s"])) < 1e-9
+
+
+def test_bench_compile_stub_reset_keeps_the_real_shapes():
+    from benchmarks import bench_compile
+    from jaxsac import envs
+
+    raw = envs.make("pendulum", episode_length=200).raw
+    key = jax.random.key(0)
+    real = jax.eval_shape(raw.reset, key)
+    stub = bench_compile.stub_reset(raw)(key)
+    assert jax.tree.map(lambda s: (s.shape, s.dtype), real) == jax.tree.map(lambda x: (x.shape, x.dtype), stub)
+
+
+def test_bench_compile_refuses_bad_input_in_one_line(capsys):
+    from benchmarks import bench_compile
+
+    assert bench_compile.main(["--repeats", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --repeats must be >= 1, got 0"

@@ -1,0 +1,113 @@
+"""Compile time of the training run's three programs, and how much of it is the env's reset.
+
+    python benchmarks/bench_compile.py --out benchmarks/results/compile_reset_cpu.json
+
+Builds the halfcheetah run of bench_train.py (same defaults) and compiles its init, chunk and
+evaluation programs one after another, once with the env's real reset and once with a stub
+reset that returns a state of the same shapes without computing it (so the programs differ
+only in the reset's code). The stub's programs are compiled, never run. Alternating variants
+over --repeats rounds; with a persistent compilation cache set the numbers are cache reads
+(the JSON's environment says so).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
+
+from benchmarks import bench_train  # noqa: E402
+from benchmarks.common import environment, markdown_table, write_json  # noqa: E402
+from jaxsac import envs  # noqa: E402
+from jaxsac.config import ConfigError, TrainConfig  # noqa: E402
+from jaxsac.train import make_train  # noqa: E402
+
+
+def stub_reset(raw):
+    """A reset with the real one's output shapes and no physics: leaves filled from the key."""
+    real = raw.reset
+
+    def reset(key):
+        shapes = jax.eval_shape(real, key)
+        fill = jax.random.uniform(key, ())
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype) + fill.astype(s.dtype), shapes)
+
+    return reset
+
+
+def compile_programs(args, reset: str) -> dict:
+    cfg = TrainConfig(
+        algo="v2", env=args.env, backend=args.backend, episode_length=1000, num_seeds=args.num_seeds, seed=0,
+        total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
+        buffer_size=args.buffer_size, learning_starts=args.learning_starts,
+        updates_per_iteration=args.updates_per_iteration, normalize_obs=True, gamma=0.99,
+        log_every=args.chunk_steps, eval_every=args.total_steps, eval_episodes=args.eval_episodes,
+    )
+    env = envs.make(cfg.env, backend=cfg.backend, episode_length=cfg.episode_length)
+    if reset == "stub":
+        env.raw.reset = stub_reset(env.raw)  # this instance only
+    trainer = make_train(cfg, env=env)
+    keys = trainer.seed_keys()
+    state_shape = jax.eval_shape(trainer.init_seeds, keys)
+    row = {"reset": reset}
+    for name, job in (("init", lambda: trainer.init_seeds.lower(keys).compile()),
+                      ("chunk", lambda: trainer.run_chunk_seeds.lower(state_shape).compile()),
+                      ("eval", lambda: trainer.evaluate_seeds.lower(state_shape).compile())):
+        t = time.perf_counter()
+        job()
+        row[f"{name}_s"] = time.perf_counter() - t
+    row["sum_s"] = row["init_s"] + row["chunk_s"] + row["eval_s"]
+    return row
+
+
+def parser() -> argparse.ArgumentParser:
+    train = bench_train.parser().parse_args([])  # the same run as bench_train.py's defaults
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default=train.env)
+    p.add_argument("--backend", default=train.backend, help="Brax physics backend; 'none' for envs without one")
+    p.add_argument("--total-steps", type=int, default=train.total_steps)
+    p.add_argument("--num-envs", type=int, default=train.num_envs[0])
+    p.add_argument("--num-seeds", type=int, default=1)
+    p.add_argument("--batch-size", type=int, default=train.batch_size)
+    p.add_argument("--updates-per-iteration", type=int, default=train.updates_per_iteration)
+    p.add_argument("--buffer-size", type=int, default=train.buffer_size)
+    p.add_argument("--learning-starts", type=int, default=train.learning_starts)
+    p.add_argument("--eval-episodes", type=int, default=train.eval_episodes)
+    p.add_argument("--chunk-steps", type=int, default=train.chunk_steps)
+    p.add_argument("--reset", nargs="+", default=["real", "stub"], choices=["real", "stub"])
+    p.add_argument("--repeats", type=int, default=2, help="rounds over the --reset variants")
+    p.add_argument("--out", default=None)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    if args.backend == "none":
+        args.backend = None
+    if args.repeats < 1:
+        print(f"error: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
+        return 2
+    env_info = environment()
+    rows = []
+    try:
+        for repeat in range(args.repeats):
+            for reset in args.reset:
+                rows.append({"repeat": repeat, **compile_programs(args, reset)})
+                print(rows[-1], flush=True)
+    except (ConfigError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    table = markdown_table(rows, ["repeat", "reset", "init_s", "chunk_s", "eval_s", "sum_s"])
+    write_json(args.out, {"benchmark": "compile", "environment": env_info, "args": vars(args), "rows": rows,
+                          "table": table})
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
