@@ -144,6 +144,13 @@ class TrainConfig(SACConfig):
     results are the same, only the program's shape and speed change)."""
     normalize_obs: bool = False
     """Normalize observations by running mean and variance (the buffer keeps raw ones)."""
+    pooled_resets: bool = False
+    """Restart finished envs from initial states drawn before each chunk by a separate
+    program, instead of a reset computed inside the chunk, so the chunk compiles without the
+    env's reset (a third of halfcheetah's chunk compile). Each env gets one new initial state
+    per chunk: with episodes longer than a chunk every episode starts fresh, as without it;
+    an env that ends a second episode within one chunk restarts from that same state
+    (counted in the metric repeated_starts). Single and multi-seed runs only."""
     eval_every: int = 5_000
     """Deterministic evaluation every this many env steps (at the end of a chunk)."""
     eval_episodes: int = 10
@@ -172,7 +179,7 @@ def validate_train(cfg: TrainConfig) -> None:
         raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
     if cfg.episode_length is not None and (isinstance(cfg.episode_length, bool) or not isinstance(cfg.episode_length, int)):
         raise ConfigError(f"episode_length must be an integer, got {cfg.episode_length!r}")
-    for name in ("normalize_obs", "checkpoint_buffer"):
+    for name in ("normalize_obs", "pooled_resets", "checkpoint_buffer"):
         if not isinstance(getattr(cfg, name, False), bool):
             raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size",

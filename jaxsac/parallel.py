@@ -209,12 +209,18 @@ class Population(NamedTuple):
         return self.mesh.shape[self.axis]
 
 
+def _check_no_pooled_resets(cfg: TrainConfig, what: str) -> None:
+    if cfg.pooled_resets:
+        raise ConfigError(f"pooled_resets is supported in single and multi-seed runs, not in {what}")
+
+
 def make_population(trainer: Trainer, mesh: Optional[Mesh] = None, axis: str = POP_AXIS) -> Population:
     """Compile `trainer`'s init / run_chunk / evaluate for a population sharded over `axis`.
 
     The population size is whatever leading size the inputs have; it must be a multiple of the
     axis' device count (`padded_size`). The chunk donates its state like `run_chunk_seeds`.
     """
+    _check_no_pooled_resets(trainer.config, "sweeps (populations)")
     mesh = mesh if mesh is not None else make_mesh(axis=axis)
     sharding = leading_axis_sharding(mesh, axis)
 
@@ -326,6 +332,7 @@ def make_data_parallel(
 
     On a 1-device mesh it computes the same run as `jaxsac.train.train(cfg)`.
     """
+    _check_no_pooled_resets(cfg, "data-parallel runs")
     mesh = mesh if mesh is not None else make_mesh(axis=axis)
     d = mesh.shape[axis]
     local = replica_config(cfg, d)

@@ -29,6 +29,15 @@ from jaxsac.types import PRNGKey, Transition
 
 
 @flax.struct.dataclass
+class ResetPool:
+    """Initial states for one agent's envs, drawn between chunks (`TrainConfig.pooled_resets`)."""
+
+    starts: EnvState  # batched over num_envs, each made by env.reset
+    used: jax.Array  # [num_envs] float32: 1 once that env restarted from its entry this chunk
+    key: PRNGKey  # draws the next pool
+
+
+@flax.struct.dataclass
 class TrainState:
     """Everything one agent's run carries between chunks (a pytree; vmapped over seeds)."""
 
@@ -40,6 +49,7 @@ class TrainState:
     eval_key: PRNGKey  # evaluation only, so evaluating never changes training
     env_steps: jax.Array  # int32, summed over the agent's envs
     iteration: jax.Array  # int32
+    reset_pool: Optional[ResetPool] = None  # only with pooled_resets
 
 
 class Trainer(NamedTuple):
@@ -55,6 +65,9 @@ class Trainer(NamedTuple):
     init_seeds: Callable[[jax.Array], TrainState]
     run_chunk_seeds: Callable[[TrainState], tuple[TrainState, dict]]
     evaluate_seeds: Callable[[TrainState], dict]
+    # With pooled_resets: draws the envs' next initial states; run it before every chunk.
+    refresh: Optional[Callable[[TrainState], TrainState]] = None
+    refresh_seeds: Optional[Callable[[TrainState], TrainState]] = None
 
     @property
     def steps_per_chunk(self) -> int:
@@ -107,16 +120,32 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
 
     def init(key: PRNGKey) -> TrainState:
         key_agent, key_env, key_eval, key = jax.random.split(key, 4)
+        env_state = jax.vmap(env.reset)(jax.random.split(key_env, num_envs))
+        reset_pool = None
+        if cfg.pooled_resets:
+            # Until the first refresh, an env restarts from its own first state (a copy: a
+            # donated state must not hold one buffer twice). The pool's key comes off the eval
+            # key, which evaluation folds with the env-step count (always below 2**31 - 1), so
+            # the training stream stays that of a run without the pool.
+            reset_pool = ResetPool(starts=jax.tree.map(jnp.copy, env_state), used=jnp.zeros((num_envs,), jnp.float32),
+                                   key=jax.random.fold_in(key_eval, 2**31 - 1))
         return TrainState(
             agent=algo.init(key_agent),
             buffer=ReplayBuffer.create(capacity, example, batch_size=cfg.batch_size, num_envs=num_envs),
-            env_state=jax.vmap(env.reset)(jax.random.split(key_env, num_envs)),
+            env_state=env_state,
             obs_stats=RunningStats.create(env.observation_size),
             key=key,
             eval_key=key_eval,
             env_steps=jnp.zeros((), jnp.int32),
             iteration=jnp.zeros((), jnp.int32),
+            reset_pool=reset_pool,
         )
+
+    def refresh(ts: TrainState) -> TrainState:
+        """New initial states for every env (its own program: the chunk then holds no reset)."""
+        key, key_starts = jax.random.split(ts.reset_pool.key)
+        starts = jax.vmap(env.reset)(jax.random.split(key_starts, num_envs))
+        return ts.replace(reset_pool=ResetPool(starts=starts, used=jnp.zeros((num_envs,), jnp.float32), key=key))
 
     metric_shapes = jax.eval_shape(
         lambda s, b, k: shape_algo.update_fn(s, b, k)[1],
@@ -149,7 +178,14 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
         policy_action = algo.act(ts.agent.policy_params, normalize(ts.obs_stats, obs), key_act)
         random_action = jax.random.uniform(key_random, (num_envs, action_size), jnp.float32, -1.0, 1.0)
         action = jnp.where(ts.env_steps < cfg.learning_starts, random_action, policy_action)
-        env_state, step = env.step_batch(ts.env_state, action)
+        pool = ts.reset_pool
+        if pool is None:
+            env_state, step = env.step_batch(ts.env_state, action)
+            repeated = jnp.zeros((), jnp.float32)
+        else:
+            env_state, step = env.step_batch_from(ts.env_state, action, pool.starts)
+            repeated = jnp.sum(step.done * pool.used)
+            pool = pool.replace(used=jnp.maximum(pool.used, step.done))
         # Truncated transitions keep terminated = 0 and their true next_obs: they bootstrap.
         buffer = ts.buffer.add(Transition(obs, action, step.reward, step.next_obs, step.terminated))
         stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats
@@ -164,8 +200,10 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
             key=key,
             env_steps=env_steps,
             iteration=ts.iteration + 1,
+            reset_pool=pool,
         )
         out = {
+            "repeated_starts": repeated,
             "metrics": metrics,
             "learning": learning.astype(jnp.float32),
             "episodes": jnp.sum(step.done),
@@ -188,6 +226,8 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
             episode_return=jnp.where(episodes > 0, jnp.sum(out["return_sum"]) / jnp.maximum(episodes, 1.0), jnp.nan),
             episode_length=jnp.where(episodes > 0, jnp.sum(out["length_sum"]) / jnp.maximum(episodes, 1.0), jnp.nan),
         )
+        if cfg.pooled_resets:
+            metrics["repeated_starts"] = jnp.sum(out["repeated_starts"])
         return ts, metrics
 
     def act(agent: SACState, stats: RunningStats, obs: jax.Array, key=None, deterministic: bool = True):
@@ -226,6 +266,8 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
         init_seeds=jax.jit(jax.vmap(init)),
         run_chunk_seeds=jax.jit(_over_seeds(run_chunk, cfg.num_seeds), donate_argnums=0),
         evaluate_seeds=jax.jit(_over_seeds(evaluate, cfg.num_seeds)),
+        refresh=refresh if cfg.pooled_resets else None,
+        refresh_seeds=jax.jit(_over_seeds(refresh, cfg.num_seeds), donate_argnums=0) if cfg.pooled_resets else None,
     )
 
 
@@ -281,6 +323,7 @@ def run_chunks(
     eval_every: int,
     to_row: Callable[[Any], dict],
     eval_to_row: Optional[Callable[[Any], dict]] = None,
+    refresh: Optional[Callable] = None,
 ) -> Iterator[tuple[Any, dict]]:
     """The host side of every training loop (single runs, populations, data parallel): run the
     compiled chunk until `total_steps` env steps, evaluating whenever a multiple of
@@ -290,10 +333,13 @@ def run_chunks(
     `env_steps` first along every axis), plus `eval_to_row(evaluate(state))` (default
     `to_row`) when an evaluation ran, plus `wall_time` since the first chunk started. Read the state before asking for the next
     chunk: it donates its buffers. `done` is the env-step count the state starts at.
+    `refresh(state)` (pooled resets) runs before every chunk.
     """
     start = time.perf_counter()
     last_bucket = done // eval_every
     while done < total_steps:
+        if refresh is not None:
+            state = refresh(state)
         state, metrics = run_chunk(state)
         row = to_row(metrics)
         done = int(np.asarray(row["env_steps"]).reshape(-1)[0])
@@ -330,7 +376,8 @@ def train(
     stopped = False
     done_steps = int(np.asarray(jax.device_get(state.env_steps)).reshape(-1)[0])
     for state, row in run_chunks(state, trainer.run_chunk_seeds, trainer.evaluate_seeds, done=done_steps,
-                                 total_steps=trainer.total_steps, eval_every=config.eval_every, to_row=_to_host):
+                                 total_steps=trainer.total_steps, eval_every=config.eval_every, to_row=_to_host,
+                                 refresh=trainer.refresh_seeds):
         history.append(row)
         if callback is not None:
             callback(row)

@@ -89,6 +89,9 @@ class AutoResetEnv:
 
     def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:
         reset_inner, reset_obs = self.raw.reset(reset_key)
+        return self._restart_where_done(stepped, done, reset_inner, reset_obs)
+
+    def _restart_where_done(self, stepped: EnvState, done: jax.Array, reset_inner, reset_obs) -> EnvState:
         is_done = done > 0
 
         def select(fresh, old):
@@ -110,6 +113,19 @@ class AutoResetEnv:
         holds no reset, which makes it a good deal faster to compile."""
         stepped, result, _ = jax.vmap(self._advance)(states, actions)
         return stepped, result
+
+    def step_batch_from(self, states: EnvState, actions: jax.Array, starts: EnvState) -> tuple[EnvState, StepResult]:
+        """`step_batch`, but an env whose episode ended restarts from its entry of `starts` (a
+        batch of states made by `reset`) instead of a reset computed here: the program holds
+        no reset, which is a large share of its compile time for Brax's physics. Whoever
+        calls it supplies fresh `starts` as often as episodes should start from new states."""
+        stepped, result, _ = jax.vmap(self._advance)(states, actions)
+        states = jax.lax.cond(
+            jnp.any(result.done > 0),
+            lambda: jax.vmap(self._restart_where_done)(stepped, result.done, starts.inner, starts.obs),
+            lambda: stepped,
+        )
+        return states, result
 
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         stepped, result, reset_key = self._advance(state, action)
