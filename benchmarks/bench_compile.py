@@ -3,9 +3,10 @@
     python benchmarks/bench_compile.py --out benchmarks/results/compile_reset_cpu.json
 
 Builds the halfcheetah run of bench_train.py (same defaults) and compiles its init, chunk and
-evaluation programs one after another, once with the env's real reset and once with a stub
-reset that returns a state of the same shapes without computing it (so the programs differ
-only in the reset's code). The stub's programs are compiled, never run. Alternating variants
+evaluation programs one after another: with the env's real reset ("real"); with a stub reset
+that returns a state of the same shapes without computing it, so the programs differ only in
+the reset's code ("stub"; compiled, never run); and with `pooled_resets` ("pooled"), where
+the chunk restarts finished envs from states a fourth program (refresh) draws between chunks. Alternating variants
 over --repeats rounds; with a persistent compilation cache set the numbers are cache reads
 (the JSON's environment says so).
 """
@@ -47,6 +48,7 @@ def compile_programs(args, reset: str) -> dict:
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
         updates_per_iteration=args.updates_per_iteration, normalize_obs=True, gamma=0.99,
         log_every=args.chunk_steps, eval_every=args.total_steps, eval_episodes=args.eval_episodes,
+        pooled_resets=reset == "pooled",
     )
     env = envs.make(cfg.env, backend=cfg.backend, episode_length=cfg.episode_length)
     if reset == "stub":
@@ -54,14 +56,17 @@ def compile_programs(args, reset: str) -> dict:
     trainer = make_train(cfg, env=env)
     keys = trainer.seed_keys()
     state_shape = jax.eval_shape(trainer.init_seeds, keys)
+    programs = {"init": lambda: trainer.init_seeds.lower(keys).compile(),
+                "chunk": lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
+                "eval": lambda: trainer.evaluate_seeds.lower(state_shape).compile()}
+    if trainer.refresh_seeds is not None:
+        programs["refresh"] = lambda: trainer.refresh_seeds.lower(state_shape).compile()
     row = {"reset": reset}
-    for name, job in (("init", lambda: trainer.init_seeds.lower(keys).compile()),
-                      ("chunk", lambda: trainer.run_chunk_seeds.lower(state_shape).compile()),
-                      ("eval", lambda: trainer.evaluate_seeds.lower(state_shape).compile())):
+    for name, job in programs.items():
         t = time.perf_counter()
         job()
         row[f"{name}_s"] = time.perf_counter() - t
-    row["sum_s"] = row["init_s"] + row["chunk_s"] + row["eval_s"]
+    row["sum_s"] = sum(row[f"{name}_s"] for name in programs)
     return row
 
 
@@ -79,7 +84,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--learning-starts", type=int, default=train.learning_starts)
     p.add_argument("--eval-episodes", type=int, default=train.eval_episodes)
     p.add_argument("--chunk-steps", type=int, default=train.chunk_steps)
-    p.add_argument("--reset", nargs="+", default=["real", "stub"], choices=["real", "stub"])
+    p.add_argument("--reset", nargs="+", default=["real", "stub", "pooled"], choices=["real", "stub", "pooled"])
     p.add_argument("--repeats", type=int, default=2, help="rounds over the --reset variants")
     p.add_argument("--out", default=None)
     return p
@@ -102,7 +107,7 @@ def main(argv=None) -> int:
     except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    table = markdown_table(rows, ["repeat", "reset", "init_s", "chunk_s", "eval_s", "sum_s"])
+    table = markdown_table(rows, ["repeat", "reset", "init_s", "chunk_s", "eval_s", "refresh_s", "sum_s"])
     write_json(args.out, {"benchmark": "compile", "environment": env_info, "args": vars(args), "rows": rows,
                           "table": table})
     print(table)

@@ -63,7 +63,7 @@ def run_jaxsac(args, seeds: int) -> dict:
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
         updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll, normalize_obs=True, gamma=0.99,
         policy_lr=lr, q_lr=lr, alpha_lr=lr if args.alpha_lr is None else args.alpha_lr,
-        target_entropy=args.target_entropy, log_std_min=args.log_std_min,
+        target_entropy=args.target_entropy, log_std_min=args.log_std_min, pooled_resets=args.pooled_resets,
         log_every=args.chunk_steps, eval_every=args.total_steps,
         eval_episodes=args.eval_episodes,
     )
@@ -75,6 +75,8 @@ def run_jaxsac(args, seeds: int) -> dict:
     programs = {"init": lambda: trainer.init_seeds.lower(keys).compile(),
                 "chunk": lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
                 "eval": lambda: trainer.evaluate_seeds.lower(state_shape).compile()}
+    if trainer.refresh_seeds is not None:
+        programs["refresh"] = lambda: trainer.refresh_seeds.lower(state_shape).compile()
 
     def timed(job):
         t = time.perf_counter()
@@ -85,7 +87,8 @@ def run_jaxsac(args, seeds: int) -> dict:
             compiled = list(pool.map(timed, programs.values()))
     else:
         compiled = [timed(job) for job in programs.values()]
-    (init, _), (run_chunk, _), (evaluate, _) = compiled
+    init, run_chunk, evaluate = (job for job, _ in compiled[:3])
+    refresh = compiled[3][0] if len(compiled) > 3 else None
     # Each program's own compile time (overlapping ones when compiled in threads).
     program_compile_s = {name: seconds for name, (_, seconds) in zip(programs, compiled)}
     compile_s = time.perf_counter() - tc
@@ -97,12 +100,15 @@ def run_jaxsac(args, seeds: int) -> dict:
     for i in range(trainer.num_chunks):
         t = time.perf_counter()
         with jax.profiler.trace(args.profile) if i == profiled else contextlib.nullcontext():
+            if refresh is not None:
+                state = refresh(state)  # the next initial states, drawn between chunks
             state, metrics = run_chunk(state)
             jax.block_until_ready(metrics)
         chunk_times.append(time.perf_counter() - t)
         # A few scalars per chunk, so a run that does not learn shows where it went wrong.
         curve.append({k: np.asarray(metrics[k]).tolist() for k in
-                      ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy") if k in metrics})
+                      ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy", "repeated_starts")
+                      if k in metrics})
         print("chunk", {k: np.round(np.mean(v), 4).item() for k, v in curve[-1].items()},
               f"{chunk_times[-1]:.1f}s", flush=True)
     t = time.perf_counter()
@@ -113,7 +119,8 @@ def run_jaxsac(args, seeds: int) -> dict:
     buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
     ideal = buffer_ideal_bytes(state)
     return {
-        "impl": "jaxsac", "seeds": seeds, "parallel_compile": args.parallel_compile, "env_steps": trainer.total_steps, "total_s": total_s,
+        "impl": "jaxsac", "seeds": seeds, "parallel_compile": args.parallel_compile, "pooled_resets": args.pooled_resets,
+        "env_steps": trainer.total_steps, "total_s": total_s,
         "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times), "eval_s": eval_s,
         "without_compile_s": total_s - compile_s,
         "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
@@ -252,6 +259,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default --lr")
     p.add_argument("--log-std-min", type=float, default=-20.0, help="jaxsac: lower log-std clamp")
     p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
+    p.add_argument("--pooled-resets", action="store_true",
+                   help="jaxsac: restart finished envs from states drawn between chunks (no reset in the chunk)")
     # On NVIDIA GPUs XLA may run float32 matmuls in TF32 by default; the CPU runs them in full
     # float32. "highest" forces full float32 for both implementations of the run.
     p.add_argument("--matmul-precision", default=None, choices=["default", "high", "highest"],

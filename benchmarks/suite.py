@@ -11,7 +11,8 @@ longer (bench_train keeps the rows finished by then). The stages:
 - profile: a jax.profiler trace of one training chunk, summarized (where the iteration goes).
 - ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,
   CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
-  autotuning off, unroll 8, the programs compiled one after another instead of in threads.
+  autotuning off, unroll 8, pooled resets, the programs compiled one after another instead of
+  in threads.
 - seeds: the full run with 1 and with 32 agents vmapped, one process each.
 - divergence: the full run with 16 agents vmapped at the default temperature settings and at
   Brax's (target entropy -|A|/2, temperature learning rate 3e-4, std at least 0.001): how
@@ -60,6 +61,8 @@ def stages() -> dict[str, list[Run]]:
             Run("ab_concurrent", "bench_train", SHORT, CONCURRENT),
             Run("ab_autotune0", "bench_train", SHORT, "--xla_gpu_autotune_level=0"),
             Run("ab_unroll8", "bench_train", [*SHORT, "--update-unroll", "8"]),
+            # Finished envs restart from states drawn between chunks: no reset in the chunk.
+            Run("ab_pooled_resets", "bench_train", [*SHORT, "--pooled-resets"]),
             # The three programs compiled one after another, as `jaxsac train` does.
             Run("ab_sequential_compile", "bench_train", [a for a in SHORT if a != "--parallel-compile"]),
         ],

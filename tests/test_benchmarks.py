@@ -70,6 +70,19 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     assert any(t["events"] > 0 and t["top"] for t in profile["timelines"])
 
 
+def test_bench_train_with_pooled_resets_compiles_and_runs_the_refresh_program(tmp_path):
+    out = tmp_path / "train.json"
+    assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "2",
+                             "--total-steps", "200", "--chunk-steps", "100", "--learning-starts", "50",
+                             "--batch-size", "16", "--buffer-size", "200", "--updates-per-iteration", "1",
+                             "--eval-episodes", "2", "--pooled-resets", "--parallel-compile", "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["pooled_resets"] is True
+    assert set(row["program_compile_s"]) == {"init", "chunk", "eval", "refresh"}
+    # bench_train's episodes last 1,000 steps: none ends in these 100 per env, nothing repeats.
+    assert [c["repeated_starts"] for c in row["curve"]] == [[0.0], [0.0]]  # per seed
+
+
 def test_bad_benchmark_input_is_one_line(capsys):
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none",
                              "--num-envs", "0"]) == 2
@@ -124,10 +137,11 @@ def test_bench_compile_times_each_program_with_the_real_and_a_stub_reset(tmp_pat
                                "--learning-starts", "100", "--eval-episodes", "2", "--chunk-steps", "200",
                                "--repeats", "1", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
-    assert [r["reset"] for r in rows] == ["real", "stub"]
+    assert [r["reset"] for r in rows] == ["real", "stub", "pooled"]
     for r in rows:
         assert r["init_s"] > 0 and r["chunk_s"] > 0 and r["eval_s"] > 0
-        assert abs(r["sum_s"] - (r["init_s"] + r["chunk_s"] + r["eval_s"])) < 1e-9
+        assert abs(r["sum_s"] - (r["init_s"] + r["chunk_s"] + r["eval_s"] + r.get("refresh_s", 0.0))) < 1e-9
+    assert "refresh_s" in rows[2] and "refresh_s" not in rows[0]  # only the pooled run has a refresh program
 
 
 def test_bench_compile_stub_reset_keeps_the_real_shapes():
