@@ -25,7 +25,7 @@ sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 from benchmarks import bench_train  # noqa: E402
 from benchmarks.common import environment, markdown_table, write_json  # noqa: E402
 from jaxsac import envs  # noqa: E402
-from jaxsac.config import ConfigError, TrainConfig  # noqa: E402
+from jaxsac.config import ConfigError  # noqa: E402
 from jaxsac.train import make_train  # noqa: E402
 
 
@@ -42,25 +42,14 @@ def stub_reset(raw):
 
 
 def compile_programs(args, reset: str) -> dict:
-    cfg = TrainConfig(
-        algo="v2", env=args.env, backend=args.backend, episode_length=1000, num_seeds=args.num_seeds, seed=0,
-        total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
-        buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-        updates_per_iteration=args.updates_per_iteration, normalize_obs=True, gamma=0.99,
-        log_every=args.chunk_steps, eval_every=args.total_steps, eval_episodes=args.eval_episodes,
-        pooled_resets=reset == "pooled",
-    )
+    one = argparse.Namespace(**{**vars(args), "num_envs": args.num_envs[0]})
+    cfg = bench_train.jaxsac_config(one, seeds=args.num_seeds[0])
+    cfg = cfg.replace(pooled_resets=cfg.pooled_resets or reset == "pooled")
     env = envs.make(cfg.env, backend=cfg.backend, episode_length=cfg.episode_length)
     if reset == "stub":
         env.raw.reset = stub_reset(env.raw)  # this instance only
     trainer = make_train(cfg, env=env)
-    keys = trainer.seed_keys()
-    state_shape = jax.eval_shape(trainer.init_seeds, keys)
-    programs = {"init": lambda: trainer.init_seeds.lower(keys).compile(),
-                "chunk": lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
-                "eval": lambda: trainer.evaluate_seeds.lower(state_shape).compile()}
-    if trainer.refresh_seeds is not None:
-        programs["refresh"] = lambda: trainer.refresh_seeds.lower(state_shape).compile()
+    programs = bench_train.compile_jobs(trainer, trainer.seed_keys())
     row = {"reset": reset}
     for name, job in programs.items():
         t = time.perf_counter()
@@ -71,22 +60,11 @@ def compile_programs(args, reset: str) -> dict:
 
 
 def parser() -> argparse.ArgumentParser:
-    train = bench_train.parser().parse_args([])  # the same run as bench_train.py's defaults
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--env", default=train.env)
-    p.add_argument("--backend", default=train.backend, help="Brax physics backend; 'none' for envs without one")
-    p.add_argument("--total-steps", type=int, default=train.total_steps)
-    p.add_argument("--num-envs", type=int, default=train.num_envs[0])
-    p.add_argument("--num-seeds", type=int, default=1)
-    p.add_argument("--batch-size", type=int, default=train.batch_size)
-    p.add_argument("--updates-per-iteration", type=int, default=train.updates_per_iteration)
-    p.add_argument("--buffer-size", type=int, default=train.buffer_size)
-    p.add_argument("--learning-starts", type=int, default=train.learning_starts)
-    p.add_argument("--eval-episodes", type=int, default=train.eval_episodes)
-    p.add_argument("--chunk-steps", type=int, default=train.chunk_steps)
+    # bench_train.py's options (the same run, the same defaults; its --impl and Brax options
+    # are unused here), plus the variants to compile.
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], parents=[bench_train.parser(add_help=False)])
     p.add_argument("--reset", nargs="+", default=["real", "stub", "pooled"], choices=["real", "stub", "pooled"])
     p.add_argument("--repeats", type=int, default=2, help="rounds over the --reset variants")
-    p.add_argument("--out", default=None)
     return p
 
 

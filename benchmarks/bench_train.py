@@ -52,12 +52,12 @@ def install_brax_shim() -> None:
     jax.device_put_replicated = device_put_replicated
 
 
-def run_jaxsac(args, seeds: int) -> dict:
+def jaxsac_config(args, seeds: int):
+    """The TrainConfig of the benchmark's jaxsac run (`args.num_envs` a single value here)."""
     from jaxsac.config import TrainConfig
-    from jaxsac.train import make_train
 
     lr = args.lr
-    cfg = TrainConfig(
+    return TrainConfig(
         algo="v2", env=args.env, backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
         total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
@@ -67,16 +67,29 @@ def run_jaxsac(args, seeds: int) -> dict:
         log_every=args.chunk_steps, eval_every=args.total_steps,
         eval_episodes=args.eval_episodes,
     )
-    t0 = time.perf_counter()
-    trainer = make_train(cfg)
-    keys = trainer.seed_keys()
-    tc = time.perf_counter()
+
+
+def compile_jobs(trainer, keys) -> dict:
+    """name -> a function compiling that program of the run: init, chunk, eval (and refresh
+    with pooled resets), in the order the run uses them."""
     state_shape = jax.eval_shape(trainer.init_seeds, keys)
     programs = {"init": lambda: trainer.init_seeds.lower(keys).compile(),
                 "chunk": lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
                 "eval": lambda: trainer.evaluate_seeds.lower(state_shape).compile()}
     if trainer.refresh_seeds is not None:
         programs["refresh"] = lambda: trainer.refresh_seeds.lower(state_shape).compile()
+    return programs
+
+
+def run_jaxsac(args, seeds: int) -> dict:
+    from jaxsac.train import make_train
+
+    cfg = jaxsac_config(args, seeds)
+    t0 = time.perf_counter()
+    trainer = make_train(cfg)
+    keys = trainer.seed_keys()
+    tc = time.perf_counter()
+    programs = compile_jobs(trainer, keys)
 
     def timed(job):
         t = time.perf_counter()
@@ -233,8 +246,8 @@ def run_floor(args) -> dict:
     return {"impl": "floor", "num_envs": args.num_envs, **rows}
 
 
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parser(add_help: bool = True) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], add_help=add_help)
     p.add_argument("--impl", nargs="+", default=["jaxsac", "brax"], choices=["jaxsac", "brax", "floor"])
     p.add_argument("--env", default="halfcheetah")
     p.add_argument("--backend", default="generalized", help="Brax physics backend; 'none' for envs without one")
