@@ -181,7 +181,6 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
         pool = ts.reset_pool
         if pool is None:
             env_state, step = env.step_batch(ts.env_state, action)
-            repeated = jnp.zeros((), jnp.float32)
         else:
             env_state, step = env.step_batch_from(ts.env_state, action, pool.starts)
             repeated = jnp.sum(step.done * pool.used)
@@ -203,13 +202,14 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
             reset_pool=pool,
         )
         out = {
-            "repeated_starts": repeated,
             "metrics": metrics,
             "learning": learning.astype(jnp.float32),
             "episodes": jnp.sum(step.done),
             "return_sum": jnp.sum(step.done * step.episode_return),
             "length_sum": jnp.sum(step.done * step.episode_length),
         }
+        if pool is not None:
+            out["repeated_starts"] = repeated
         return ts, out
 
     def run_chunk(ts: TrainState) -> tuple[TrainState, dict]:
