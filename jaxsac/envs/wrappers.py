@@ -119,13 +119,9 @@ class AutoResetEnv:
         batch of states made by `reset`) instead of a reset computed here: the program holds
         no reset, which is a large share of its compile time for Brax's physics. Whoever
         calls it supplies fresh `starts` as often as episodes should start from new states."""
-        stepped, result, _ = jax.vmap(self._advance)(states, actions)
-        states = jax.lax.cond(
-            jnp.any(result.done > 0),
-            lambda: jax.vmap(self._restart_where_done)(stepped, result.done, starts.inner, starts.obs),
-            lambda: stepped,
-        )
-        return states, result
+        return self._step_batch_then(
+            states, actions, lambda stepped, done, _: jax.vmap(self._restart_where_done)(
+                stepped, done, starts.inner, starts.obs))
 
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         stepped, result, reset_key = self._advance(state, action)
@@ -137,10 +133,15 @@ class AutoResetEnv:
         iterations where some env finished (a `lax.cond`): a reset costs about as much as a
         physics step, and most steps end no episode. Same results as `vmap(step)`; under a
         further vmap (over seeds) the cond becomes a select and both paths run."""
+        return self._step_batch_then(states, actions, jax.vmap(self._reset_where_done))
+
+    def _step_batch_then(self, states: EnvState, actions: jax.Array, restart) -> tuple[EnvState, StepResult]:
+        """The batched step, then `restart(stepped, done, reset_keys)` on the iterations where
+        some env finished (a `lax.cond`)."""
         stepped, result, reset_keys = jax.vmap(self._advance)(states, actions)
         states = jax.lax.cond(
             jnp.any(result.done > 0),
-            lambda: jax.vmap(self._reset_where_done)(stepped, result.done, reset_keys),
+            lambda: restart(stepped, result.done, reset_keys),
             lambda: stepped,
         )
         return states, result
