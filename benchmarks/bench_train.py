@@ -100,8 +100,8 @@ def run_jaxsac(args, seeds: int) -> dict:
             compiled = list(pool.map(timed, programs.values()))
     else:
         compiled = [timed(job) for job in programs.values()]
-    init, run_chunk, evaluate = (job for job, _ in compiled[:3])
-    refresh = compiled[3][0] if len(compiled) > 3 else None
+    run = {name: job for name, (job, _) in zip(programs, compiled)}
+    init, run_chunk, evaluate, refresh = run["init"], run["chunk"], run["eval"], run.get("refresh")
     # Each program's own compile time (overlapping ones when compiled in threads).
     program_compile_s = {name: seconds for name, (_, seconds) in zip(programs, compiled)}
     compile_s = time.perf_counter() - tc

@@ -19,30 +19,28 @@ import os
 import sys
 
 
+def _pieces(intervals: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """The union of [start, end) intervals as disjoint pieces, in order."""
+    pieces: list[list[int]] = []
+    for start, end in sorted(intervals):
+        if pieces and start <= pieces[-1][1]:
+            pieces[-1][1] = max(pieces[-1][1], end)
+        else:
+            pieces.append([start, end])
+    return [(a, b) for a, b in pieces]
+
+
 def _union_ns(intervals: list[tuple[int, int]]) -> int:
     """Length of the union of [start, end) intervals."""
-    total, end_max = 0, None
-    for start, end in sorted(intervals):
-        if end_max is None or start >= end_max:
-            total += end - start
-            end_max = end
-        elif end > end_max:
-            total += end - end_max
-            end_max = end
-    return total
+    return sum(end - start for start, end in _pieces(intervals))
 
 
 def _gaps_ns(intervals: list[tuple[int, int]], threshold_ns: int) -> tuple[int, int]:
     """(count, total length) of the idle gaps longer than `threshold_ns` between the union's pieces:
     short gaps are kernel launch spacing, long ones the device waiting on the host."""
-    count = total = 0
-    end_max = None
-    for start, end in sorted(intervals):
-        if end_max is not None and start - end_max > threshold_ns:
-            count += 1
-            total += start - end_max
-        end_max = end if end_max is None else max(end_max, end)
-    return count, total
+    pieces = _pieces(intervals)
+    gaps = [b[0] - a[1] for a, b in zip(pieces, pieces[1:]) if b[0] - a[1] > threshold_ns]
+    return len(gaps), sum(gaps)
 
 
 LONG_GAP_NS = 10_000  # 10 us: several kernel launches' worth of device idle
