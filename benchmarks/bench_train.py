@@ -32,6 +32,7 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 
 from benchmarks.common import environment, markdown_table, write_json  # noqa: E402
+from benchmarks.profile_summary import profile_of  # noqa: E402
 from jaxsac.config import ConfigError  # noqa: E402
 
 
@@ -145,17 +146,6 @@ def run_jaxsac(args, seeds: int) -> dict:
         "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
         "profile": profile_of(args.profile, trainer.iterations_per_chunk) if args.profile else None,
     }
-
-
-def profile_of(trace_dir: str, iterations: int) -> dict:
-    """The trace's summary (device busy and idle time, top kernels), per loop iteration too."""
-    from benchmarks.profile_summary import print_summary, summarize
-
-    # The top 1,000 event names per timeline (every kernel of a chunk): the JSON alone then
-    # splits the iteration into physics and learner kernels, without the (large) trace itself.
-    summary = summarize(trace_dir, top=1000, per_iteration=iterations)
-    print_summary(summary)
-    return summary
 
 
 def buffer_ideal_bytes(state) -> int:

@@ -11,6 +11,7 @@ its modules under `torch.compile` plus fused Adam where that works.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -22,6 +23,7 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 
 from benchmarks.common import environment, markdown_table, timed, write_json  # noqa: E402
+from benchmarks.profile_summary import profile_of  # noqa: E402
 from jaxsac.algorithms import make_sac  # noqa: E402
 from jaxsac.config import SACConfig  # noqa: E402
 from jaxsac.types import Transition  # noqa: E402
@@ -41,7 +43,10 @@ def random_batches(key, seeds: int, batch: int) -> Transition:
     )
 
 
-def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden, unroll: int = 1) -> dict:
+def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden, unroll: int = 1,
+              profile: str | None = None, hlo: str | None = None) -> dict:
+    """One configuration's updates/s. `profile`: also trace one timed scan there and summarize it
+    per update; `hlo`: write the compiled program's text there (the kernels XLA made of it)."""
     algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=hidden), OBS, ACT)
     states = jax.vmap(algo.init)(jax.random.split(jax.random.key(0), seeds))
     data = random_batches(jax.random.key(1), seeds, batch)
@@ -59,6 +64,11 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     t = time.perf_counter()
     compiled = run.lower(states, data, jax.random.key(2)).compile()
     compile_s = time.perf_counter() - t
+    name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}"
+    if hlo:
+        os.makedirs(hlo, exist_ok=True)
+        with open(os.path.join(hlo, name + ".hlo.txt"), "w") as f:
+            f.write(compiled.as_text())
     holder = {"s": states}
 
     def once():
@@ -68,13 +78,19 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     once()[-1].block_until_ready()  # warm-up
     times = timed(once, repeats, lambda x: x.block_until_ready())
     t_med = statistics.median(times)
+    summary = None
+    if profile:
+        trace_dir = os.path.join(profile, name)
+        with jax.profiler.trace(trace_dir):
+            once().block_until_ready()
+        summary = profile_of(trace_dir, updates)
     final_loss = float(np.asarray(once())[-1].mean())
     assert np.isfinite(final_loss), "non-finite loss in benchmark"
     return {
         "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds, "unroll": unroll,
         "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
         "us_per_update": 1e6 * t_med / updates, "compile_s": compile_s,
-        "times_s": times,
+        "times_s": times, "profile": summary,
     }
 
 
@@ -137,6 +153,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--unroll", nargs="+", type=int, default=[1], help="unroll factors of the update scan")
     p.add_argument("--torch-updates", type=int, default=300)
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
+    p.add_argument("--profile", default=None, help="write a jax.profiler trace of each jaxsac configuration "
+                   "under this directory and summarize it per update (kernels per update, the longest kernels)")
+    p.add_argument("--hlo", default=None, help="write each jaxsac configuration's compiled program text here")
     p.add_argument("--out", default=None, help="JSON results file")
     return p
 
@@ -157,8 +176,9 @@ def main(argv=None) -> int:
         for batch in args.batches:
             for seeds in args.seeds:
                 for unroll in args.unroll:
-                    rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll))
-                    print({k: v for k, v in rows[-1].items() if k != "times_s"}, flush=True)
+                    rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll,
+                                          args.profile, args.hlo))
+                    print({k: v for k, v in rows[-1].items() if k not in ("times_s", "profile")}, flush=True)
             for compiled in {"none": [], "eager": [False], "both": [False, True]}[args.torch]:
                 try:
                     rows.append(bench_torch(algo, batch, args.torch_updates, args.repeats, hidden, compiled))

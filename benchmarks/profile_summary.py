@@ -125,6 +125,16 @@ def print_summary(summary: dict, top: int = 12) -> None:
             print(f"    {e['total_ms']:9.2f} ms {e['count']:8d} x {e['mean_us']:8.2f} us  {e['name'][:90]}")
 
 
+def profile_of(trace_dir: str, iterations: int) -> dict:
+    """The trace's summary (device busy and idle time, top kernels), per loop iteration too, printed.
+
+    Keeps the top 1,000 event names per timeline (every kernel of a training chunk or of an
+    update), so the JSON alone splits the time between kernels without the (large) trace."""
+    summary = summarize(trace_dir, top=1000, per_iteration=iterations)
+    print_summary(summary)
+    return summary
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("trace_dir", help="directory a jax.profiler trace was written to")

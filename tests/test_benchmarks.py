@@ -34,6 +34,19 @@ def test_bench_update_rows_and_torch_ratio(tmp_path):
     assert [r["impl"] for r in rows if r["impl"] != "jaxsac"] == ["torch-eager"]
 
 
+def test_bench_update_profiles_kernels_per_update_and_writes_the_compiled_program(tmp_path):
+    out = tmp_path / "update.json"
+    assert bench_update.main(["--algos", "v1", "--batches", "16", "--seeds", "1", "--hidden", "8",
+                              "--updates", "10", "--repeats", "1", "--torch", "none",
+                              "--profile", str(tmp_path / "trace"), "--hlo", str(tmp_path / "hlo"),
+                              "--out", str(out)]) == 0
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["profile"]["per_iteration"]["iterations"] == 10  # totals divided per update
+    assert any(t["events"] > 0 and t["top"] for t in row["profile"]["timelines"])  # host threads on a CPU
+    text = (tmp_path / "hlo" / "update_v1_b16_s1_u1.hlo.txt").read_text()
+    assert "ENTRY" in text and "while" in text  # the compiled scan over the updates
+
+
 def test_bench_train_runs_brax_sac_and_times_what_lies_outside_its_epochs(tmp_path):
     out = tmp_path / "brax.json"
     assert bench_train.main(["--impl", "brax", "--env", "inverted_pendulum", "--total-steps", "2048",
