@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -49,14 +48,8 @@ def compile_programs(args, reset: str) -> dict:
     if reset == "stub":
         env.raw.reset = stub_reset(env.raw)  # this instance only
     trainer = make_train(cfg, env=env)
-    programs = bench_train.compile_jobs(trainer, trainer.seed_keys())
-    row = {"reset": reset}
-    for name, job in programs.items():
-        t = time.perf_counter()
-        job()
-        row[f"{name}_s"] = time.perf_counter() - t
-    row["sum_s"] = sum(row[f"{name}_s"] for name in programs)
-    return row
+    seconds = trainer.precompile(parallel=False)
+    return {"reset": reset, **{f"{name}_s": s for name, s in seconds.items()}, "sum_s": sum(seconds.values())}
 
 
 def parser() -> argparse.ArgumentParser:

@@ -70,18 +70,6 @@ def jaxsac_config(args, seeds: int):
     )
 
 
-def compile_jobs(trainer, keys) -> dict:
-    """name -> a function compiling that program of the run: init, chunk, eval (and refresh
-    with pooled resets), in the order the run uses them."""
-    state_shape = jax.eval_shape(trainer.init_seeds, keys)
-    programs = {"init": lambda: trainer.init_seeds.lower(keys).compile(),
-                "chunk": lambda: trainer.run_chunk_seeds.lower(state_shape).compile(),
-                "eval": lambda: trainer.evaluate_seeds.lower(state_shape).compile()}
-    if trainer.refresh_seeds is not None:
-        programs["refresh"] = lambda: trainer.refresh_seeds.lower(state_shape).compile()
-    return programs
-
-
 def run_jaxsac(args, seeds: int) -> dict:
     from jaxsac.train import make_train
 
@@ -90,7 +78,7 @@ def run_jaxsac(args, seeds: int) -> dict:
     trainer = make_train(cfg)
     keys = trainer.seed_keys()
     tc = time.perf_counter()
-    programs = compile_jobs(trainer, keys)
+    programs = trainer.programs()
 
     def timed(job):
         t = time.perf_counter()

@@ -545,8 +545,6 @@ def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dic
     if in_main_thread:
         signal.signal(signal.SIGINT, stop)
     try:
-        if state is None:
-            state = trainer.init_seeds(trainer.seed_keys())
         result = train(cfg, trainer=trainer, state=state, state_callback=on_chunk,
                        should_stop=lambda: stop.requested)
         step = int(np.asarray(result.state.env_steps).reshape(-1)[0])

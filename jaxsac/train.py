@@ -9,6 +9,7 @@ replay buffer is updated in place). `train(config)` drives the chunks from Pytho
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 import time
@@ -76,6 +77,37 @@ class Trainer(NamedTuple):
     @property
     def total_steps(self) -> int:
         return self.num_chunks * self.steps_per_chunk
+
+    def programs(self, state=None) -> dict[str, Callable[[], Any]]:
+        """name -> a function that compiles that program of the run (init, chunk, eval, and
+        refresh with pooled resets) for `state` (a TrainState over seeds, arrays or shapes),
+        or for the state `init_seeds` makes when `state` is None (init is then included)."""
+        keys = self.seed_keys()
+        shape = jax.eval_shape(self.init_seeds, keys) if state is None else state
+        jobs = {"init": lambda: self.init_seeds.lower(keys).compile()} if state is None else {}
+        jobs["chunk"] = lambda: self.run_chunk_seeds.lower(shape).compile()
+        jobs["eval"] = lambda: self.evaluate_seeds.lower(shape).compile()
+        if self.refresh_seeds is not None:
+            jobs["refresh"] = lambda: self.refresh_seeds.lower(shape).compile()
+        return jobs
+
+    def precompile(self, state=None, parallel: bool = True) -> dict[str, float]:
+        """Compile the run's programs before it starts, side by side in threads when `parallel`
+        (XLA compiles outside the GIL), so the run's calls find them compiled: the first chunk
+        no longer waits for the evaluation's compile, and on a machine with many cores the
+        compile costs about its longest program instead of their sum. Returns each program's
+        compile seconds (overlapping when parallel)."""
+        def timed(job):
+            t = time.perf_counter()
+            job()
+            return time.perf_counter() - t
+
+        jobs = self.programs(state)
+        if not parallel:
+            return {name: timed(job) for name, job in jobs.items()}
+        with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
+            seconds = list(pool.map(timed, jobs.values()))
+        return dict(zip(jobs, seconds))
 
     def seed_keys(self) -> jax.Array:
         """Key of seed k is `jax.random.key(config.seed + k)`: seed k of a population equals a
@@ -358,6 +390,7 @@ def train(
     state: Optional[TrainState] = None,
     state_callback: Optional[Callable[[TrainState, dict], Any]] = None,
     should_stop: Optional[Callable[[], bool]] = None,
+    precompile: bool = True,
 ) -> TrainResult:
     """Train `config.num_seeds` agents to `config.total_steps` env steps each.
 
@@ -367,9 +400,12 @@ def train(
     `state_callback(state, row)` follows `callback` and is the only place the state between
     chunks can be read (e.g. to checkpoint it): the next chunk donates its buffers. An exception
     it raises ends the run. `should_stop()` is polled after every chunk; when it returns True
-    the run ends there with `stopped=True`.
+    the run ends there with `stopped=True`. `precompile` compiles the run's programs side by
+    side before it starts (`Trainer.precompile`).
     """
     trainer = trainer or make_train(config)
+    if precompile:
+        trainer.precompile(state)
     if state is None:
         state = trainer.init_seeds(trainer.seed_keys())
     history: list[dict] = []

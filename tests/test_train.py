@@ -1,5 +1,7 @@
 """The training loop: learning, seeds, compile count, time limits, donation, the Python API."""
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -105,6 +107,27 @@ def test_run_chunk_compiles_once_and_donates_its_state():
     assert trainer.run_chunk_seeds._cache_size() == 1
     assert len(result.history) == 4 and result.history[-1]["env_steps"] == [400, 400]
     assert result.history[-1]["grad_steps"] == [301, 301]  # updates start at step 100
+
+
+def test_precompile_leaves_nothing_for_the_run_to_compile_and_changes_no_result(caplog):
+    cfg = TrainConfig(algo="v2", num_seeds=2, **TINY)
+    trainer = make_train(cfg)
+    finished = lambda: [r for r in caplog.records if "Finished XLA compilation" in r.getMessage()]  # noqa: E731
+    jax.config.update("jax_log_compiles", True)  # globally: the compiles run in other threads
+    try:
+        with caplog.at_level(logging.WARNING):
+            assert set(trainer.precompile()) == {"init", "chunk", "eval"}
+            assert len(finished()) >= 3  # init, chunk and evaluation, compiled side by side
+            caplog.clear()
+            result = train(cfg, trainer=trainer, precompile=False)
+            assert finished() == []  # the run found every program compiled
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    # Resuming: the programs for the given state only (no init).
+    assert set(trainer.precompile(result.state, parallel=False)) == {"chunk", "eval"}
+    plain = train(cfg, precompile=False)
+    for a, b in zip(jax.tree.leaves(result.state.agent), jax.tree.leaves(plain.state.agent)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_truncated_transitions_keep_their_last_obs_and_bootstrap():
