@@ -93,10 +93,10 @@ class Trainer(NamedTuple):
 
     def precompile(self, state=None, parallel: bool = True) -> dict[str, float]:
         """Compile the run's programs before it starts, side by side in threads when `parallel`
-        (XLA compiles outside the GIL), so the run's calls find them compiled: the first chunk
-        no longer waits for the evaluation's compile, and on a machine with many cores the
-        compile costs about its longest program instead of their sum. Returns each program's
-        compile seconds (overlapping when parallel)."""
+        (XLA compiles outside the GIL), so the run's calls find them compiled. Side by side,
+        the compile can cost about its longest program instead of their sum where cores are
+        free for it (a 2-core CPU gains nothing). Returns each program's compile seconds
+        (overlapping when parallel)."""
         def timed(job):
             t = time.perf_counter()
             job()
@@ -390,7 +390,7 @@ def train(
     state: Optional[TrainState] = None,
     state_callback: Optional[Callable[[TrainState, dict], Any]] = None,
     should_stop: Optional[Callable[[], bool]] = None,
-    precompile: bool = True,
+    precompile: bool = False,
 ) -> TrainResult:
     """Train `config.num_seeds` agents to `config.total_steps` env steps each.
 
@@ -401,7 +401,8 @@ def train(
     chunks can be read (e.g. to checkpoint it): the next chunk donates its buffers. An exception
     it raises ends the run. `should_stop()` is polled after every chunk; when it returns True
     the run ends there with `stopped=True`. `precompile` compiles the run's programs side by
-    side before it starts (`Trainer.precompile`).
+    side before it starts (`Trainer.precompile`); off by default, as it gains nothing on a
+    2-core CPU, where two programs compile no faster side by side than one after another.
     """
     trainer = trainer or make_train(config)
     if precompile:

@@ -125,9 +125,10 @@ def test_precompile_leaves_nothing_for_the_run_to_compile_and_changes_no_result(
         jax.config.update("jax_log_compiles", False)
     # Resuming: the programs for the given state only (no init).
     assert set(trainer.precompile(result.state, parallel=False)) == {"chunk", "eval"}
-    plain = train(cfg, precompile=False)
-    for a, b in zip(jax.tree.leaves(result.state.agent), jax.tree.leaves(plain.state.agent)):
+    plain, pre = train(cfg), train(cfg, precompile=True)
+    for a, b, c in zip(*(jax.tree.leaves(r.state.agent) for r in (result, plain, pre))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(c), np.asarray(b))
 
 
 def test_truncated_transitions_keep_their_last_obs_and_bootstrap():
