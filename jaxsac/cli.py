@@ -78,6 +78,8 @@ class _RunOptions:
     """Continue the run in this directory from its latest checkpoint (its config.json is used)."""
     lr: Optional[float] = None
     """Set every learning rate (policy, q, v, alpha) at once; a specific --*-lr flag still wins."""
+    parallel_compile: bool = False
+    """Compile the run's programs (init, chunk, evaluation) side by side in threads before the first chunk; it saves time only where free cores can compile them at once (none on a 2-core CPU)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -418,7 +420,7 @@ def _train_command(argv: Sequence[str]) -> int:
         print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {trainer.total_steps:,} env steps "
               f"x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}; run directory {run_dir}",
               file=sys.stderr, flush=True)
-        return _run(cfg, trainer, run_dir)
+        return _run(cfg, trainer, run_dir, parallel_compile=args.parallel_compile)
 
 
 @contextlib.contextmanager
@@ -491,10 +493,11 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
         note = "" if meta["has_buffer"] else " (its checkpoint has no replay buffer: it refills from here)"
         print(f"jaxsac: resuming {run_dir} at env step {step:,} of {trainer.total_steps:,}{note}",
               file=sys.stderr, flush=True)
-        return _run(cfg, trainer, run_dir, state=state, meta=meta)
+        return _run(cfg, trainer, run_dir, state=state, meta=meta, parallel_compile=args.parallel_compile)
 
 
-def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dict] = None) -> int:
+def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dict] = None,
+         parallel_compile: bool = False) -> int:
     import numpy as np
 
     from jaxsac.checkpoint import Checkpointer
@@ -546,7 +549,7 @@ def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dic
         signal.signal(signal.SIGINT, stop)
     try:
         result = train(cfg, trainer=trainer, state=state, state_callback=on_chunk,
-                       should_stop=lambda: stop.requested)
+                       should_stop=lambda: stop.requested, precompile=parallel_compile)
         step = int(np.asarray(result.state.env_steps).reshape(-1)[0])
         if track["saved"] != step:
             checkpointer.save(result.state, {"wall_time": track["wall"]})

@@ -88,9 +88,10 @@ def test_resume_after_sigkill_mid_chunk_is_bitwise_exact(tmp_path, env, whole):
 def test_extending_a_finished_run_equals_running_it_longer(tmp_path, env, whole):
     short = tmp_path / "short"
     # The short run's buffer has 1500 slots; resuming it to TOTAL steps grows it to TOTAL.
-    done = run_cli(["train", *EXACT, "--total-steps", TOTAL // 2, "--out", short], env, tmp_path)
+    # Both halves compile their programs side by side first: the result is the same.
+    done = run_cli(["train", *EXACT, "--total-steps", TOTAL // 2, "--parallel-compile", "--out", short], env, tmp_path)
     assert done.returncode == 0, done.stderr
-    extended = run_cli(["train", "--resume", short, "--total-steps", TOTAL], env, tmp_path)
+    extended = run_cli(["train", "--resume", short, "--total-steps", TOTAL, "--parallel-compile"], env, tmp_path)
     assert extended.returncode == 0, extended.stderr
     assert json.loads((short / "config.json").read_text())["total_steps"] == TOTAL
     assert_trees_bitwise_equal(restore_tree(whole)[0], restore_tree(short)[0])
