@@ -18,6 +18,7 @@ longer (bench_train keeps the rows finished by then). The stages:
   Brax's (target entropy -|A|/2, temperature learning rate 3e-4, std at least 0.001): how
   many seeds' critics diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
+- update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
   evaluating once at the end (Brax's default five evaluations are work jaxsac's run skips).
 - num_envs: the env alone and jaxsac at 128 to 4096 envs, 1M steps.
@@ -63,7 +64,7 @@ def stages() -> dict[str, list[Run]]:
             Run("ab_unroll8", "bench_train", [*SHORT, "--update-unroll", "8"]),
             # Finished envs restart from states drawn between chunks: no reset in the chunk.
             Run("ab_pooled_resets", "bench_train", [*SHORT, "--pooled-resets"]),
-            # The three programs compiled one after another, as `jaxsac train` does.
+            # The three programs compiled one after another, as `jaxsac train` does by default.
             Run("ab_sequential_compile", "bench_train", [a for a in SHORT if a != "--parallel-compile"]),
         ],
         "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
@@ -74,6 +75,11 @@ def stages() -> dict[str, list[Run]]:
                 [*DIVERGENCE, "--target-entropy", "-3", "--alpha-lr", "3e-4", "--log-std-min", "-6.9"]),
         ],
         "update": [Run("update", "bench_update", [])],
+        # Kernels per update and the longest of them, for one and 32 agents; the compiled
+        # programs' text goes beside the trace.
+        "update_profile": [Run("update_profile", "bench_update",
+                               ["--algos", "v1", "--batches", "256", "--seeds", "1", "32", "--updates", "500",
+                                "--torch", "none", "--profile", trace + "-update", "--hlo", trace + "-update"])],
         "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
                       "--brax-evals", "1", "--parallel-compile"])],
