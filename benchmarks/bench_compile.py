@@ -48,7 +48,7 @@ def compile_programs(args, reset: str) -> dict:
     if reset == "stub":
         env.raw.reset = stub_reset(env.raw)  # this instance only
     trainer = make_train(cfg, env=env)
-    seconds = trainer.precompile(parallel=False)
+    seconds = {name: s for name, (_, s) in trainer.precompile(parallel=False).items()}
     return {"reset": reset, **{f"{name}_s": s for name, s in seconds.items()}, "sum_s": sum(seconds.values())}
 
 

@@ -19,7 +19,6 @@ Wall-clock includes compilation; jaxsac's compile time is measured exactly (ahea
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import contextlib
 import statistics
 import sys
@@ -78,21 +77,11 @@ def run_jaxsac(args, seeds: int) -> dict:
     trainer = make_train(cfg)
     keys = trainer.seed_keys()
     tc = time.perf_counter()
-    programs = trainer.programs()
-
-    def timed(job):
-        t = time.perf_counter()
-        return job(), time.perf_counter() - t
-
-    if args.parallel_compile:
-        with concurrent.futures.ThreadPoolExecutor(len(programs)) as pool:
-            compiled = list(pool.map(timed, programs.values()))
-    else:
-        compiled = [timed(job) for job in programs.values()]
-    run = {name: job for name, (job, _) in zip(programs, compiled)}
-    init, run_chunk, evaluate, refresh = run["init"], run["chunk"], run["eval"], run.get("refresh")
+    compiled = trainer.precompile(parallel=args.parallel_compile)
+    init, run_chunk, evaluate = (compiled[name][0] for name in ("init", "chunk", "eval"))
+    refresh = compiled["refresh"][0] if "refresh" in compiled else None
     # Each program's own compile time (overlapping ones when compiled in threads).
-    program_compile_s = {name: seconds for name, (_, seconds) in zip(programs, compiled)}
+    program_compile_s = {name: seconds for name, (_, seconds) in compiled.items()}
     compile_s = time.perf_counter() - tc
     state = init(keys)
     jax.block_until_ready(state)

@@ -78,10 +78,14 @@ class Trainer(NamedTuple):
     def total_steps(self) -> int:
         return self.num_chunks * self.steps_per_chunk
 
-    def programs(self, state=None) -> dict[str, Callable[[], Any]]:
-        """name -> a function that compiles that program of the run (init, chunk, eval, and
-        refresh with pooled resets) for `state` (a TrainState over seeds, arrays or shapes),
-        or for the state `init_seeds` makes when `state` is None (init is then included)."""
+    def precompile(self, state=None, parallel: bool = True) -> dict[str, tuple[Any, float]]:
+        """Compile the run's programs before it starts, side by side in threads when `parallel`
+        (XLA compiles outside the GIL), so the run's calls find them compiled. Side by side,
+        the compile can cost about its longest program instead of their sum where cores are
+        free for it (a 2-core CPU gains nothing). Returns name -> (the compiled program, its
+        compile seconds, overlapping others' when parallel). The programs are init (only when
+        `state` is None: they are then compiled for the state it makes), chunk, eval, and refresh
+        with pooled resets; `state` is a TrainState over seeds, as arrays or shapes."""
         keys = self.seed_keys()
         shape = jax.eval_shape(self.init_seeds, keys) if state is None else state
         jobs = {"init": lambda: self.init_seeds.lower(keys).compile()} if state is None else {}
@@ -89,25 +93,15 @@ class Trainer(NamedTuple):
         jobs["eval"] = lambda: self.evaluate_seeds.lower(shape).compile()
         if self.refresh_seeds is not None:
             jobs["refresh"] = lambda: self.refresh_seeds.lower(shape).compile()
-        return jobs
 
-    def precompile(self, state=None, parallel: bool = True) -> dict[str, float]:
-        """Compile the run's programs before it starts, side by side in threads when `parallel`
-        (XLA compiles outside the GIL), so the run's calls find them compiled. Side by side,
-        the compile can cost about its longest program instead of their sum where cores are
-        free for it (a 2-core CPU gains nothing). Returns each program's compile seconds
-        (overlapping when parallel)."""
         def timed(job):
             t = time.perf_counter()
-            job()
-            return time.perf_counter() - t
+            return job(), time.perf_counter() - t
 
-        jobs = self.programs(state)
         if not parallel:
             return {name: timed(job) for name, job in jobs.items()}
         with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
-            seconds = list(pool.map(timed, jobs.values()))
-        return dict(zip(jobs, seconds))
+            return dict(zip(jobs, pool.map(timed, jobs.values())))
 
     def seed_keys(self) -> jax.Array:
         """Key of seed k is `jax.random.key(config.seed + k)`: seed k of a population equals a
