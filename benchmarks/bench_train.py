@@ -69,7 +69,9 @@ def jaxsac_config(args, seeds: int):
     )
 
 
-def run_jaxsac(args, seeds: int) -> dict:
+def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
+    """One jaxsac run. `on_chunk(row)` gets the row so far after every chunk (`partial`: the
+    compile and chunk times, the curve), so a run stopped part-way still leaves those."""
     from jaxsac.train import make_train
 
     cfg = jaxsac_config(args, seeds)
@@ -102,6 +104,10 @@ def run_jaxsac(args, seeds: int) -> dict:
                       if k in metrics})
         print("chunk", {k: np.round(np.mean(v), 4).item() for k, v in curve[-1].items()},
               f"{chunk_times[-1]:.1f}s", flush=True)
+        if on_chunk is not None:
+            on_chunk({"impl": "jaxsac", "seeds": seeds, "partial": True, "chunks_done": i + 1,
+                      "chunks": trainer.num_chunks, "compile_s": compile_s, "program_compile_s": program_compile_s,
+                      "chunk_times_s": chunk_times, "curve": curve, "profiled_chunk": profiled})
     t = time.perf_counter()
     ev = jax.device_get(evaluate(state))
     eval_s = time.perf_counter() - t
@@ -268,7 +274,8 @@ def main(argv=None) -> int:
         return table
 
     try:
-        # The file is rewritten after every finished row: a run stopped part-way keeps those.
+        # The file is rewritten after every finished row and every jaxsac chunk: a run stopped
+        # part-way keeps those, and the chunks its unfinished run got through.
         rows = run_all(args, on_row=lambda rows: save(rows, complete=False))
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -280,7 +287,8 @@ def main(argv=None) -> int:
 def run_all(args, on_row=None) -> list[dict]:
     """Every requested implementation at every num_envs (and jaxsac at every seed count).
 
-    `on_row(rows)` is called after each finished row with all the rows so far."""
+    `on_row(rows)` is called after each finished row with all the rows so far, and after each
+    jaxsac chunk with that run's partial row last."""
     rows = []
     done = on_row or (lambda rows: None)
     profile = args.profile  # one trace is enough: the first jaxsac run's
@@ -292,7 +300,9 @@ def run_all(args, on_row=None) -> list[dict]:
             done(rows)
         if "jaxsac" in args.impl:
             for seeds in args.num_seeds:
-                rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds)})
+                # Saved after every chunk too: a run stopped part-way keeps its chunk times.
+                partial = lambda part: done([*rows, {"num_envs": num_envs, **part}])  # noqa: E731
+                rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds, on_chunk=partial)})
                 profile = one.profile = None
                 print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve", "profile")}, flush=True)
                 done(rows)

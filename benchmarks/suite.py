@@ -6,7 +6,8 @@
 
 Every run is its own process (XLA flags are read once per process), writes its JSON to
 benchmarks/results/<name>_<tag>.json, and is stopped after --timeout seconds if it runs
-longer (bench_train keeps the rows finished by then). The stages:
+longer (bench_train keeps the rows finished by then, and the compile and chunk times of a run
+cut part-way, as a row marked `partial`). The stages:
 
 - profile: a jax.profiler trace of one training chunk, summarized (where the iteration goes).
 - ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,

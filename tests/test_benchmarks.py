@@ -83,6 +83,21 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     assert any(t["events"] > 0 and t["top"] for t in profile["timelines"])
 
 
+def test_bench_train_saves_a_partial_row_after_every_chunk(tmp_path, monkeypatch):
+    saved = []
+    monkeypatch.setattr(bench_train, "write_json", lambda path, payload: saved.append(json.loads(json.dumps(
+        payload, default=str))))
+    assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "2",
+                             "--total-steps", "300", "--chunk-steps", "100", "--learning-starts", "50",
+                             "--batch-size", "16", "--buffer-size", "300", "--updates-per-iteration", "1",
+                             "--eval-episodes", "2", "--out", str(tmp_path / "train.json")]) == 0
+    partial = [s["rows"][-1] for s in saved if s["rows"][-1].get("partial")]
+    assert [(r["chunks_done"], r["chunks"], len(r["chunk_times_s"])) for r in partial] == [(1, 3, 1), (2, 3, 2), (3, 3, 3)]
+    assert all(not s["complete"] for s in saved[:-1]) and saved[-1]["complete"]
+    (row,) = saved[-1]["rows"]  # the finished row replaced the partial one
+    assert "partial" not in row and row["chunk_times_s"] == partial[-1]["chunk_times_s"]
+
+
 def test_bench_train_with_pooled_resets_compiles_and_runs_the_refresh_program(tmp_path):
     out = tmp_path / "train.json"
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "2",
