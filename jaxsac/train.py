@@ -86,9 +86,11 @@ class Trainer(NamedTuple):
         compile seconds, overlapping others' when parallel). The programs are init (only when
         `state` is None: they are then compiled for the state it makes), chunk, eval, and refresh
         with pooled resets; `state` is a TrainState over seeds, as arrays or shapes."""
-        keys = self.seed_keys()
-        shape = jax.eval_shape(self.init_seeds, keys) if state is None else state
-        jobs = {"init": lambda: self.init_seeds.lower(keys).compile()} if state is None else {}
+        jobs, shape = {}, state
+        if state is None:
+            keys = self.seed_keys()
+            shape = jax.eval_shape(self.init_seeds, keys)
+            jobs["init"] = lambda: self.init_seeds.lower(keys).compile()
         jobs["chunk"] = lambda: self.run_chunk_seeds.lower(shape).compile()
         jobs["eval"] = lambda: self.evaluate_seeds.lower(shape).compile()
         if self.refresh_seeds is not None:
