@@ -141,10 +141,9 @@ def buffer_ideal_bytes(state) -> int:
 
 def run_brax(args, seed: int) -> dict:
     install_brax_shim()
-    from brax import envs as brax_envs
     from brax.training.agents.sac import train as brax_sac
 
-    env = brax_envs.get_environment(args.env, backend=args.backend)
+    env = brax_env(args)
     stamps = []
 
     def progress(step, metrics):
@@ -180,15 +179,23 @@ def run_brax(args, seed: int) -> dict:
     }
 
 
-def run_floor(args) -> dict:
-    """Env steps/s of the env alone at num_envs: Brax's raw env and jaxsac's wrapped env."""
+def brax_env(args):
+    """Brax's own env of that name; a clear error where Brax has none (the embedded envs are jaxsac's only)."""
     from brax import envs as brax_envs
 
+    try:
+        return brax_envs.get_environment(args.env, backend=args.backend)
+    except KeyError:
+        raise ConfigError(f"--impl brax and floor need a Brax env; Brax has no {args.env!r}") from None
+
+
+def run_floor(args) -> dict:
+    """Env steps/s of the env alone at num_envs: Brax's raw env and jaxsac's wrapped env."""
     from jaxsac import envs
 
     rows = {}
-    steps = 1000
-    raw = brax_envs.get_environment(args.env, backend=args.backend)
+    steps = args.floor_steps
+    raw = brax_env(args)
     wrapped = envs.make(args.env, backend=args.backend, episode_length=1000)
     key = jax.random.key(0)
     actions = jax.random.uniform(key, (steps, args.num_envs, raw.action_size), minval=-1, maxval=1)
@@ -234,6 +241,7 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--buffer-size", type=int, default=1_048_576)
     p.add_argument("--learning-starts", type=int, default=8192)
     p.add_argument("--eval-episodes", type=int, default=128)
+    p.add_argument("--floor-steps", type=int, default=1000, help="floor: env steps per timed rollout")
     p.add_argument("--chunk-steps", type=int, default=50_000, help="jaxsac env steps per compiled chunk")
     p.add_argument("--brax-evals", type=int, default=5, help="Brax num_evals (epochs + 1)")
     p.add_argument("--num-seeds", type=int, nargs="+", default=[1], help="jaxsac: agents vmapped in one run")
@@ -259,6 +267,9 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    if args.floor_steps < 1:
+        print(f"error: --floor-steps must be at least 1, got {args.floor_steps}", file=sys.stderr)
+        return 2
     if args.backend == "none":
         args.backend = None
     if args.matmul_precision is not None:

@@ -115,6 +115,10 @@ def test_bad_benchmark_input_is_one_line(capsys):
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none",
                              "--num-envs", "0"]) == 2
     assert capsys.readouterr().err.strip().count("\n") == 0
+    assert bench_train.main(["--impl", "floor", "--env", "pendulum", "--backend", "none"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --impl brax and floor need a Brax env; Brax has no 'pendulum'"
+    assert bench_train.main(["--impl", "floor", "--floor-steps", "0"]) == 2
+    assert "--floor-steps" in capsys.readouterr().err
     assert profile_summary.main(["/nonexistent/trace"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: no *.xplane.pb") and "\n" not in err
