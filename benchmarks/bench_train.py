@@ -64,6 +64,7 @@ def jaxsac_config(args, seeds: int):
         updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll, normalize_obs=True, gamma=0.99,
         policy_lr=lr, q_lr=lr, alpha_lr=lr if args.alpha_lr is None else args.alpha_lr,
         target_entropy=args.target_entropy, log_std_min=args.log_std_min, pooled_resets=args.pooled_resets,
+        flat_optimizer=args.flat_optimizer,
         log_every=args.chunk_steps, eval_every=args.total_steps,
         eval_episodes=args.eval_episodes,
     )
@@ -117,6 +118,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     ideal = buffer_ideal_bytes(state)
     return {
         "impl": "jaxsac", "seeds": seeds, "parallel_compile": args.parallel_compile, "pooled_resets": args.pooled_resets,
+        "flat_optimizer": args.flat_optimizer,
         "env_steps": trainer.total_steps, "total_s": total_s,
         "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times), "eval_s": eval_s,
         "without_compile_s": total_s - compile_s,
@@ -251,6 +253,7 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     # -|A|/2, a fixed alpha learning rate of 3e-4 and std = softplus(x) + 0.001 (>= 1e-3).
     p.add_argument("--target-entropy", type=float, default=None, help="jaxsac: default -|A|")
     p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default --lr")
+    p.add_argument("--flat-optimizer", action="store_true", help="jaxsac: Adam over one flat vector per network")
     p.add_argument("--log-std-min", type=float, default=-20.0, help="jaxsac: lower log-std clamp")
     p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
     p.add_argument("--pooled-resets", action="store_true",

@@ -44,10 +44,10 @@ def random_batches(key, seeds: int, batch: int) -> Transition:
 
 
 def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden, unroll: int = 1,
-              profile: str | None = None, hlo: str | None = None) -> dict:
+              profile: str | None = None, hlo: str | None = None, optimizer: str = "per-array") -> dict:
     """One configuration's updates/s. `profile`: also trace one timed scan there and summarize it
     per update; `hlo`: write the compiled program's text there (the kernels XLA made of it)."""
-    algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=hidden), OBS, ACT)
+    algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=hidden, flat_optimizer=optimizer == "flat"), OBS, ACT)
     states = jax.vmap(algo.init)(jax.random.split(jax.random.key(0), seeds))
     data = random_batches(jax.random.key(1), seeds, batch)
     update = jax.vmap(algo.update_fn)
@@ -64,7 +64,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     t = time.perf_counter()
     compiled = run.lower(states, data, jax.random.key(2)).compile()
     compile_s = time.perf_counter() - t
-    name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}"
+    name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}" + ("_flat" if optimizer == "flat" else "")
     if hlo:
         os.makedirs(hlo, exist_ok=True)
         with open(os.path.join(hlo, name + ".hlo.txt"), "w") as f:
@@ -88,7 +88,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     assert np.isfinite(final_loss), "non-finite loss in benchmark"
     return {
         "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds, "unroll": unroll,
-        "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
+        "optimizer": optimizer, "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
         "us_per_update": 1e6 * t_med / updates, "compile_s": compile_s,
         "times_s": times, "profile": summary,
     }
@@ -151,6 +151,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--updates", type=int, default=2000, help="updates per timed scan")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--unroll", nargs="+", type=int, default=[1], help="unroll factors of the update scan")
+    p.add_argument("--optimizer", nargs="+", default=["per-array"], choices=["per-array", "flat"],
+                   help="jaxsac: Adam per parameter array, or over one flat vector per network (flat_optimizer)")
     p.add_argument("--torch-updates", type=int, default=300)
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of each jaxsac configuration "
@@ -176,9 +178,10 @@ def main(argv=None) -> int:
         for batch in args.batches:
             for seeds in args.seeds:
                 for unroll in args.unroll:
-                    rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll,
-                                          args.profile, args.hlo))
-                    print({k: v for k, v in rows[-1].items() if k not in ("times_s", "profile")}, flush=True)
+                    for optimizer in args.optimizer:
+                        rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll,
+                                              args.profile, args.hlo, optimizer))
+                        print({k: v for k, v in rows[-1].items() if k not in ("times_s", "profile")}, flush=True)
             for compiled in {"none": [], "eager": [False], "both": [False, True]}[args.torch]:
                 try:
                     rows.append(bench_torch(algo, batch, args.torch_updates, args.repeats, hidden, compiled))
@@ -191,7 +194,7 @@ def main(argv=None) -> int:
                     and r["batch"] == row["batch"] and "updates_per_s" in r), None)
         if ref and "updates_per_s" in row:
             row["vs_torch_eager"] = row["agent_updates_per_s"] / ref["updates_per_s"]
-    cols = ["impl", "algo", "batch", "seeds", "unroll", "updates_per_s", "agent_updates_per_s", "us_per_update",
+    cols = ["impl", "algo", "batch", "seeds", "unroll", "optimizer", "updates_per_s", "agent_updates_per_s", "us_per_update",
             "vs_torch_eager", "compile_s"]
     table = markdown_table(rows, cols)
     print(table)

@@ -74,11 +74,17 @@ class SACState:
 
 
 _ADAM = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
+_FLAT_ADAM = optax.flatten(_ADAM)
 
 
-def adam_step(params: Params, grads: Params, opt_state, lr: jax.Array):
+def network_adam(cfg: SACConfig) -> optax.GradientTransformation:
+    """The Adam direction of the networks: per parameter array, or over one flat vector."""
+    return _FLAT_ADAM if cfg.flat_optimizer else _ADAM
+
+
+def adam_step(params: Params, grads: Params, opt_state, lr: jax.Array, adam=_ADAM):
     """One Adam step with a traced learning rate: params - lr * adam_direction(grads)."""
-    direction, opt_state = _ADAM.update(grads, opt_state, params)
+    direction, opt_state = adam.update(grads, opt_state, params)
     params = jax.tree.map(lambda p, d: p - lr * d, params, direction)
     return params, opt_state
 
@@ -143,14 +149,15 @@ def _init_state(cfg: SACConfig, nets: SACNetworks, obs_size: int, action_size: i
         v_params = None
         target_params = jax.tree.map(jnp.copy, q_params)
     log_alpha = jnp.log(jnp.asarray(cfg.alpha, jnp.float32))
+    adam = network_adam(cfg)
     return SACState(
         policy_params=policy_params,
         q_params=q_params,
         v_params=v_params,
         target_params=target_params,
-        policy_opt_state=_ADAM.init(policy_params),
-        q_opt_state=_ADAM.init(q_params),
-        v_opt_state=_ADAM.init(v_params) if v_params is not None else None,
+        policy_opt_state=adam.init(policy_params),
+        q_opt_state=adam.init(q_params),
+        v_opt_state=adam.init(v_params) if v_params is not None else None,
         log_alpha=log_alpha,
         alpha_opt_state=_ADAM.init(log_alpha),
         hparams=HParams.from_config(cfg, action_size),
@@ -158,7 +165,7 @@ def _init_state(cfg: SACConfig, nets: SACNetworks, obs_size: int, action_size: i
     )
 
 
-def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGKey, grad_axis: str | None = None):
+def _v1_update(nets: SACNetworks, adam, state: SACState, batch: Transition, key: PRNGKey, grad_axis: str | None = None):
     """SAC v1 in the seed's order: Q step; then V and policy, both with the updated Q and one
     shared sample a~ ~ pi(.|s); then Polyak on the target V."""
     hp = state.hparams
@@ -168,7 +175,7 @@ def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGK
         state.q_params, state.target_params, batch, nets=nets, gamma=hp.gamma, reward_scale=hp.reward_scale
     )
     q_grads = _mean_over(q_grads, grad_axis)
-    q_params, q_opt_state = adam_step(state.q_params, q_grads, state.q_opt_state, hp.q_lr)
+    q_params, q_opt_state = adam_step(state.q_params, q_grads, state.q_opt_state, hp.q_lr, adam)
 
     (_, v_aux), v_grads = jax.value_and_grad(losses.v1_v_loss, has_aux=True)(
         state.v_params, state.policy_params, q_params, batch, key, nets=nets, alpha=alpha
@@ -177,9 +184,9 @@ def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGK
         state.policy_params, q_params, batch, key, nets=nets, alpha=alpha
     )
     v_grads, pi_grads = _mean_over((v_grads, pi_grads), grad_axis)
-    v_params, v_opt_state = adam_step(state.v_params, v_grads, state.v_opt_state, hp.v_lr)
+    v_params, v_opt_state = adam_step(state.v_params, v_grads, state.v_opt_state, hp.v_lr, adam)
     policy_params, policy_opt_state = adam_step(
-        state.policy_params, pi_grads, state.policy_opt_state, hp.policy_lr
+        state.policy_params, pi_grads, state.policy_opt_state, hp.policy_lr, adam
     )
     target_params = polyak(state.target_params, v_params, hp.tau)
 
@@ -207,7 +214,13 @@ def _v1_update(nets: SACNetworks, state: SACState, batch: Transition, key: PRNGK
 
 
 def _v2_update(
-    nets: SACNetworks, learn_alpha: bool, state: SACState, batch: Transition, key: PRNGKey, grad_axis: str | None = None
+    nets: SACNetworks,
+    adam,
+    learn_alpha: bool,
+    state: SACState,
+    batch: Transition,
+    key: PRNGKey,
+    grad_axis: str | None = None,
 ):
     """SAC v2: Q step against the target Q; policy step with the updated Q; temperature step
     with that policy sample's log pi; then Polyak on the target Q. alpha in the Q target and
@@ -228,14 +241,14 @@ def _v2_update(
         reward_scale=hp.reward_scale,
     )
     q_grads = _mean_over(q_grads, grad_axis)
-    q_params, q_opt_state = adam_step(state.q_params, q_grads, state.q_opt_state, hp.q_lr)
+    q_params, q_opt_state = adam_step(state.q_params, q_grads, state.q_opt_state, hp.q_lr, adam)
 
     (_, pi_aux), pi_grads = jax.value_and_grad(losses.policy_loss, has_aux=True)(
         state.policy_params, q_params, batch, key_pi, nets=nets, alpha=alpha
     )
     pi_grads = _mean_over(pi_grads, grad_axis)
     policy_params, policy_opt_state = adam_step(
-        state.policy_params, pi_grads, state.policy_opt_state, hp.policy_lr
+        state.policy_params, pi_grads, state.policy_opt_state, hp.policy_lr, adam
     )
 
     (alpha_loss, _), alpha_grad = jax.value_and_grad(losses.temperature_loss, has_aux=True)(
@@ -289,11 +302,12 @@ def make_sac(cfg: SACConfig, observation_size: int, action_size: int, grad_axis:
     if observation_size < 1 or action_size < 1:
         raise ValueError(f"observation_size and action_size must be >= 1, got {observation_size}, {action_size}")
     nets = make_networks(cfg, action_size)
+    adam = network_adam(cfg)
     if cfg.algo == "v1":
-        update_fn = lambda state, batch, key: _v1_update(nets, state, batch, key, grad_axis)  # noqa: E731
+        update_fn = lambda state, batch, key: _v1_update(nets, adam, state, batch, key, grad_axis)  # noqa: E731
     else:
         update_fn = lambda state, batch, key: _v2_update(  # noqa: E731
-            nets, cfg.learn_alpha, state, batch, key, grad_axis
+            nets, adam, cfg.learn_alpha, state, batch, key, grad_axis
         )
 
     def init(key: PRNGKey) -> SACState:

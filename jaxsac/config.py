@@ -56,6 +56,9 @@ class SACConfig:
     """Lower clamp of the policy's log-std."""
     log_std_max: float = 2.0
     """Upper clamp of the policy's log-std."""
+    flat_optimizer: bool = False
+    """Run each network's Adam step over one flat vector of its parameters (optax.flatten): the
+    same arithmetic in fewer, larger kernels; the optimizer state is then one vector per network."""
 
     def __post_init__(self) -> None:
         validate_sac(self)
@@ -89,8 +92,9 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(f"hidden_sizes must be a sequence of integers, got {cfg.hidden_sizes!r}")
     if isinstance(cfg.num_critics, bool) or not isinstance(cfg.num_critics, int):
         raise ConfigError(f"num_critics must be an integer, got {cfg.num_critics!r}")
-    if not isinstance(cfg.learn_alpha, bool):
-        raise ConfigError(f"learn_alpha must be true or false, got {cfg.learn_alpha!r}")
+    for name in ("learn_alpha", "flat_optimizer"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     if cfg.algo not in ALGOS:
         raise ConfigError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(ALGOS)}")
     if cfg.activation not in ACTIVATIONS:

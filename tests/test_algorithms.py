@@ -55,6 +55,28 @@ def test_update_is_pure(algo_name):
                            np.asarray(c.policy_params["params"]["mean"]["kernel"]))
 
 
+@pytest.mark.parametrize("algo_name", ["v1", "v2"])
+def test_flat_optimizer_takes_the_same_steps(algo_name):
+    """Adam over one flat vector per network is the per-array Adam, element for element: the
+    same parameters after several updates, with one state vector per network instead of a tree."""
+    states = []
+    for flat in (False, True):
+        algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=(16, 16), flat_optimizer=flat), OBS, ACT)
+        state = algo.init(jax.random.key(0))
+        for i in range(5):
+            state, _ = algo.update(state, batch(i), jax.random.key(10 + i))
+        states.append(state)
+    per_array, flat = states
+    for name in ("policy_params", "q_params", "v_params", "target_params", "log_alpha"):
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+                     getattr(per_array, name), getattr(flat, name))
+    # The flat state holds each network's moments as one vector (optax.flatten's inner state).
+    mu = jax.tree.leaves(flat.q_opt_state)
+    n_q = sum(x.size for x in jax.tree.leaves(flat.q_params))
+    assert any(x.shape == (n_q,) for x in mu)
+    assert len(jax.tree.leaves(flat.q_opt_state)) < len(jax.tree.leaves(per_array.q_opt_state))
+
+
 def test_v1_target_moves_by_polyak_and_v2_target_tracks_q():
     cfg = SACConfig(algo="v1", hidden_sizes=(16, 16), tau=0.1)
     algo = make_sac(cfg, OBS, ACT)
@@ -110,6 +132,7 @@ def test_config_errors_are_one_line(changes, message):
         ({"hidden_sizes": ("a",)}, "hidden_sizes must be a sequence of integers"),
         ({"target_entropy": "low"}, "target_entropy must be a number or None"),
         ({"algo": ["v1"]}, "algo must be a string"),
+        ({"flat_optimizer": 1}, "flat_optimizer must be true or false, got 1"),
     ],
 )
 def test_config_type_errors_name_the_field(changes, message):
