@@ -13,13 +13,16 @@ cut part-way, as a row marked `partial`). The stages:
 - ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,
   CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
   autotuning off, unroll 8, pooled resets, the programs compiled one after another instead of
-  in threads.
+  in threads, Adam over one flat vector per network.
 - seeds: the full run with 1 and with 32 agents vmapped, one process each.
 - divergence: the full run with 16 agents vmapped at the default temperature settings and at
   Brax's (target entropy -|A|/2, temperature learning rate 3e-4, std at least 0.001): how
   many seeds' critics diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
+- update_ab: updates/s with Adam per parameter array and over one flat vector per network, and
+  with XLA's Triton matrix products off (cuBLAS), at 1 and 32 agents.
+- floor: the env alone at 128 and 4,096 envs (one and 32 agents' worth), 200-step rollouts.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
   evaluating once at the end (Brax's default five evaluations are work jaxsac's run skips).
 - num_envs: the env alone and jaxsac at 128 to 4096 envs, 1M steps.
@@ -41,6 +44,8 @@ COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM
 CONCURRENT = COMMAND_BUFFERS + " --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000", "--eval-episodes", "16",
          "--parallel-compile"]
+UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
+             "--torch", "none"]
 DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "16", "--eval-episodes", "16", "--parallel-compile"]
 
 
@@ -67,6 +72,7 @@ def stages() -> dict[str, list[Run]]:
             Run("ab_pooled_resets", "bench_train", [*SHORT, "--pooled-resets"]),
             # The three programs compiled one after another, as `jaxsac train` does by default.
             Run("ab_sequential_compile", "bench_train", [a for a in SHORT if a != "--parallel-compile"]),
+            Run("ab_flat_optimizer", "bench_train", [*SHORT, "--flat-optimizer"]),
         ],
         "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
                       ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile"]) for n in (1, 32)],
@@ -81,6 +87,12 @@ def stages() -> dict[str, list[Run]]:
         "update_profile": [Run("update_profile", "bench_update",
                                ["--algos", "v1", "--batches", "256", "--seeds", "1", "32", "--updates", "500",
                                 "--torch", "none", "--profile", trace + "-update", "--hlo", trace + "-update"])],
+        "update_ab": [
+            Run("update_flat_optimizer", "bench_update", [*UPDATE_AB, "--optimizer", "per-array", "flat"]),
+            Run("update_cublas", "bench_update", UPDATE_AB, "--xla_gpu_enable_triton_gemm=false"),
+        ],
+        "floor": [Run("floor_128_4096", "bench_train",
+                      ["--impl", "floor", "--num-envs", "128", "4096", "--floor-steps", "200"])],
         "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
                       "--brax-evals", "1", "--parallel-compile"])],
