@@ -58,7 +58,8 @@ def test_update_is_pure(algo_name):
 @pytest.mark.parametrize("algo_name", ["v1", "v2"])
 def test_flat_optimizer_takes_the_same_steps(algo_name):
     """Adam over one flat vector per network is the per-array Adam, element for element: the
-    same parameters after several updates, with one state vector per network instead of a tree."""
+    same parameters after several updates (to float32 rounding: XLA fuses the two differently),
+    with one state vector per network instead of a tree."""
     states = []
     for flat in (False, True):
         algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=(16, 16), flat_optimizer=flat), OBS, ACT)
