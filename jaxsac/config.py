@@ -58,7 +58,9 @@ class SACConfig:
     """Upper clamp of the policy's log-std."""
     flat_optimizer: bool = False
     """Run each network's Adam step over one flat vector of its parameters (optax.flatten): the
-    same arithmetic in fewer, larger kernels; the optimizer state is then one vector per network."""
+    same arithmetic (to float32 rounding), meant to take fewer, larger optimizer kernels on an
+    accelerator (off until a GPU benchmark shows it); the optimizer state is then one vector
+    per network, so a run cannot switch it when resumed."""
 
     def __post_init__(self) -> None:
         validate_sac(self)
