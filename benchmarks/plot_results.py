@@ -5,7 +5,10 @@
 A train file gives `<name>.png`: per chunk, each jaxsac seed's mean training episode return
 and critic loss against env steps, with Brax's evaluation returns where the file has them.
 An update file gives `<name>.png`: agent-updates/s of every configuration, jaxsac against the
-PyTorch reference. Each PNG is written beside its JSON unless `--out-dir` says otherwise.
+PyTorch reference. A train file with jaxsac runs at several num_envs or several seed counts
+(a sweep) also gives `<name>_scaling.png`: wall-clock with and without compile, and env
+steps/s with the env alone (the floor) beside it where the file has it. Each PNG is written
+beside its JSON unless `--out-dir` says otherwise.
 """
 
 from __future__ import annotations
@@ -63,6 +66,43 @@ def plot_train(data: dict, path: str) -> None:
     plt.close(fig)
 
 
+def sweep_axis(rows: list[dict]) -> str | None:
+    """'num_envs' or 'seeds' where the finished jaxsac rows differ in it, else None."""
+    done = [r for r in rows if r["impl"] == "jaxsac" and not r.get("partial")]
+    for key in ("num_envs", "seeds"):
+        if len({r.get(key) for r in done}) > 1:
+            return key
+    return None
+
+
+def plot_scaling(data: dict, axis: str, path: str) -> None:
+    rows = sorted((r for r in data["rows"] if r["impl"] == "jaxsac" and not r.get("partial")), key=lambda r: r[axis])
+    x = [r[axis] for r in rows]
+    fig, (ax_t, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
+    ax_t.plot(x, [r["total_s"] for r in rows], "o-", label="jaxsac, total")
+    ax_t.plot(x, [r["without_compile_s"] for r in rows], "s--", label="jaxsac, without compile")
+    # env_steps_per_s counts every agent's steps: the sum over the vmapped seeds.
+    ax_s.plot(x, [r["env_steps_per_s"] for r in rows], "o-", label="jaxsac training (all agents)")
+    floors = sorted((r for r in data["rows"] if r["impl"] == "floor"), key=lambda r: r["num_envs"])
+    if axis == "num_envs" and floors:
+        ax_s.plot([r["num_envs"] for r in floors], [r["jaxsac_env"]["env_steps_per_s"] for r in floors], "^:",
+                  label="env alone (jaxsac wrapper)")
+        ax_s.plot([r["num_envs"] for r in floors], [r["brax_raw"]["env_steps_per_s"] for r in floors], "v:",
+                  label="env alone (Brax)")
+    name = {"num_envs": "envs per agent", "seeds": "agents vmapped"}[axis]
+    ax_t.set(xlabel=name, ylabel="seconds", xscale="log", title="wall-clock")
+    ax_s.set(xlabel=name, ylabel="env steps / s", xscale="log", yscale="log", title="throughput")
+    for ax in (ax_t, ax_s):
+        ax.set_xticks(x, [str(v) for v in x])
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    env = data.get("environment", {})
+    fig.suptitle(f"{data.get('args', {}).get('env', '')} sweep over {name} on {env.get('card', '?')}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_update(data: dict, path: str) -> None:
     rows = data["rows"]
     labels = [f"{r['impl']}\n{r['algo']} b{r['batch']} x{r['seeds']}" for r in rows]
@@ -98,6 +138,11 @@ def main(argv=None) -> int:
         out = os.path.join(out_dir, base)
         if kind == "train":
             plot_train(data, out)
+            axis = sweep_axis(data["rows"])
+            if axis is not None:
+                scaling = out[: -len(".png")] + "_scaling.png"
+                plot_scaling(data, axis, scaling)
+                print(f"wrote {scaling}")
         elif kind == "update":
             plot_update(data, out)
         else:

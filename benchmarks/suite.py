@@ -25,8 +25,10 @@ cut part-way, as a row marked `partial`). The stages:
 - floor: the env alone at 128 and 4,096 envs (one and 32 agents' worth), 200-step rollouts.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
   evaluating once at the end (Brax's default five evaluations are work jaxsac's run skips).
-- num_envs: the env alone and jaxsac at 128 to 4096 envs, 1M steps.
-- seed_sweep: jaxsac with 1, 8, 32 and 64 agents, full run.
+- num_envs: the env alone and jaxsac at 4096 down to 128 envs, 1M steps (the shortest runs
+  first, so a run stopped part-way keeps the most rows).
+- seed_sweep: jaxsac with 1, 8, 32 and 64 agents, 100k-step runs (the full run with 64 agents
+  would take about 20 minutes).
 """
 
 from __future__ import annotations
@@ -97,9 +99,10 @@ def stages() -> dict[str, list[Run]]:
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
                       "--brax-evals", "1", "--parallel-compile"])],
         "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
-                         ["--impl", "floor", "jaxsac", "--num-envs", "128", "512", "2048", "4096", "--parallel-compile"])],
+                         ["--impl", "floor", "jaxsac", "--num-envs", "4096", "2048", "512", "128", "--floor-steps", "200",
+                          "--parallel-compile"])],
         "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train",
-                           ["--impl", "jaxsac", "--num-seeds", "1", "8", "32", "64", "--parallel-compile"])],
+                           [*SHORT, "--num-seeds", "1", "8", "32", "64"])],
     }
 
 

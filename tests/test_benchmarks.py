@@ -6,7 +6,7 @@ import json
 import jax
 import pytest
 
-from benchmarks import bench_train, bench_update, profile_summary
+from benchmarks import bench_train, bench_update, plot_results, profile_summary
 
 
 def test_union_of_intervals_counts_overlaps_once():
@@ -192,3 +192,30 @@ def test_bench_compile_refuses_bad_input_in_one_line(capsys):
 
     assert bench_compile.main(["--repeats", "0"]) == 2
     assert capsys.readouterr().err.strip() == "error: --repeats must be >= 1, got 0"
+
+
+def _jaxsac_row(num_envs, seeds, **extra):
+    return {"impl": "jaxsac", "num_envs": num_envs, "seeds": seeds, "total_s": 10.0 * seeds, "without_compile_s": 5.0,
+            "env_steps_per_s": 1000.0 * num_envs, "curve": [], **extra}
+
+
+def _floor_row(num_envs):
+    rate = {"env_steps_per_s": 500.0 * num_envs}
+    return {"impl": "floor", "num_envs": num_envs, "brax_raw": rate, "jaxsac_env": rate}
+
+
+@pytest.mark.parametrize(
+    "rows, scaling",
+    [
+        ([_floor_row(128), _jaxsac_row(128, 1), _floor_row(512), _jaxsac_row(512, 1)], True),
+        ([_jaxsac_row(128, 1), _jaxsac_row(128, 8), _jaxsac_row(128, 32)], True),
+        # One finished run and a partial one: no sweep to plot.
+        ([_jaxsac_row(128, 1), _jaxsac_row(128, 32, partial=True)], False),
+    ],
+)
+def test_plot_results_draws_a_scaling_plot_only_for_sweeps(tmp_path, rows, scaling):
+    path = tmp_path / "sweep.json"
+    path.write_text(json.dumps({"benchmark": "train", "rows": rows, "args": {"env": "halfcheetah"}}))
+    assert plot_results.main([str(path)]) == 0
+    assert (tmp_path / "sweep.png").exists()
+    assert (tmp_path / "sweep_scaling.png").exists() == scaling
