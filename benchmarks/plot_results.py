@@ -19,6 +19,7 @@ import os
 import sys
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -90,10 +91,13 @@ def plot_scaling(data: dict, axis: str, path: str) -> None:
         ax_s.plot([r["num_envs"] for r in floors], [r["brax_raw"]["env_steps_per_s"] for r in floors], "v:",
                   label="env alone (Brax)")
     name = {"num_envs": "envs per agent", "seeds": "agents vmapped"}[axis]
-    ax_t.set(xlabel=name, ylabel="seconds", xscale="log", title="wall-clock")
-    ax_s.set(xlabel=name, ylabel="env steps / s", xscale="log", yscale="log", title="throughput")
+    ax_t.set(xlabel=name, ylabel="seconds", title="wall-clock")
+    ax_s.set(xlabel=name, ylabel="env steps / s", yscale="log", title="throughput")
+    ticks = sorted({*x, *(r["num_envs"] for r in floors if axis == "num_envs")})
     for ax in (ax_t, ax_s):
-        ax.set_xticks(x, [str(v) for v in x])
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(ticks, [str(v) for v in ticks])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     env = data.get("environment", {})
@@ -142,7 +146,8 @@ def main(argv=None) -> int:
             if axis is not None:
                 scaling = out[: -len(".png")] + "_scaling.png"
                 plot_scaling(data, axis, scaling)
-                print(f"wrote {scaling}")
+                print(f"wrote {out}")
+                out = scaling
         elif kind == "update":
             plot_update(data, out)
         else:
