@@ -58,8 +58,9 @@ class SACConfig:
     """Upper clamp of the policy's log-std."""
     flat_optimizer: bool = False
     """Run each network's Adam step over one flat vector of its parameters (optax.flatten): the
-    same arithmetic (to float32 rounding), meant to take fewer, larger optimizer kernels on an
-    accelerator (off until a GPU benchmark shows it); the optimizer state is then one vector
+    same arithmetic (to float32 rounding) in fewer, larger optimizer kernels. On an H200 it
+    made one agent's updates 4-5% faster and 32 vmapped agents' 12-13% slower
+    (benchmarks/NOTES.md), so it is off by default. The optimizer state is then one vector
     per network, so a run cannot switch it when resumed."""
 
     def __post_init__(self) -> None:
