@@ -107,16 +107,25 @@ def plot_scaling(data: dict, axis: str, path: str) -> None:
     plt.close(fig)
 
 
+def variant(row: dict) -> str:
+    """What sets an update row apart beyond algo, batch and seeds: a flat optimizer, an unroll."""
+    parts = [f"opt {row['optimizer']}" if row.get("optimizer", "per-array") != "per-array" else "",
+             f"unroll {row['unroll']}" if row.get("unroll", 1) != 1 else ""]
+    return "".join(f"\n{p}" for p in parts if p)
+
+
 def plot_update(data: dict, path: str) -> None:
     rows = data["rows"]
-    labels = [f"{r['impl']}\n{r['algo']} b{r['batch']} x{r['seeds']}" for r in rows]
+    labels = [f"{r['impl']}\n{r['algo']} b{r['batch']} x{r['seeds']}{variant(r)}" for r in rows]
     values = [r["agent_updates_per_s"] for r in rows]
     colors = ["C0" if r["impl"] == "jaxsac" else "C3" for r in rows]
     fig, ax = plt.subplots(figsize=(max(6, 0.55 * len(rows)), 4))
     ax.bar(range(len(rows)), values, color=colors)
     ax.set_xticks(range(len(rows)), labels, fontsize=6, rotation=90)
+    env = data.get("environment", {})
+    flags = f"\nXLA_FLAGS={env['xla_flags']}" if env.get("xla_flags") else ""
     ax.set(ylabel="agent-updates / s", yscale="log",
-           title=f"gradient updates per second on {data.get('environment', {}).get('card', '?')}")
+           title=f"gradient updates per second on {env.get('card', '?')}{flags}")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -219,3 +219,13 @@ def test_plot_results_draws_a_scaling_plot_only_for_sweeps(tmp_path, rows, scali
     assert plot_results.main([str(path)]) == 0
     assert (tmp_path / "sweep.png").exists()
     assert (tmp_path / "sweep_scaling.png").exists() == scaling
+
+
+def test_plot_results_labels_update_rows_by_optimizer_and_unroll(tmp_path):
+    rows = [{"impl": "jaxsac", "algo": "v1", "batch": 256, "seeds": 1, "optimizer": opt, "unroll": unroll,
+             "agent_updates_per_s": 1000.0} for opt, unroll in (("per-array", 1), ("flat", 1), ("per-array", 8))]
+    assert [plot_results.variant(r) for r in rows] == ["", "\nopt flat", "\nunroll 8"]
+    path = tmp_path / "update.json"
+    path.write_text(json.dumps({"benchmark": "update", "rows": rows, "environment": {"xla_flags": "--x=1"}}))
+    assert plot_results.main([str(path)]) == 0
+    assert (tmp_path / "update.png").exists()
