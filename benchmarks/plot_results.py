@@ -56,12 +56,16 @@ def plot_train(data: dict, path: str) -> None:
     ax_ret.set(xlabel="env steps", ylabel="episode return", title="return (jaxsac: training episodes)")
     ax_ret.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
     ax_q.set(xlabel="env steps", ylabel="critic loss", yscale="log", title="jaxsac critic loss per chunk")
-    for ax in (ax_ret, ax_q):
+    _finish(fig, (ax_ret, ax_q), data, "", path)
+
+
+def _finish(fig, axes, data: dict, what: str, path: str) -> None:
+    """Legends, grids and the env / card title, then the PNG."""
+    for ax in axes:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-    env = data.get("environment", {})
-    fig.suptitle(f"{data.get('args', {}).get('env', '')} on {env.get('card', '?')}")
+    fig.suptitle(f"{data.get('args', {}).get('env', '')}{what} on {data.get('environment', {}).get('card', '?')}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -77,7 +81,10 @@ def sweep_axis(rows: list[dict]) -> str | None:
 
 
 def plot_scaling(data: dict, axis: str, path: str) -> None:
-    rows = sorted((r for r in data["rows"] if r["impl"] == "jaxsac" and not r.get("partial")), key=lambda r: r[axis])
+    rows = [r for r in data["rows"] if r["impl"] == "jaxsac" and not r.get("partial")]
+    # Where both vary, one line: the runs that share the first run's value of the other one.
+    other = "seeds" if axis == "num_envs" else "num_envs"
+    rows = sorted((r for r in rows if r.get(other) == rows[0].get(other)), key=lambda r: r[axis])
     x = [r[axis] for r in rows]
     fig, (ax_t, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
     ax_t.plot(x, [r["total_s"] for r in rows], "o-", label="jaxsac, total")
@@ -98,13 +105,7 @@ def plot_scaling(data: dict, axis: str, path: str) -> None:
         ax.set_xscale("log", base=2)
         ax.set_xticks(ticks, [str(v) for v in ticks])
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-    env = data.get("environment", {})
-    fig.suptitle(f"{data.get('args', {}).get('env', '')} sweep over {name} on {env.get('card', '?')}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(fig, (ax_t, ax_s), data, f" sweep over {name}", path)
 
 
 def variant(row: dict) -> str:
