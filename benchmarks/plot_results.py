@@ -71,9 +71,13 @@ def _finish(fig, axes, data: dict, what: str, path: str) -> None:
     plt.close(fig)
 
 
+def _finished_runs(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if r["impl"] == "jaxsac" and not r.get("partial")]
+
+
 def sweep_axis(rows: list[dict]) -> str | None:
     """'num_envs' or 'seeds' where the finished jaxsac rows differ in it, else None."""
-    done = [r for r in rows if r["impl"] == "jaxsac" and not r.get("partial")]
+    done = _finished_runs(rows)
     for key in ("num_envs", "seeds"):
         if len({r.get(key) for r in done}) > 1:
             return key
@@ -81,7 +85,7 @@ def sweep_axis(rows: list[dict]) -> str | None:
 
 
 def plot_scaling(data: dict, axis: str, path: str) -> None:
-    rows = [r for r in data["rows"] if r["impl"] == "jaxsac" and not r.get("partial")]
+    rows = _finished_runs(data["rows"])
     # Where both vary, one line: the runs that share the first run's value of the other one.
     other = "seeds" if axis == "num_envs" else "num_envs"
     rows = sorted((r for r in rows if r.get(other) == rows[0].get(other)), key=lambda r: r[axis])
@@ -91,8 +95,9 @@ def plot_scaling(data: dict, axis: str, path: str) -> None:
     ax_t.plot(x, [r["without_compile_s"] for r in rows], "s--", label="jaxsac, without compile")
     # env_steps_per_s counts every agent's steps: the sum over the vmapped seeds.
     ax_s.plot(x, [r["env_steps_per_s"] for r in rows], "o-", label="jaxsac training (all agents)")
-    floors = sorted((r for r in data["rows"] if r["impl"] == "floor"), key=lambda r: r["num_envs"])
-    if axis == "num_envs" and floors:
+    # The env alone is one line per num_envs, so it belongs only on a num_envs sweep.
+    floors = sorted((r for r in data["rows"] if r["impl"] == "floor" and axis == "num_envs"), key=lambda r: r["num_envs"])
+    if floors:
         ax_s.plot([r["num_envs"] for r in floors], [r["jaxsac_env"]["env_steps_per_s"] for r in floors], "^:",
                   label="env alone (jaxsac wrapper)")
         ax_s.plot([r["num_envs"] for r in floors], [r["brax_raw"]["env_steps_per_s"] for r in floors], "v:",
@@ -100,7 +105,7 @@ def plot_scaling(data: dict, axis: str, path: str) -> None:
     name = {"num_envs": "envs per agent", "seeds": "agents vmapped"}[axis]
     ax_t.set(xlabel=name, ylabel="seconds", title="wall-clock")
     ax_s.set(xlabel=name, ylabel="env steps / s", yscale="log", title="throughput")
-    ticks = sorted({*x, *(r["num_envs"] for r in floors if axis == "num_envs")})
+    ticks = sorted({*x, *(r["num_envs"] for r in floors)})
     for ax in (ax_t, ax_s):
         ax.set_xscale("log", base=2)
         ax.set_xticks(ticks, [str(v) for v in ticks])
@@ -150,20 +155,20 @@ def main(argv=None) -> int:
         out_dir = args.out_dir or os.path.dirname(os.path.abspath(name))
         os.makedirs(out_dir, exist_ok=True)
         out = os.path.join(out_dir, base)
+        written = [out]
         if kind == "train":
             plot_train(data, out)
             axis = sweep_axis(data["rows"])
             if axis is not None:
-                scaling = out[: -len(".png")] + "_scaling.png"
-                plot_scaling(data, axis, scaling)
-                print(f"wrote {out}")
-                out = scaling
+                written.append(out[: -len(".png")] + "_scaling.png")
+                plot_scaling(data, axis, written[-1])
         elif kind == "update":
             plot_update(data, out)
         else:
             print(f"plot_results: skipping {name}: not a train or update result", file=sys.stderr)
             continue
-        print(f"wrote {out}")
+        for path in written:
+            print(f"wrote {path}")
     return 0
 
 
