@@ -70,6 +70,22 @@ def jaxsac_config(args, seeds: int):
     )
 
 
+# A critic loss above this in any chunk marks a diverged agent (learning agents stay under
+# about 100 at this configuration; the diverged ones measured went past 1e5).
+DIVERGED_Q_LOSS = 1e3
+
+
+def divergence(curve: list[dict], learning_starts: int) -> dict:
+    """Each agent's largest critic loss over the chunks that ended past warm-up (a NaN loss
+    counts as infinite), and how many agents passed DIVERGED_Q_LOSS."""
+    losses = [np.atleast_1d(np.asarray(c["q_loss"], np.float64)) for c in curve
+              if np.min(c["env_steps"]) > learning_starts]
+    if not losses:
+        return {"peak_q_loss": [], "diverged_seeds": 0}
+    peak = np.max(np.nan_to_num(np.stack(losses), nan=np.inf), axis=0)
+    return {"peak_q_loss": peak.tolist(), "diverged_seeds": int(np.sum(peak > DIVERGED_Q_LOSS))}
+
+
 def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     """One jaxsac run. `on_chunk(row)` gets the row so far after every chunk (`partial`: the
     compile and chunk times, the curve), so a run stopped part-way still leaves those."""
@@ -108,7 +124,8 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
         if on_chunk is not None:
             on_chunk({"impl": "jaxsac", "seeds": seeds, "partial": True, "chunks_done": i + 1,
                       "chunks": trainer.num_chunks, "compile_s": compile_s, "program_compile_s": program_compile_s,
-                      "chunk_times_s": chunk_times, "curve": curve, "profiled_chunk": profiled})
+                      "chunk_times_s": chunk_times, "curve": curve, "profiled_chunk": profiled,
+                      **divergence(curve, cfg.learning_starts)})
     t = time.perf_counter()
     ev = jax.device_get(evaluate(state))
     eval_s = time.perf_counter() - t
@@ -128,7 +145,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
         "buffer_overhead": buffer_bytes / ideal - 1.0,
         # The traced chunk runs slower: leave it out when comparing chunk times.
         "profiled_chunk": profiled,
-        "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
+        "final_q_loss": np.asarray(metrics["q_loss"]).tolist(), **divergence(curve, cfg.learning_starts),
         "profile": profile_of(args.profile, trainer.iterations_per_chunk) if args.profile else None,
     }
 
@@ -282,7 +299,7 @@ def main(argv=None) -> int:
     def save(rows: list[dict], complete: bool) -> str:
         table = markdown_table([r for r in rows if r["impl"] != "floor"],
                                ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
-                                "env_steps_per_s", "eval_return_mean", "buffer_overhead"])
+                                "env_steps_per_s", "eval_return_mean", "diverged_seeds", "buffer_overhead"])
         write_json(args.out, {"benchmark": "train", "environment": env_info, "args": vars(args),
                               "complete": complete, "rows": rows, "table": table})
         return table

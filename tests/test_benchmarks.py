@@ -98,6 +98,20 @@ def test_bench_train_saves_a_partial_row_after_every_chunk(tmp_path, monkeypatch
     assert "partial" not in row and row["chunk_times_s"] == partial[-1]["chunk_times_s"]
 
 
+def test_divergence_counts_agents_whose_critic_loss_passed_the_threshold_after_warm_up():
+    curve = [  # three agents; the first chunk ends in warm-up, where the loss means nothing
+        {"env_steps": [100, 100, 100], "q_loss": [5e4, 0.0, 0.0]},
+        {"env_steps": [200, 200, 200], "q_loss": [3.0, 2e3, 1.0]},
+        {"env_steps": [300, 300, 300], "q_loss": [4.0, 9.0, float("nan")]},
+    ]
+    d = bench_train.divergence(curve, learning_starts=150)
+    assert d["peak_q_loss"][:2] == [4.0, 2e3] and d["peak_q_loss"][2] == float("inf")
+    assert d["diverged_seeds"] == 2
+    # One agent's scalar losses, and a run that never left warm-up.
+    assert bench_train.divergence([{"env_steps": 300, "q_loss": 7.0}], 150) == {"peak_q_loss": [7.0], "diverged_seeds": 0}
+    assert bench_train.divergence(curve[:1], 150) == {"peak_q_loss": [], "diverged_seeds": 0}
+
+
 def test_bench_train_with_pooled_resets_compiles_and_runs_the_refresh_program(tmp_path):
     out = tmp_path / "train.json"
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "2",
