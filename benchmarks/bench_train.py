@@ -63,7 +63,8 @@ def jaxsac_config(args, seeds: int):
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
         updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll, normalize_obs=True, gamma=0.99,
         policy_lr=lr, q_lr=lr, alpha_lr=lr if args.alpha_lr is None else args.alpha_lr,
-        target_entropy=args.target_entropy, log_std_min=args.log_std_min, pooled_resets=args.pooled_resets,
+        target_entropy=args.target_entropy, log_std_min=args.log_std_min, log_std_param=args.log_std_param,
+        pooled_resets=args.pooled_resets,
         flat_optimizer=args.flat_optimizer,
         log_every=args.chunk_steps, eval_every=args.total_steps,
         eval_episodes=args.eval_episodes,
@@ -271,7 +272,9 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--target-entropy", type=float, default=None, help="jaxsac: default -|A|")
     p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default --lr")
     p.add_argument("--flat-optimizer", action="store_true", help="jaxsac: Adam over one flat vector per network")
-    p.add_argument("--log-std-min", type=float, default=-20.0, help="jaxsac: lower log-std clamp")
+    p.add_argument("--log-std-min", type=float, default=-20.0, help="jaxsac: lower log-std bound")
+    p.add_argument("--log-std-param", choices=["clip", "softplus"], default="clip",
+                   help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form)")
     p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
     p.add_argument("--pooled-resets", action="store_true",
                    help="jaxsac: restart finished envs from states drawn between chunks (no reset in the chunk)")

@@ -15,9 +15,10 @@ cut part-way, as a row marked `partial`). The stages:
   autotuning off, unroll 8, pooled resets, the programs compiled one after another instead of
   in threads, Adam over one flat vector per network.
 - seeds: the full run with 1 and with 32 agents vmapped, one process each.
-- divergence: the full run with 16 agents vmapped at the default temperature settings and at
-  Brax's (target entropy -|A|/2, temperature learning rate 3e-4, std at least 0.001): how
-  many seeds' critics diverge under each.
+- divergence: 400k steps of the run with 16 agents vmapped, at the default temperature
+  settings, at Brax's (target entropy -|A|/2, temperature learning rate 3e-4) with the
+  log-std clamped at log 0.001, and the same with Brax's softplus std (at least 0.001): how
+  many agents' critics diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
 - update_ab: updates/s with Adam per parameter array and over one flat vector per network, and
@@ -48,7 +49,9 @@ SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000"
          "--parallel-compile"]
 UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
              "--torch", "none"]
-DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "16", "--eval-episodes", "16", "--parallel-compile"]
+DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "16", "--total-steps", "400000", "--chunk-steps", "50000",
+              "--eval-episodes", "16", "--parallel-compile"]
+BRAX_TEMPERATURE = ["--target-entropy", "-3", "--alpha-lr", "3e-4", "--log-std-min", "-6.9078"]
 
 
 class Run(NamedTuple):
@@ -80,8 +83,9 @@ def stages() -> dict[str, list[Run]]:
                       ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile"]) for n in (1, 32)],
         "divergence": [
             Run("divergence_default_16seeds", "bench_train", DIVERGENCE),
-            Run("divergence_braxlike_16seeds", "bench_train",
-                [*DIVERGENCE, "--target-entropy", "-3", "--alpha-lr", "3e-4", "--log-std-min", "-6.9"]),
+            Run("divergence_braxtemp_clip_16seeds", "bench_train", [*DIVERGENCE, *BRAX_TEMPERATURE]),
+            Run("divergence_braxtemp_softplus_16seeds", "bench_train",
+                [*DIVERGENCE, *BRAX_TEMPERATURE, "--log-std-param", "softplus"]),
         ],
         "update": [Run("update", "bench_update", [])],
         # Kernels per update and the longest of them, for one and 32 agents; the compiled

@@ -128,6 +128,7 @@ def make_networks(cfg: SACConfig, action_size: int) -> SACNetworks:
         activation=cfg.activation,
         log_std_min=cfg.log_std_min,
         log_std_max=cfg.log_std_max,
+        log_std_param=cfg.log_std_param,
     )
     q = QEnsemble(hidden_sizes=hidden, activation=cfg.activation, num_critics=cfg.num_critics)
     v = VNetwork(hidden_sizes=hidden, activation=cfg.activation) if cfg.algo == "v1" else None

@@ -8,6 +8,7 @@ from typing import Literal, Optional
 from jaxsac.networks import ACTIVATIONS
 
 ALGOS = ("v1", "v2")
+LOG_STD_PARAMS = ("clip", "softplus")
 
 
 class ConfigError(ValueError):
@@ -53,9 +54,13 @@ class SACConfig:
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the critic target (the v1 paper uses 5, Humanoid 20)."""
     log_std_min: float = -20.0
-    """Lower clamp of the policy's log-std."""
+    """Lower bound of the policy's log-std (a clamp, or the floor of the softplus form)."""
     log_std_max: float = 2.0
     """Upper clamp of the policy's log-std."""
+    log_std_param: Literal["clip", "softplus"] = "clip"
+    """How the policy's std head becomes a std: clip (log-std = clamp(x); no
+    gradient outside the bounds) or softplus (std = softplus(x) + exp(log_std_min), as Brax's
+    SAC; a gradient for every x)."""
     flat_optimizer: bool = False
     """Run each network's Adam step over one flat vector of its parameters (optax.flatten): the
     same arithmetic (to float32 rounding) in fewer, larger optimizer kernels. On an H200 it
@@ -86,7 +91,7 @@ def validate_sac(cfg: SACConfig) -> None:
             raise ConfigError(f"{name} must be a number, got {getattr(cfg, name)!r}")
     if cfg.target_entropy is not None and not _is_number(cfg.target_entropy):
         raise ConfigError(f"target_entropy must be a number or None, got {cfg.target_entropy!r}")
-    for name in ("algo", "activation"):
+    for name in ("algo", "activation", "log_std_param"):
         if not isinstance(getattr(cfg, name), str):
             raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
     if not isinstance(cfg.hidden_sizes, (tuple, list)) or not all(
@@ -100,6 +105,8 @@ def validate_sac(cfg: SACConfig) -> None:
             raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     if cfg.algo not in ALGOS:
         raise ConfigError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(ALGOS)}")
+    if cfg.log_std_param not in LOG_STD_PARAMS:
+        raise ConfigError(f"unknown log_std_param {cfg.log_std_param!r}; choose one of {', '.join(LOG_STD_PARAMS)}")
     if cfg.activation not in ACTIVATIONS:
         raise ConfigError(
             f"unknown activation {cfg.activation!r}; choose one of {', '.join(sorted(ACTIVATIONS))}"

@@ -7,6 +7,8 @@ uniform in +-`init_w` (3e-3), as in the seed. All modules are pure: `module.appl
 
 from __future__ import annotations
 
+import math
+
 from typing import Callable, Sequence
 
 import flax.linen as nn
@@ -71,13 +73,16 @@ def _head(features: int, init_w: float, name: str) -> nn.Dense:
 
 
 class Policy(nn.Module):
-    """pi_phi(.|s): mean and log-std heads; log-std clamped to [log_std_min, log_std_max]."""
+    """pi_phi(.|s): mean and log-std heads. `log_std_param` "clip": log-std = the head clamped
+    to [log_std_min, log_std_max]; "softplus": std = softplus(head) + exp(log_std_min), its log
+    clamped above at log_std_max."""
 
     action_size: int
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    log_std_param: str = "clip"
     init_w: float = 3e-3
 
     @nn.compact
@@ -85,6 +90,9 @@ class Policy(nn.Module):
         h = MLPTorso(self.hidden_sizes, self.activation, name="torso")(obs)
         mean = _head(self.action_size, self.init_w, "mean")(h)
         log_std = _head(self.action_size, self.init_w, "log_std")(h)
+        if self.log_std_param == "softplus":
+            log_std = jnp.log(jax.nn.softplus(log_std) + math.exp(self.log_std_min))
+            return mean, jnp.minimum(log_std, self.log_std_max)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 

@@ -31,6 +31,29 @@ def test_policy_heads_init_and_clamp():
     np.testing.assert_allclose(np.asarray(log_std[0]), [2.0, -20.0, 0.0, 2.0, -20.0, 1.0])
 
 
+def test_softplus_log_std_has_a_floor_and_a_gradient_everywhere():
+    policy = Policy(action_size=4, hidden_sizes=(8,), log_std_min=np.log(1e-3), log_std_param="softplus")
+    params = policy.init(jax.random.key(0), jnp.zeros((1, 3)))
+
+    def log_std_of(bias):
+        p = jax.tree.map(lambda x: x, params)
+        p["params"]["log_std"]["bias"] = bias
+        p["params"]["log_std"]["kernel"] = jnp.zeros_like(params["params"]["log_std"]["kernel"])
+        return policy.apply(p, jnp.ones((1, 3)))[1][0]
+
+    bias = jnp.array([-30.0, 0.0, 1.0, 50.0])
+    expected = np.log(np.logaddexp(0.0, np.asarray(bias, np.float64)) + 1e-3)
+    np.testing.assert_allclose(np.asarray(log_std_of(bias)), np.minimum(expected, 2.0), rtol=1e-5)
+    assert float(log_std_of(bias)[0]) >= np.log(1e-3) - 1e-6  # std never under the floor
+    # Far below the floor's knee the clamp passes no gradient; the softplus form still does.
+    grad = jax.grad(lambda b: jnp.sum(log_std_of(b)[:2]))(bias)
+    assert float(grad[0]) > 0 and float(grad[1]) > 0
+    clip = Policy(action_size=4, hidden_sizes=(8,), log_std_min=np.log(1e-3))
+    with pytest.raises(ConfigError, match="unknown log_std_param 'exp'"):
+        SACConfig(log_std_param="exp")
+    assert clip.log_std_param == "clip" and SACConfig().log_std_param == "clip"
+
+
 def test_twin_q_is_one_vmapped_ensemble_with_different_members():
     q = QEnsemble(hidden_sizes=(32, 32), num_critics=2)
     obs, act = jnp.ones((7, 4)), jnp.ones((7, 3))
