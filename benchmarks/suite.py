@@ -15,7 +15,7 @@ cut part-way, as a row marked `partial`). The stages:
   autotuning off, unroll 8, pooled resets, the programs compiled one after another instead of
   in threads, Adam over one flat vector per network.
 - seeds: the full run with 1 and with 32 agents vmapped, one process each.
-- divergence: 400k steps of the run with 16 agents vmapped, at the default temperature
+- divergence: 300k steps of the run with 32 agents vmapped, at the default temperature
   settings, at Brax's (target entropy -|A|/2, temperature learning rate 3e-4) with the
   log-std clamped at log 0.001, and the same with Brax's softplus std (at least 0.001): how
   many agents' critics diverge under each.
@@ -49,7 +49,7 @@ SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000"
          "--parallel-compile"]
 UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
              "--torch", "none"]
-DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "16", "--total-steps", "400000", "--chunk-steps", "50000",
+DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "32", "--total-steps", "300000", "--chunk-steps", "50000",
               "--eval-episodes", "16", "--parallel-compile"]
 BRAX_TEMPERATURE = ["--target-entropy", "-3", "--alpha-lr", "3e-4", "--log-std-min", "-6.9078"]
 
@@ -82,9 +82,9 @@ def stages() -> dict[str, list[Run]]:
         "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
                       ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile"]) for n in (1, 32)],
         "divergence": [
-            Run("divergence_default_16seeds", "bench_train", DIVERGENCE),
-            Run("divergence_braxtemp_clip_16seeds", "bench_train", [*DIVERGENCE, *BRAX_TEMPERATURE]),
-            Run("divergence_braxtemp_softplus_16seeds", "bench_train",
+            Run("divergence_default_32seeds", "bench_train", DIVERGENCE),
+            Run("divergence_braxtemp_clip_32seeds", "bench_train", [*DIVERGENCE, *BRAX_TEMPERATURE]),
+            Run("divergence_braxtemp_softplus_32seeds", "bench_train",
                 [*DIVERGENCE, *BRAX_TEMPERATURE, "--log-std-param", "softplus"]),
         ],
         "update": [Run("update", "bench_update", [])],
