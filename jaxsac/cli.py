@@ -89,6 +89,9 @@ class TrainArgs(TrainConfig, _RunOptions):
 
     algo: str = "v1"
     """SAC variant: v1 (soft V, twin Q, target V, fixed alpha) or v2 (twin Q, target Q, learned alpha)."""
+    # Plain strings here, so a bad value gets the config's one-line error rather than tyro's box.
+    log_std_param: str = "clip"
+    """How the policy's std head becomes a std: clip (log-std = clamp(x); no gradient outside the bounds) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC; a gradient for every x)."""
 
     def __post_init__(self) -> None:
         # Validation waits for `to_config`, once --lr has been applied.

@@ -202,6 +202,7 @@ def _fails(capsys, argv, message) -> str:
         (["--backend", "mjx"], r"--backend is for Brax envs; Pendulum-v1 has none"),
         (["--preset", "cheetah-fast"], r"unknown preset 'cheetah-fast'; choose one of pendulum-v1, pendulum-v2, v1-paper, v2-paper, brax-halfcheetah"),
         (["--algo", "v3"], r"unknown algo 'v3'; choose one of v1, v2"),
+        (["--log-std-param", "exp"], r"unknown log_std_param 'exp'; choose one of clip, softplus"),
         (["--total-steps", "0"], r"total_steps must be > 0, got 0"),
         (["--num-envs", "-4"], r"num_envs must be > 0, got -4"),
         (["--batch-size", "0"], r"batch_size must be > 0, got 0"),
