@@ -58,9 +58,9 @@ class SACConfig:
     log_std_max: float = 2.0
     """Upper clamp of the policy's log-std."""
     log_std_param: Literal["clip", "softplus"] = "clip"
-    """How the policy's std head becomes a std: clip (log-std = clamp(x); no
-    gradient outside the bounds) or softplus (std = softplus(x) + exp(log_std_min), as Brax's
-    SAC; a gradient for every x)."""
+    """How the policy's std head becomes a std: clip (log-std = clamp(x); no gradient outside
+    the bounds) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC; a gradient
+    for every x)."""
     flat_optimizer: bool = False
     """Run each network's Adam step over one flat vector of its parameters (optax.flatten): the
     same arithmetic (to float32 rounding) in fewer, larger optimizer kernels. On an H200 it

@@ -8,7 +8,6 @@ uniform in +-`init_w` (3e-3), as in the seed. All modules are pure: `module.appl
 from __future__ import annotations
 
 import math
-
 from typing import Callable, Sequence
 
 import flax.linen as nn
