@@ -35,11 +35,11 @@ def test_softplus_log_std_has_a_floor_and_a_gradient_everywhere():
     policy = Policy(action_size=4, hidden_sizes=(8,), log_std_min=np.log(1e-3), log_std_param="softplus")
     params = policy.init(jax.random.key(0), jnp.zeros((1, 3)))
 
-    def log_std_of(bias):
+    def log_std_of(bias, module=policy):
         p = jax.tree.map(lambda x: x, params)
         p["params"]["log_std"]["bias"] = bias
         p["params"]["log_std"]["kernel"] = jnp.zeros_like(params["params"]["log_std"]["kernel"])
-        return policy.apply(p, jnp.ones((1, 3)))[1][0]
+        return module.apply(p, jnp.ones((1, 3)))[1][0]
 
     bias = jnp.array([-30.0, 0.0, 1.0, 50.0])
     expected = np.log(np.logaddexp(0.0, np.asarray(bias, np.float64)) + 1e-3)
@@ -49,6 +49,8 @@ def test_softplus_log_std_has_a_floor_and_a_gradient_everywhere():
     grad = jax.grad(lambda b: jnp.sum(log_std_of(b)[:2]))(bias)
     assert float(grad[0]) > 0 and float(grad[1]) > 0
     clip = Policy(action_size=4, hidden_sizes=(8,), log_std_min=np.log(1e-3))
+    clip_grad = jax.grad(lambda b: jnp.sum(log_std_of(b, clip)[:2]))(bias)
+    assert float(clip_grad[0]) == 0 and float(clip_grad[1]) > 0
     with pytest.raises(ConfigError, match="unknown log_std_param 'exp'"):
         SACConfig(log_std_param="exp")
     assert clip.log_std_param == "clip" and SACConfig().log_std_param == "clip"
