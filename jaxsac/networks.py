@@ -92,6 +92,8 @@ class Policy(nn.Module):
         if self.log_std_param == "softplus":
             log_std = jnp.log(jax.nn.softplus(log_std) + math.exp(self.log_std_min))
             return mean, jnp.minimum(log_std, self.log_std_max)
+        if self.log_std_param != "clip":
+            raise ValueError(f"unknown log_std_param {self.log_std_param!r}; choose one of clip, softplus")
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 

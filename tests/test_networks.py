@@ -54,6 +54,8 @@ def test_softplus_log_std_has_a_floor_and_a_gradient_everywhere():
     with pytest.raises(ConfigError, match="unknown log_std_param 'exp'"):
         SACConfig(log_std_param="exp")
     assert clip.log_std_param == "clip" and SACConfig().log_std_param == "clip"
+    with pytest.raises(ValueError, match="unknown log_std_param 'exp'"):  # the module alone, too
+        Policy(action_size=4, hidden_sizes=(8,), log_std_param="exp").init(jax.random.key(0), jnp.zeros((1, 3)))
 
 
 def test_twin_q_is_one_vmapped_ensemble_with_different_members():
