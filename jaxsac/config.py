@@ -5,10 +5,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal, Optional
 
-from jaxsac.networks import ACTIVATIONS
+from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS
 
 ALGOS = ("v1", "v2")
-LOG_STD_PARAMS = ("clip", "softplus")
 
 
 class ConfigError(ValueError):

@@ -24,6 +24,10 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 
 
+# How the policy's std head becomes a std (`Policy.log_std_param`).
+LOG_STD_PARAMS = ("clip", "softplus")
+
+
 def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
     try:
         return ACTIVATIONS[name]
@@ -93,7 +97,9 @@ class Policy(nn.Module):
             log_std = jnp.log(jax.nn.softplus(log_std) + math.exp(self.log_std_min))
             return mean, jnp.minimum(log_std, self.log_std_max)
         if self.log_std_param != "clip":
-            raise ValueError(f"unknown log_std_param {self.log_std_param!r}; choose one of clip, softplus")
+            raise ValueError(
+                f"unknown log_std_param {self.log_std_param!r}; choose one of {', '.join(LOG_STD_PARAMS)}"
+            )
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
