@@ -14,6 +14,8 @@ cut part-way, as a row marked `partial`). The stages:
   CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
   autotuning off, unroll 8, pooled resets, the programs compiled one after another instead of
   in threads, Adam over one flat vector per network.
+- compile_ab: each program's LLVM code generation split over the host's threads, against the
+  default, the flag's run before and after the default's.
 - seeds: the full run with 1 and with 32 agents vmapped, one process each.
 - divergence: 300k steps of the run with 32 agents vmapped, at the default temperature
   settings, at Brax's (target entropy -|A|/2, temperature learning rate 3e-4) with the
@@ -45,6 +47,8 @@ from typing import NamedTuple
 ROOT = __file__.rsplit("/benchmarks/", 1)[0]
 COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 CONCURRENT = COMMAND_BUFFERS + " --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
+# Each program's LLVM module split and compiled to PTX on the host's threads (off by default).
+LLVM_PARALLEL = "--xla_gpu_enable_llvm_module_compilation_parallelism=true"
 SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000", "--eval-episodes", "16",
          "--parallel-compile"]
 UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
@@ -78,6 +82,12 @@ def stages() -> dict[str, list[Run]]:
             # The three programs compiled one after another, as `jaxsac train` does by default.
             Run("ab_sequential_compile", "bench_train", [a for a in SHORT if a != "--parallel-compile"]),
             Run("ab_flat_optimizer", "bench_train", [*SHORT, "--flat-optimizer"]),
+        ],
+        # The compile A/B, the flag's arm first and last around the default's.
+        "compile_ab": [
+            Run("ab_llvm_parallel", "bench_train", SHORT, LLVM_PARALLEL),
+            Run("ab_default_llvm_pair", "bench_train", SHORT),
+            Run("ab_llvm_parallel_repeat", "bench_train", SHORT, LLVM_PARALLEL),
         ],
         "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
                       ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile"]) for n in (1, 32)],
