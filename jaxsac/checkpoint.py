@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 from typing import Any, Optional
 
 import jax
@@ -43,6 +44,28 @@ def _one_line(error: BaseException) -> str:
     text = " ".join(str(error).split())
     text = text if len(text) <= 160 else text[:157] + "..."
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def _damaged(where: str, error: BaseException) -> DamagedCheckpoint:
+    """The one-line error of a restore that failed on unreadable files.
+
+    When one array cannot be read, orbax closes its event loop while tensorstore's reads of the
+    other arrays are still in flight. Each of those reads then reports "Event loop is closed"
+    through `sys.unraisablehook` when it completes, which by default prints a traceback per array
+    over the run's output. Their results are unwanted, so from the first failed restore on that
+    one report is dropped; any other unraisable exception still reaches the hook before ours."""
+    if not getattr(sys.unraisablehook, "drops_stray_reads", False):
+        previous = sys.unraisablehook
+
+        def hook(unraisable):
+            error = unraisable.exc_value
+            if not (unraisable.object is None and isinstance(error, RuntimeError)
+                    and str(error) == "Event loop is closed"):
+                previous(unraisable)
+
+        hook.drops_stray_reads = True
+        sys.unraisablehook = hook
+    return DamagedCheckpoint(f"{where} ({_one_line(error)})")
 
 
 def _is_key(x) -> bool:
@@ -214,9 +237,7 @@ class Checkpointer:
         try:
             meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         except Exception as error:  # orbax raises many types for a damaged directory
-            raise DamagedCheckpoint(
-                f"checkpoint {self.directory}/{step} cannot be read ({_one_line(error)})"
-            ) from None
+            raise _damaged(f"checkpoint {self.directory}/{step} cannot be read", error) from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise DamagedCheckpoint(f"checkpoint {self.directory}/{step} has no valid metadata")
         return step, meta
@@ -258,7 +279,7 @@ class Checkpointer:
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(**items))
         except Exception as error:  # orbax raises many types for a damaged or mismatched directory
-            raise DamagedCheckpoint(f"{where} cannot be restored ({_one_line(error)})") from None
+            raise _damaged(f"{where} cannot be restored", error) from None
         tree = dict(restored.state)
         tree["buffer"] = restored.buffer if want_buffer else to_tree(template.buffer)
         try:

@@ -514,13 +514,13 @@ def restore_state(path: str, like, sharding: Optional[jax.sharding.Sharding] = N
     for name, leaf in flat.items():
         if getattr(leaf, "sharding", None) is None:
             raise ValueError(f"restore_state needs a sharding for every leaf; {paths[int(name)]} has none")
-    from jaxsac.checkpoint import DamagedCheckpoint, _one_line
+    from jaxsac.checkpoint import DamagedCheckpoint, _damaged
 
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
         try:
             layout = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
         except Exception as error:  # orbax raises many types for a damaged directory
-            raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({_one_line(error)})") from None
+            raise _damaged(f"checkpoint {path} cannot be read", error) from None
         if not (isinstance(layout, dict) and isinstance(layout.get("paths"), list)
                 and isinstance(layout.get("key_impls"), dict)):
             raise DamagedCheckpoint(f"checkpoint {path} has no valid layout")
@@ -534,7 +534,7 @@ def restore_state(path: str, like, sharding: Optional[jax.sharding.Sharding] = N
                 os.path.abspath(path), args=ocp.args.Composite(state=ocp.args.StandardRestore(flat))
             )["state"]
         except Exception as error:
-            raise DamagedCheckpoint(f"checkpoint {path} cannot be restored ({_one_line(error)})") from None
+            raise _damaged(f"checkpoint {path} cannot be restored", error) from None
     leaves = []
     for name in sorted(flat):
         leaf = restored[name]

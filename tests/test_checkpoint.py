@@ -7,7 +7,9 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
+import types
 
 import jax
 import numpy as np
@@ -188,3 +190,24 @@ def test_grow_buffer_keeps_a_wrapped_ring_in_order():
     assert grown.capacity == 7
     np.testing.assert_array_equal(grown.data.reward[0], [2, 3, 4, 5, 0, 0, 0])
     assert int(grown.size[0]) == 4 and int(grown.position[0]) == 4
+
+
+def test_a_failed_restore_silences_only_the_stray_reads_report(monkeypatch):
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    error = checkpoint._damaged("checkpoint x/300 cannot be restored", ValueError("OUT_OF_RANGE:\n bad  chunk"))
+    assert isinstance(error, checkpoint.DamagedCheckpoint)
+    assert str(error) == "checkpoint x/300 cannot be restored (ValueError: OUT_OF_RANGE: bad chunk)"
+    hook = sys.unraisablehook
+    checkpoint._damaged("again", OSError())
+    assert sys.unraisablehook is hook  # installed once, not stacked per failed restore
+
+    def report(exc, obj=None):
+        sys.unraisablehook(types.SimpleNamespace(exc_type=type(exc), exc_value=exc, exc_traceback=None,
+                                                 err_msg=None, object=obj))
+
+    report(RuntimeError("Event loop is closed"))
+    report(RuntimeError("Event loop is closed"), obj="a finalizer")
+    report(RuntimeError("something else"))
+    assert [(str(u.exc_value), u.object) for u in seen] == [("Event loop is closed", "a finalizer"),
+                                                           ("something else", None)]

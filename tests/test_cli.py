@@ -313,6 +313,18 @@ def test_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(trained, tm
     assert main(["eval", str(run), "--episodes", "1"]) == 0
 
 
+def test_resume_past_a_damaged_checkpoint_prints_only_its_warning(trained, tmp_path):
+    # A restore that fails on one array leaves the reads of the others in flight; their late
+    # completions must not print tracebacks over the run's output.
+    run = shutil.copytree(trained, tmp_path / "run")
+    _damage(run / "checkpoints" / "300", "arrays")
+    proc = run_cli(["train", "--resume", run], cli_env(tmp_path / "cache"), tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[0].startswith("jaxsac: warning: checkpoint ") and "cannot be restored" in lines[0], proc.stderr
+    assert all(line.startswith(("jaxsac: ", "SAC v1: ")) for line in lines), proc.stderr
+
+
 def test_a_run_directory_is_trained_by_one_process_at_a_time(trained, tmp_path, capsys):
     run = shutil.copytree(trained, tmp_path / "run")
     holder = subprocess.Popen(
