@@ -46,7 +46,8 @@ def random_batches(key, seeds: int, batch: int) -> Transition:
 def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden, unroll: int = 1,
               profile: str | None = None, hlo: str | None = None, optimizer: str = "per-array") -> dict:
     """One configuration's updates/s. `profile`: also trace one timed scan there and summarize it
-    per update; `hlo`: write the compiled program's text there (the kernels XLA made of it)."""
+    per update; `hlo`: write the program's text there as traced (`.lowered.txt`) and as compiled
+    (`.hlo.txt`, the kernels XLA made of it)."""
     algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=hidden, flat_optimizer=optimizer == "flat"), OBS, ACT)
     states = jax.vmap(algo.init)(jax.random.split(jax.random.key(0), seeds))
     data = random_batches(jax.random.key(1), seeds, batch)
@@ -62,13 +63,15 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
 
     run = jax.jit(run, donate_argnums=0)
     t = time.perf_counter()
-    compiled = run.lower(states, data, jax.random.key(2)).compile()
+    lowered = run.lower(states, data, jax.random.key(2))
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t
     name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}" + ("_flat" if optimizer == "flat" else "")
     if hlo:
         os.makedirs(hlo, exist_ok=True)
-        with open(os.path.join(hlo, name + ".hlo.txt"), "w") as f:
-            f.write(compiled.as_text())
+        for suffix, program in ((".lowered.txt", lowered), (".hlo.txt", compiled)):
+            with open(os.path.join(hlo, name + suffix), "w") as f:
+                f.write(program.as_text())
     holder = {"s": states}
 
     def once():
@@ -157,7 +160,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of each jaxsac configuration "
                    "under this directory and summarize it per update (kernels per update, the longest kernels)")
-    p.add_argument("--hlo", default=None, help="write each jaxsac configuration's compiled program text here")
+    p.add_argument("--hlo", default=None, help="write each jaxsac configuration's program text here, as traced and as compiled")
     p.add_argument("--out", default=None, help="JSON results file")
     return p
 

@@ -45,6 +45,9 @@ def test_bench_update_profiles_kernels_per_update_and_writes_the_compiled_progra
     assert any(t["events"] > 0 and t["top"] for t in row["profile"]["timelines"])  # host threads on a CPU
     text = (tmp_path / "hlo" / "update_v1_b16_s1_u1.hlo.txt").read_text()
     assert "ENTRY" in text and "while" in text  # the compiled scan over the updates
+    traced = (tmp_path / "hlo" / "update_v1_b16_s1_u1.lowered.txt").read_text()
+    # The program as traced: XLA's optimization merges matrix products and never adds any.
+    assert traced.count("stablehlo.dot_general") >= text.count(" dot(") > 0
 
 
 def test_bench_train_runs_brax_sac_and_times_what_lies_outside_its_epochs(tmp_path):
