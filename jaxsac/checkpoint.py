@@ -46,14 +46,41 @@ def _one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
-def _damaged(where: str, error: BaseException) -> DamagedCheckpoint:
-    """The one-line error of a restore that failed on unreadable files.
+def _is_failed_read(error: BaseException) -> bool:
+    """Whether `error` is that of a tensorstore read orbax started: its message holds the read's
+    `tensorstore_spec`, or it was raised in orbax's code."""
+    if "tensorstore_spec" in str(error):
+        return True
+    frame = error.__traceback__
+    while frame is not None:
+        if "/orbax/" in frame.tb_frame.f_code.co_filename.replace("\\", "/"):
+            return True
+        frame = frame.tb_next
+    return False
 
-    When one array cannot be read, orbax closes its event loop while tensorstore's reads of the
-    other arrays are still in flight. Each of those reads then reports "Event loop is closed"
-    through `sys.unraisablehook` when it completes, which by default prints a traceback per array
-    over the run's output. Their results are unwanted, so from the first failed restore on that
-    one report is dropped; any other unraisable exception still reaches the hook before ours."""
+
+class _DropStrayReadRecords(logging.Filter):
+    """Drops asyncio's report of a task's or future's exception that nothing retrieved, where
+    the exception is a failed read of orbax's."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        error = record.exc_info[1] if record.exc_info else None
+        unretrieved = record.getMessage().startswith(("Task exception was never retrieved",
+                                                      "Future exception was never retrieved"))
+        return not (unretrieved and error is not None and _is_failed_read(error))
+
+
+def _drop_stray_read_reports() -> None:
+    """Keeps the reads a failed restore leaves in flight from printing over the run's output.
+
+    When one array cannot be read, orbax gives up on the restore and closes its event loop while
+    tensorstore's reads of the other arrays are still in flight, and each of those reports its
+    own end with a traceback: one that ends after the loop closed through `sys.unraisablehook`
+    ("Event loop is closed", possibly before the restore's error reaches us), one that failed
+    before through asyncio's logger when its task or future is garbage-collected ("Task (Future)
+    exception was never retrieved"). Which a read takes depends on timing. The restore's failure
+    is reported as one line, so from the first restore on exactly those reports are dropped; any
+    other unraisable exception or asyncio record still gets through. Installed once."""
     if not getattr(sys.unraisablehook, "drops_stray_reads", False):
         previous = sys.unraisablehook
 
@@ -65,7 +92,19 @@ def _damaged(where: str, error: BaseException) -> DamagedCheckpoint:
 
         hook.drops_stray_reads = True
         sys.unraisablehook = hook
-    return DamagedCheckpoint(f"{where} ({_one_line(error)})")
+    asyncio_logger = logging.getLogger("asyncio")
+    if not any(isinstance(f, _DropStrayReadRecords) for f in asyncio_logger.filters):
+        asyncio_logger.addFilter(_DropStrayReadRecords())
+
+
+def orbax_restore(where: str, restore, *args, **kwargs):
+    """`restore(*args, **kwargs)`, an orbax restore, with any failure as one line: the
+    `DamagedCheckpoint` "<where> (<error>)"."""
+    _drop_stray_read_reports()
+    try:
+        return restore(*args, **kwargs)
+    except Exception as error:  # orbax raises many types for a damaged or mismatched directory
+        raise DamagedCheckpoint(f"{where} ({_one_line(error)})") from None
 
 
 def _is_key(x) -> bool:
@@ -234,10 +273,8 @@ class Checkpointer:
 
     def read_meta(self, step: Optional[int] = None) -> tuple[int, dict]:
         step = self._resolve(step)
-        try:
-            meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
-        except Exception as error:  # orbax raises many types for a damaged directory
-            raise _damaged(f"checkpoint {self.directory}/{step} cannot be read", error) from None
+        meta = orbax_restore(f"checkpoint {self.directory}/{step} cannot be read",
+                             self._manager.restore, step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise DamagedCheckpoint(f"checkpoint {self.directory}/{step} has no valid metadata")
         return step, meta
@@ -276,10 +313,8 @@ class Checkpointer:
                 return jax.ShapeDtypeStruct((x.shape[0], saved_capacity, *x.shape[2:]), x.dtype)
             buffer_tree = {**buffer_tree, "data": jax.tree.map(resized, buffer_tree["data"])}
             items["buffer"] = ocp.args.StandardRestore(_restore_target(buffer_tree))
-        try:
-            restored = self._manager.restore(step, args=ocp.args.Composite(**items))
-        except Exception as error:  # orbax raises many types for a damaged or mismatched directory
-            raise _damaged(f"{where} cannot be restored", error) from None
+        restored = orbax_restore(f"{where} cannot be restored", self._manager.restore, step,
+                                 args=ocp.args.Composite(**items))
         tree = dict(restored.state)
         tree["buffer"] = restored.buffer if want_buffer else to_tree(template.buffer)
         try:

@@ -514,13 +514,11 @@ def restore_state(path: str, like, sharding: Optional[jax.sharding.Sharding] = N
     for name, leaf in flat.items():
         if getattr(leaf, "sharding", None) is None:
             raise ValueError(f"restore_state needs a sharding for every leaf; {paths[int(name)]} has none")
-    from jaxsac.checkpoint import DamagedCheckpoint, _damaged
+    from jaxsac.checkpoint import DamagedCheckpoint, orbax_restore
 
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        try:
-            layout = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
-        except Exception as error:  # orbax raises many types for a damaged directory
-            raise _damaged(f"checkpoint {path} cannot be read", error) from None
+        layout = orbax_restore(f"checkpoint {path} cannot be read", ckptr.restore, os.path.abspath(path),
+                               args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
         if not (isinstance(layout, dict) and isinstance(layout.get("paths"), list)
                 and isinstance(layout.get("key_impls"), dict)):
             raise DamagedCheckpoint(f"checkpoint {path} has no valid layout")
@@ -529,12 +527,8 @@ def restore_state(path: str, like, sharding: Optional[jax.sharding.Sharding] = N
                 f"checkpoint {path} holds a different state structure ({len(layout['paths'])} leaves, "
                 f"expected {len(paths)}); was it written by another config?"
             )
-        try:
-            restored = ckptr.restore(
-                os.path.abspath(path), args=ocp.args.Composite(state=ocp.args.StandardRestore(flat))
-            )["state"]
-        except Exception as error:
-            raise _damaged(f"checkpoint {path} cannot be restored", error) from None
+        restored = orbax_restore(f"checkpoint {path} cannot be restored", ckptr.restore, os.path.abspath(path),
+                                 args=ocp.args.Composite(state=ocp.args.StandardRestore(flat)))["state"]
     leaves = []
     for name in sorted(flat):
         leaf = restored[name]

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
+import gc
 import json
+import logging
 import os
 import shutil
 import signal
@@ -192,15 +195,19 @@ def test_grow_buffer_keeps_a_wrapped_ring_in_order():
     assert int(grown.size[0]) == 4 and int(grown.position[0]) == 4
 
 
-def test_a_failed_restore_silences_only_the_stray_reads_report(monkeypatch):
+def test_a_restore_silences_only_the_stray_reads_report(monkeypatch):
     seen = []
     monkeypatch.setattr(sys, "unraisablehook", seen.append)
-    error = checkpoint._damaged("checkpoint x/300 cannot be restored", ValueError("OUT_OF_RANGE:\n bad  chunk"))
-    assert isinstance(error, checkpoint.DamagedCheckpoint)
-    assert str(error) == "checkpoint x/300 cannot be restored (ValueError: OUT_OF_RANGE: bad chunk)"
+
+    def damaged():
+        raise ValueError("OUT_OF_RANGE:\n bad  chunk")
+
+    with pytest.raises(checkpoint.DamagedCheckpoint) as error:
+        checkpoint.orbax_restore("checkpoint x/300 cannot be restored", damaged)
+    assert str(error.value) == "checkpoint x/300 cannot be restored (ValueError: OUT_OF_RANGE: bad chunk)"
     hook = sys.unraisablehook
-    checkpoint._damaged("again", OSError())
-    assert sys.unraisablehook is hook  # installed once, not stacked per failed restore
+    assert checkpoint.orbax_restore("again", lambda step, args: (step, args), 300, args="a") == (300, "a")
+    assert sys.unraisablehook is hook  # installed once, not stacked per restore
 
     def report(exc, obj=None):
         sys.unraisablehook(types.SimpleNamespace(exc_type=type(exc), exc_value=exc, exc_traceback=None,
@@ -211,3 +218,35 @@ def test_a_failed_restore_silences_only_the_stray_reads_report(monkeypatch):
     report(RuntimeError("something else"))
     assert [(str(u.exc_value), u.object) for u in seen] == [("Event loop is closed", "a finalizer"),
                                                            ("something else", None)]
+
+
+def test_a_restore_silences_only_unretrieved_errors_of_orbax_reads(monkeypatch, caplog):
+    # The other way a stray read of a failed restore reports itself: it failed before orbax gave
+    # up, and asyncio logs the unretrieved exception when its task or future is garbage-collected.
+    monkeypatch.setattr(logging.getLogger("asyncio"), "filters", [])
+    checkpoint.orbax_restore("checkpoint x/300", lambda: None)
+    checkpoint.orbax_restore("checkpoint x/300", lambda: None)
+    assert len(logging.getLogger("asyncio").filters) == 1  # installed once
+    namespace = {}
+    exec(compile("async def async_deserialize():\n    raise ValueError('bad chunk')\n",
+                 "/site-packages/orbax/checkpoint/_src/serialization/serialization.py", "exec"), namespace)
+
+    async def ours():
+        raise ValueError("our own task")
+
+    loop = asyncio.new_event_loop()
+    for make in (namespace["async_deserialize"], ours):
+        task = loop.create_task(make())
+        loop.run_until_complete(asyncio.sleep(0.01))  # the task ends in its exception, unretrieved
+        del task
+        gc.collect()
+    for error in (ValueError("OUT_OF_RANGE: bad chunk [tensorstore_spec='{}']"), ValueError("our own future")):
+        future = loop.create_future()
+        future.set_exception(error)
+        del future, error
+        gc.collect()
+    loop.close()
+    reports = [r.getMessage() for r in caplog.records if r.name == "asyncio"]
+    assert len(reports) == 2, reports
+    assert reports[0].startswith("Task exception was never retrieved") and "ours()" in reports[0]
+    assert reports[1].startswith("Future exception was never retrieved") and "our own future" in reports[1]
