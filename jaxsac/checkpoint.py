@@ -46,28 +46,15 @@ def _one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
-def _is_failed_read(error: BaseException) -> bool:
-    """Whether `error` is that of a tensorstore read orbax started: its message holds the read's
-    `tensorstore_spec`, or it was raised in orbax's code."""
-    if "tensorstore_spec" in str(error):
-        return True
-    frame = error.__traceback__
-    while frame is not None:
-        if "/orbax/" in frame.tb_frame.f_code.co_filename.replace("\\", "/"):
-            return True
-        frame = frame.tb_next
-    return False
-
-
 class _DropStrayReadRecords(logging.Filter):
     """Drops asyncio's report of a task's or future's exception that nothing retrieved, where
-    the exception is a failed read of orbax's."""
+    the exception is a failed tensorstore read (its message holds the read's `tensorstore_spec`)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         error = record.exc_info[1] if record.exc_info else None
         unretrieved = record.getMessage().startswith(("Task exception was never retrieved",
                                                       "Future exception was never retrieved"))
-        return not (unretrieved and error is not None and _is_failed_read(error))
+        return not (unretrieved and error is not None and "tensorstore_spec" in str(error))
 
 
 def _drop_stray_read_reports() -> None:

@@ -227,20 +227,21 @@ def test_a_restore_silences_only_unretrieved_errors_of_orbax_reads(monkeypatch, 
     checkpoint.orbax_restore("checkpoint x/300", lambda: None)
     checkpoint.orbax_restore("checkpoint x/300", lambda: None)
     assert len(logging.getLogger("asyncio").filters) == 1  # installed once
-    namespace = {}
-    exec(compile("async def async_deserialize():\n    raise ValueError('bad chunk')\n",
-                 "/site-packages/orbax/checkpoint/_src/serialization/serialization.py", "exec"), namespace)
+    read_error = "OUT_OF_RANGE: bad chunk [tensorstore_spec='{}']"
+
+    async def stray_read():
+        raise ValueError(read_error)
 
     async def ours():
         raise ValueError("our own task")
 
     loop = asyncio.new_event_loop()
-    for make in (namespace["async_deserialize"], ours):
+    for make in (stray_read, ours):
         task = loop.create_task(make())
         loop.run_until_complete(asyncio.sleep(0.01))  # the task ends in its exception, unretrieved
         del task
         gc.collect()
-    for error in (ValueError("OUT_OF_RANGE: bad chunk [tensorstore_spec='{}']"), ValueError("our own future")):
+    for error in (ValueError(read_error), ValueError("our own future")):
         future = loop.create_future()
         future.set_exception(error)
         del future, error
