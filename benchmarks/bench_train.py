@@ -3,7 +3,9 @@
 Default configuration (the Brax-notebook style halfcheetah run): generalized backend, 1M env
 steps, 128 envs, 32 gradient updates per iteration (one step of all envs), batch 512, lr 6e-4,
 gamma 0.99, observation normalization, buffer 1,048,576, 8192 warm-up transitions, SAC v2,
-2x256 networks, 128 deterministic evaluation episodes at the end.
+2x256 networks, Brax's temperature and std (target entropy -|A|/2, temperature learning rate
+3e-4, std = softplus(x) + 0.001), 128 deterministic evaluation episodes at the end: jaxsac's
+`brax-halfcheetah` preset.
 
     python benchmarks/bench_train.py --impl jaxsac brax --out benchmarks/results/train_h100.json
     python benchmarks/bench_train.py --impl floor          # the env alone at the same num_envs
@@ -53,22 +55,27 @@ def install_brax_shim() -> None:
 
 
 def jaxsac_config(args, seeds: int):
-    """The TrainConfig of the benchmark's jaxsac run (`args.num_envs` a single value here)."""
+    """The TrainConfig of the benchmark's jaxsac run (`args.num_envs` a single value here): the
+    `brax-halfcheetah` preset, Brax's configuration, with the command line's values."""
+    from jaxsac import presets
     from jaxsac.config import TrainConfig
 
-    lr = args.lr
-    return TrainConfig(
-        algo="v2", env=args.env, backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
+    values = presets.resolve("brax-halfcheetah", args.env)
+    values.update(
+        algo="v2", backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
         total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
         updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll, normalize_obs=True, gamma=0.99,
-        policy_lr=lr, q_lr=lr, alpha_lr=lr if args.alpha_lr is None else args.alpha_lr,
-        target_entropy=args.target_entropy, log_std_min=args.log_std_min, log_std_param=args.log_std_param,
+        policy_lr=args.lr, q_lr=args.lr,
         pooled_resets=args.pooled_resets,
         flat_optimizer=args.flat_optimizer,
         log_every=args.chunk_steps, eval_every=args.total_steps,
         eval_episodes=args.eval_episodes,
     )
+    given = dict(alpha_lr=args.alpha_lr, target_entropy=args.target_entropy, log_std_min=args.log_std_min,
+                 log_std_param=args.log_std_param)
+    values.update({name: value for name, value in given.items() if value is not None})
+    return TrainConfig(**values)
 
 
 # A critic loss above this in any chunk marks a diverged agent (learning agents stay under
@@ -137,6 +144,8 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     return {
         "impl": "jaxsac", "seeds": seeds, "parallel_compile": args.parallel_compile, "pooled_resets": args.pooled_resets,
         "flat_optimizer": args.flat_optimizer,
+        "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
+                        "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
         "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times), "eval_s": eval_s,
         "without_compile_s": total_s - compile_s,
@@ -267,14 +276,16 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--num-seeds", type=int, nargs="+", default=[1], help="jaxsac: agents vmapped in one run")
     p.add_argument("--brax-seeds", type=int, nargs="+", default=[0])
     p.add_argument("--seed", type=int, default=0)
-    # Where jaxsac's defaults differ from Brax's SAC (for A/B runs): Brax uses target entropy
-    # -|A|/2, a fixed alpha learning rate of 3e-4 and std = softplus(x) + 0.001 (>= 1e-3).
-    p.add_argument("--target-entropy", type=float, default=None, help="jaxsac: default -|A|")
-    p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default --lr")
+    # The temperature and std default to Brax's SAC's (the preset's): target entropy -|A|/2, alpha
+    # learning rate 3e-4, std = softplus(x) + 0.001. The v2 paper's, for A/B runs:
+    # --target-entropy -6 --alpha-lr 6e-4 --log-std-min -20 --log-std-param clip (halfcheetah).
+    p.add_argument("--target-entropy", type=float, default=None, help="jaxsac: default -|A|/2")
+    p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default 3e-4")
     p.add_argument("--flat-optimizer", action="store_true", help="jaxsac: Adam over one flat vector per network")
-    p.add_argument("--log-std-min", type=float, default=-20.0, help="jaxsac: lower log-std bound")
-    p.add_argument("--log-std-param", choices=["clip", "softplus"], default="clip",
-                   help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form)")
+    p.add_argument("--log-std-min", type=float, default=None, help="jaxsac: lower log-std bound, default log 0.001")
+    p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,
+                   help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form, "
+                   "the default)")
     p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
     p.add_argument("--pooled-resets", action="store_true",
                    help="jaxsac: restart finished envs from states drawn between chunks (no reset in the chunk)")

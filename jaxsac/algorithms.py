@@ -40,7 +40,6 @@ class HParams:
 
     @classmethod
     def from_config(cls, cfg: SACConfig, action_size: int, dtype=jnp.float32) -> "HParams":
-        target_entropy = -float(action_size) if cfg.target_entropy is None else cfg.target_entropy
         f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
         return cls(
             policy_lr=f(cfg.policy_lr),
@@ -50,7 +49,7 @@ class HParams:
             gamma=f(cfg.gamma),
             tau=f(cfg.tau),
             reward_scale=f(cfg.reward_scale),
-            target_entropy=f(target_entropy),
+            target_entropy=f(cfg.target_entropy_for(action_size)),
         )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal, Optional
 
 from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS
@@ -49,7 +50,10 @@ class SACConfig:
     learn_alpha: bool = True
     """v2: learn the temperature against the target entropy."""
     target_entropy: Optional[float] = None
-    """v2: target entropy; default -|A|."""
+    """v2: target entropy; default target_entropy_per_action x |A|."""
+    target_entropy_per_action: float = -1.0
+    """v2: the target entropy per action dimension when target_entropy is not given: -1 gives
+    the v2 paper's -|A|, -0.5 Brax's SAC's -|A|/2."""
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the critic target (the v1 paper uses 5, Humanoid 20)."""
     log_std_min: float = -20.0
@@ -73,9 +77,15 @@ class SACConfig:
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
 
+    def target_entropy_for(self, action_size: int) -> float:
+        """The v2 temperature's target entropy for an action space of `action_size` dimensions."""
+        if self.target_entropy is not None:
+            return float(self.target_entropy)
+        return float(self.target_entropy_per_action) * action_size
+
 
 _SAC_NUMBERS = ("policy_lr", "q_lr", "v_lr", "alpha_lr", "gamma", "tau", "alpha", "reward_scale",
-                "log_std_min", "log_std_max")
+                "target_entropy_per_action", "log_std_min", "log_std_max")
 
 
 def _is_number(value) -> bool:
@@ -120,6 +130,10 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(f"gamma must be in [0, 1], got {cfg.gamma}")
     if not 0.0 < cfg.tau <= 1.0:
         raise ConfigError(f"tau must be in (0, 1], got {cfg.tau}")
+    for name in ("target_entropy", "target_entropy_per_action"):
+        value = getattr(cfg, name)
+        if value is not None and not math.isfinite(value):
+            raise ConfigError(f"{name} must be finite, got {value}")
     if cfg.log_std_min >= cfg.log_std_max:
         raise ConfigError(
             f"log_std_min must be < log_std_max, got {cfg.log_std_min} >= {cfg.log_std_max}"

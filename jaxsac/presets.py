@@ -8,6 +8,7 @@ together with the env the user asked for.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable, Optional
 
 from jaxsac.config import ConfigError
@@ -28,6 +29,9 @@ _PENDULUM = dict(
     eval_episodes=10,
     checkpoint_every=5_000,
 )
+
+# log(0.001): Brax's SAC's std = softplus(x) + 0.001.
+BRAX_LOG_STD_MIN = math.log(1e-3)
 
 # Haarnoja et al. 2018, "Soft Actor-Critic: Off-Policy Maximum Entropy Deep RL with a Stochastic
 # Actor", appendix D (shared by both papers apart from the temperature).
@@ -103,7 +107,8 @@ PRESETS: dict[str, Preset] = {
         Preset(
             "brax-halfcheetah",
             "Brax-notebook style: halfcheetah (generalized), 128 envs, 32 updates per iteration, "
-            "batch 512, lr 6e-4, normalized obs, buffer 2**20, v2, 1M steps",
+            "batch 512, lr 6e-4, normalized obs, buffer 2**20, v2, 1M steps; Brax's temperature "
+            "(target entropy -|A|/2, alpha lr 3e-4) and std (softplus + 0.001)",
             _fixed(
                 dict(
                     env="halfcheetah",
@@ -115,7 +120,13 @@ PRESETS: dict[str, Preset] = {
                     policy_lr=6e-4,
                     q_lr=6e-4,
                     v_lr=6e-4,
-                    alpha_lr=6e-4,
+                    # Brax's SAC's temperature and std: on 32 agents these diverged on none
+                    # where the v2 paper's (-|A|, alpha lr 6e-4, log-std clamp) diverged on two,
+                    # and learned faster (benchmarks/NOTES.md, 2026-12-17).
+                    alpha_lr=3e-4,
+                    target_entropy_per_action=-0.5,
+                    log_std_param="softplus",
+                    log_std_min=BRAX_LOG_STD_MIN,
                     gamma=0.99,
                     normalize_obs=True,
                     buffer_size=1_048_576,

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsac.algorithms import make_sac
+from jaxsac.algorithms import HParams, make_sac
 from jaxsac.config import ConfigError, SACConfig
 from jaxsac.types import Transition
 
@@ -104,6 +104,14 @@ def test_v2_temperature_follows_the_entropy_target():
         assert direction * float(state.log_alpha) > 0.02
 
 
+def test_the_target_entropy_is_given_or_scales_with_the_action_dimensions():
+    assert HParams.from_config(SACConfig(algo="v2"), 6).target_entropy == -6.0  # the v2 paper's -|A|
+    assert HParams.from_config(SACConfig(algo="v2", target_entropy_per_action=-0.5), 6).target_entropy == -3.0
+    # An explicit target wins over the per-dimension rule.
+    cfg = SACConfig(algo="v2", target_entropy=1.5, target_entropy_per_action=-0.5)
+    assert HParams.from_config(cfg, 6).target_entropy == 1.5
+
+
 @pytest.mark.parametrize(
     "changes, message",
     [
@@ -117,6 +125,8 @@ def test_v2_temperature_follows_the_entropy_target():
         ({"alpha": -0.1}, "alpha must be > 0"),
         ({"num_critics": 0}, "num_critics must be >= 1"),
         ({"log_std_min": 3.0}, "log_std_min must be < log_std_max"),
+        ({"target_entropy": float("nan")}, "target_entropy must be finite, got nan"),
+        ({"target_entropy_per_action": float("-inf")}, "target_entropy_per_action must be finite, got -inf"),
     ],
 )
 def test_config_errors_are_one_line(changes, message):
@@ -132,6 +142,7 @@ def test_config_errors_are_one_line(changes, message):
         ({"gamma": True}, "gamma must be a number"),
         ({"hidden_sizes": ("a",)}, "hidden_sizes must be a sequence of integers"),
         ({"target_entropy": "low"}, "target_entropy must be a number or None"),
+        ({"target_entropy_per_action": None}, "target_entropy_per_action must be a number, got None"),
         ({"algo": ["v1"]}, "algo must be a string"),
         ({"flat_optimizer": 1}, "flat_optimizer must be true or false, got 1"),
     ],

@@ -1,6 +1,7 @@
 """The benchmark scripts run end to end at toy sizes on the CPU (their numbers are not checked:
 timings belong to benchmarks/, not to tests), and write what their results files promise."""
 
+import argparse
 import json
 
 import jax
@@ -113,6 +114,22 @@ def test_divergence_counts_agents_whose_critic_loss_passed_the_threshold_after_w
     # One agent's scalar losses, and a run that never left warm-up.
     assert bench_train.divergence([{"env_steps": 300, "q_loss": 7.0}], 150) == {"peak_q_loss": [7.0], "diverged_seeds": 0}
     assert bench_train.divergence(curve[:1], 150) == {"peak_q_loss": [], "diverged_seeds": 0}
+
+
+def test_bench_train_runs_the_brax_preset_with_brax_temperature_unless_told_otherwise():
+    from jaxsac import presets
+    from jaxsac.config import TrainConfig
+
+    args = bench_train.parser().parse_args([])
+    cfg = bench_train.jaxsac_config(argparse.Namespace(**{**vars(args), "num_envs": 128}), seeds=1)
+    assert cfg == TrainConfig(**{**presets.resolve("brax-halfcheetah"), "episode_length": 1000, "log_every": 50_000,
+                                 "eval_every": 1_000_000, "eval_episodes": 128})
+    assert (cfg.target_entropy_for(6), cfg.alpha_lr, cfg.log_std_param) == (-3.0, 3e-4, "softplus")
+    args = bench_train.parser().parse_args(["--target-entropy", "-6", "--alpha-lr", "6e-4", "--log-std-min", "-20",
+                                             "--log-std-param", "clip", "--lr", "1e-3"])
+    cfg = bench_train.jaxsac_config(argparse.Namespace(**{**vars(args), "num_envs": 128}), seeds=2)
+    assert (cfg.target_entropy, cfg.alpha_lr, cfg.log_std_min, cfg.log_std_param) == (-6.0, 6e-4, -20.0, "clip")
+    assert (cfg.policy_lr, cfg.q_lr, cfg.num_seeds) == (1e-3, 1e-3, 2)
 
 
 def test_bench_train_with_pooled_resets_compiles_and_runs_the_refresh_program(tmp_path):

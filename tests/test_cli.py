@@ -132,7 +132,14 @@ def test_presets_resolve_per_env_and_flags_override_them():
     assert (brax.env, brax.backend, brax.algo, brax.updates_per_iteration, brax.normalize_obs) == (
         "halfcheetah", "generalized", "v2", 32, True)
     assert (brax.batch_size, brax.num_envs, brax.buffer_size, brax.learning_starts) == (64, 16, 1_048_576, 8192)
-    assert brax.policy_lr == brax.q_lr == brax.alpha_lr == 6e-4
+    assert brax.policy_lr == brax.q_lr == 6e-4
+    # Brax's SAC's temperature and std, and the flags still override them.
+    assert (brax.alpha_lr, brax.target_entropy, brax.target_entropy_per_action, brax.log_std_param) == (
+        3e-4, None, -0.5, "softplus")
+    assert brax.target_entropy_for(6) == -3.0 and math.isclose(math.exp(brax.log_std_min), 1e-3)
+    paper = _parse_train(["--preset", "brax-halfcheetah", "--target-entropy-per-action", "-1", "--log-std-param",
+                          "clip", "--alpha-lr", "6e-4"])[0]
+    assert (paper.target_entropy_for(6), paper.log_std_param, paper.alpha_lr) == (-6.0, "clip", 6e-4)
 
     v1 = _parse_train(["--preset", "v1-paper"])[0]
     assert (v1.env, v1.algo, v1.reward_scale, v1.alpha, v1.hidden_sizes, v1.batch_size) == (
