@@ -14,13 +14,13 @@ cut part-way, as a row marked `partial`). The stages:
   CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
   autotuning off, unroll 8, pooled resets, the programs compiled one after another instead of
   in threads, Adam over one flat vector per network.
-- compile_ab: each program's LLVM code generation split over the host's threads, against the
-  default, the flag's run before and after the default's.
 - seeds: the full run with 1 and with 32 agents vmapped, one process each.
-- divergence: 300k steps of the run with 32 agents vmapped, at the default temperature
-  settings, at Brax's (target entropy -|A|/2, temperature learning rate 3e-4) with the
-  log-std clamped at log 0.001, and the same with Brax's softplus std (at least 0.001): how
-  many agents' critics diverge under each.
+- divergence: 300k steps of the run with 32 agents vmapped, at the v2 paper's temperature
+  settings (target entropy -|A|, temperature learning rate 6e-4, log-std clamped to [-20, 2];
+  the benchmark's defaults until 2026-12-17, hence the arm's name), at Brax's (target entropy
+  -|A|/2, temperature learning rate 3e-4) with the log-std clamped at log 0.001, and at
+  Brax's with its softplus std (at least 0.001; the default now): how many agents' critics
+  diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
 - update_ab: updates/s with Adam per parameter array and over one flat vector per network, and
@@ -30,8 +30,9 @@ cut part-way, as a row marked `partial`). The stages:
   evaluating once at the end (Brax's default five evaluations are work jaxsac's run skips).
 - num_envs: the env alone and jaxsac at 4096 down to 128 envs, 1M steps (the shortest runs
   first, so a run stopped part-way keeps the most rows).
-- seed_sweep: jaxsac with 1, 8, 32 and 64 agents, 100k-step runs (the full run with 64 agents
-  would take about 20 minutes).
+- seed_sweep: jaxsac with 1, 8 and 32 agents, then 64 in a process of its own, 100k-step runs
+  (on an H200 the four took about 6 minutes in all; the full run with 64 agents would take
+  about 20).
 """
 
 from __future__ import annotations
@@ -47,15 +48,14 @@ from typing import NamedTuple
 ROOT = __file__.rsplit("/benchmarks/", 1)[0]
 COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 CONCURRENT = COMMAND_BUFFERS + " --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
-# Each program's LLVM module split and compiled to PTX on the host's threads (off by default).
-LLVM_PARALLEL = "--xla_gpu_enable_llvm_module_compilation_parallelism=true"
 SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000", "--eval-episodes", "16",
          "--parallel-compile"]
 UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
              "--torch", "none"]
 DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "32", "--total-steps", "300000", "--chunk-steps", "50000",
               "--eval-episodes", "16", "--parallel-compile"]
-BRAX_TEMPERATURE = ["--target-entropy", "-3", "--alpha-lr", "3e-4", "--log-std-min", "-6.9078"]
+# The v2 paper's temperature and std for halfcheetah (|A| = 6), against the defaults (Brax's).
+PAPER_TEMPERATURE = ["--target-entropy", "-6", "--alpha-lr", "6e-4", "--log-std-min", "-20", "--log-std-param", "clip"]
 
 
 class Run(NamedTuple):
@@ -83,19 +83,12 @@ def stages() -> dict[str, list[Run]]:
             Run("ab_sequential_compile", "bench_train", [a for a in SHORT if a != "--parallel-compile"]),
             Run("ab_flat_optimizer", "bench_train", [*SHORT, "--flat-optimizer"]),
         ],
-        # The compile A/B, the flag's arm first and last around the default's.
-        "compile_ab": [
-            Run("ab_llvm_parallel", "bench_train", SHORT, LLVM_PARALLEL),
-            Run("ab_default_llvm_pair", "bench_train", SHORT),
-            Run("ab_llvm_parallel_repeat", "bench_train", SHORT, LLVM_PARALLEL),
-        ],
         "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
                       ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile"]) for n in (1, 32)],
         "divergence": [
-            Run("divergence_default_32seeds", "bench_train", DIVERGENCE),
-            Run("divergence_braxtemp_clip_32seeds", "bench_train", [*DIVERGENCE, *BRAX_TEMPERATURE]),
-            Run("divergence_braxtemp_softplus_32seeds", "bench_train",
-                [*DIVERGENCE, *BRAX_TEMPERATURE, "--log-std-param", "softplus"]),
+            Run("divergence_default_32seeds", "bench_train", [*DIVERGENCE, *PAPER_TEMPERATURE]),
+            Run("divergence_braxtemp_clip_32seeds", "bench_train", [*DIVERGENCE, "--log-std-param", "clip"]),
+            Run("divergence_braxtemp_softplus_32seeds", "bench_train", DIVERGENCE),
         ],
         "update": [Run("update", "bench_update", [])],
         # Kernels per update and the longest of them, for one and 32 agents; the compiled
@@ -115,8 +108,8 @@ def stages() -> dict[str, list[Run]]:
         "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
                          ["--impl", "floor", "jaxsac", "--num-envs", "4096", "2048", "512", "128", "--floor-steps", "200",
                           "--parallel-compile"])],
-        "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train",
-                           [*SHORT, "--num-seeds", "1", "8", "32", "64"])],
+        "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train", [*SHORT, "--num-seeds", "1", "8", "32"]),
+                       Run("train_halfcheetah_seed_sweep_64", "bench_train", [*SHORT, "--num-seeds", "64"])],
     }
 
 
