@@ -8,7 +8,11 @@ An update file gives `<name>.png`: agent-updates/s of every configuration, jaxsa
 PyTorch reference. A train file with jaxsac runs at several num_envs or several seed counts
 (a sweep) also gives `<name>_scaling.png`: wall-clock with and without compile, and env
 steps/s with the env alone (the floor) beside it where the file has it. Each PNG is written
-beside its JSON unless `--out-dir` says otherwise.
+beside its JSON unless `--out-dir` says otherwise. A sweep split over several files (as
+`suite.py seed_sweep` writes it) gets its scaling plot from all of them at once:
+
+    python benchmarks/plot_results.py --sweep benchmarks/results/train_halfcheetah_seed_sweep_h200_scaling.png \
+        benchmarks/results/train_halfcheetah_seed_sweep_h200.json benchmarks/results/train_halfcheetah_seed_sweep_64_h200.json
 """
 
 from __future__ import annotations
@@ -138,18 +142,66 @@ def plot_update(data: dict, path: str) -> None:
     plt.close(fig)
 
 
+class InputError(Exception):
+    """Bad input files: printed as one line, exit status 2."""
+
+
+def _load(name: str) -> dict:
+    try:
+        with open(name) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot read {name}: {e}") from None
+
+
+def combined_sweep(files: list[str]) -> tuple[dict, str]:
+    """One sweep out of several train files (a sweep split over runs, as `suite.py seed_sweep`):
+    the first file's record with every file's finished jaxsac rows, and the axis they sweep."""
+    merged, seen = None, {}
+    for name in files:
+        data = _load(name)
+        if data.get("benchmark") != "train":
+            raise InputError(f"{name} is not a train result; --sweep combines train results only")
+        card = data.get("environment", {}).get("card")
+        if merged is None:
+            merged = {**data, "rows": []}
+        elif card != merged.get("environment", {}).get("card"):
+            raise InputError(f"{name} ran on {card}, not {merged['environment'].get('card')}: a sweep stays on one card")
+        for row in _finished_runs(data["rows"]):
+            point = (row.get("num_envs"), row.get("seeds"))
+            if point in seen:
+                raise InputError(f"{seen[point]} and {name} both have a finished run at num_envs {point[0]}, "
+                                 f"seeds {point[1]}")
+            seen[point] = name
+            merged["rows"].append(row)
+    axis = sweep_axis(merged["rows"])
+    if axis is None:
+        raise InputError("the files' finished jaxsac runs do not differ in num_envs or seeds: no sweep to plot")
+    return merged, axis
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("files", nargs="+")
     p.add_argument("--out-dir", default=None)
+    p.add_argument("--sweep", default=None, metavar="FILE.png",
+                   help="instead, draw one scaling plot of the finished jaxsac runs of all the train files")
     args = p.parse_args(argv)
+    try:
+        if args.sweep is not None:
+            data, axis = combined_sweep(args.files)
+            plot_scaling(data, axis, args.sweep)
+            print(f"wrote {args.sweep}")
+            return 0
+        return _plot_each(args)
+    except InputError as e:
+        print(f"plot_results: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _plot_each(args) -> int:
     for name in args.files:
-        try:
-            with open(name) as f:
-                data = json.load(f)
-        except (OSError, ValueError) as e:
-            print(f"plot_results: error: cannot read {name}: {e}", file=sys.stderr)
-            return 2
+        data = _load(name)
         kind = data.get("benchmark")
         base = os.path.splitext(os.path.basename(name))[0] + ".png"
         out_dir = args.out_dir or os.path.dirname(os.path.abspath(name))

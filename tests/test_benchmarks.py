@@ -3,6 +3,7 @@ timings belong to benchmarks/, not to tests), and write what their results files
 
 import argparse
 import json
+import re
 
 import jax
 import pytest
@@ -253,6 +254,31 @@ def test_plot_results_draws_a_scaling_plot_only_for_sweeps(tmp_path, rows, scali
     assert plot_results.main([str(path)]) == 0
     assert (tmp_path / "sweep.png").exists()
     assert (tmp_path / "sweep_scaling.png").exists() == scaling
+
+
+def test_plot_results_draws_one_sweep_from_several_files_and_refuses_what_does_not_combine(tmp_path, capsys):
+    def write(name, rows, card="H200", benchmark="train"):
+        path = tmp_path / name
+        path.write_text(json.dumps({"benchmark": benchmark, "rows": rows, "environment": {"card": card}}))
+        return str(path)
+
+    # The second file's 64-agent row finishes the first file's partial one.
+    first = write("a.json", [_jaxsac_row(128, 1), _jaxsac_row(128, 8), _jaxsac_row(128, 64, partial=True)])
+    second = write("b.json", [_jaxsac_row(128, 64)])
+    data, axis = plot_results.combined_sweep([first, second])
+    assert axis == "seeds" and [r["seeds"] for r in data["rows"]] == [1, 8, 64]
+    out = tmp_path / "sweep_scaling.png"
+    assert plot_results.main(["--sweep", str(out), first, second]) == 0 and out.exists()
+    for files, message in [
+        ([first, first], "a.json and .*a.json both have a finished run at num_envs 128, seeds 1"),
+        ([first, write("c.json", [_jaxsac_row(128, 32)], card="H100")], "c.json ran on H100, not H200"),
+        ([first, write("d.json", [], benchmark="update")], "d.json is not a train result"),
+        ([second], "do not differ in num_envs or seeds"),
+        ([str(tmp_path / "missing.json")], "cannot read .*missing.json"),
+    ]:
+        assert plot_results.main(["--sweep", str(tmp_path / "x.png"), *files]) == 2
+        err = capsys.readouterr().err.strip()
+        assert re.fullmatch(f"plot_results: error: .*{message}.*", err) and "\n" not in err
 
 
 def test_plot_results_labels_update_rows_by_optimizer_and_unroll(tmp_path):
