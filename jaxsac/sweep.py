@@ -165,7 +165,7 @@ def _static_config(base: TrainConfig) -> TrainConfig:
     """`base` with every traced hyperparameter at its default: the key of the compiled program,
     so sweeps that differ only in traced values (or their base) share one compilation."""
     defaults = {f.name: f.default for f in dataclasses.fields(SACConfig)}
-    traced = {*LR_NAMES, "gamma", "tau", "alpha", "target_entropy", "reward_scale"}
+    traced = {*LR_NAMES, "gamma", "tau", "alpha", "target_entropy", "target_entropy_per_action", "reward_scale"}
     return base.replace(**{name: defaults[name] for name in traced}, seed=0, num_seeds=1)
 
 

@@ -164,6 +164,11 @@ def test_config_file_reruns_a_saved_config(tmp_path):
     path.write_text(json.dumps({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}))
     assert _parse_train(["--config", str(path)])[0] == cfg
     assert _parse_train(["--config", str(path), "--seed", "7"])[0] == cfg.replace(seed=7)
+    # A config saved before target_entropy_per_action existed keeps the target it ran with, -|A|.
+    older = json.loads(path.read_text())
+    del older["target_entropy_per_action"]
+    path.write_text(json.dumps(older))
+    assert _parse_train(["--config", str(path)])[0].target_entropy_for(3) == -3.0
 
 
 def _collapse(text: str) -> str:

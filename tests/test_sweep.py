@@ -90,6 +90,10 @@ def test_every_traced_hyperparameter_is_applied_per_member():
     inputs = sweep.population_inputs(base, result.members, 1, 8)
     np.testing.assert_allclose(np.exp(inputs[2]), [0.5] * 4 + [2.0] * 4, rtol=1e-6)
     assert fresh is result.population  # sweeps of the same static config share one compilation
+    # The per-dimension target is traced too: a base that changes it shares the program.
+    half = base.replace(target_entropy_per_action=-0.5)
+    assert sweep._static_config(half) == sweep._static_config(base)
+    assert sweep.population_inputs(half, [{}], 1, 4)[1].target_entropy.tolist() == [-0.5] * 4
 
 
 def test_members_expand_from_a_grid_or_a_list():
