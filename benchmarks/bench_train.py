@@ -61,11 +61,12 @@ def jaxsac_config(args, seeds: int):
     from jaxsac.config import TrainConfig
 
     values = presets.resolve("brax-halfcheetah", args.env)
+    # The preset already holds v2, gamma 0.99 and normalized observations.
     values.update(
-        algo="v2", backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
+        backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
         total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-        updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll, normalize_obs=True, gamma=0.99,
+        updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll,
         policy_lr=args.lr, q_lr=args.lr,
         pooled_resets=args.pooled_resets,
         flat_optimizer=args.flat_optimizer,
