@@ -160,6 +160,40 @@ class RenderArgs:
 # helpers
 
 
+_BOX_EDGES = "╭╮╰╯│─ "
+
+
+def parse_flags(cls, args: Sequence[str], prog: str, **kwargs):
+    """`tyro.cli`, with its framed parse errors turned into one UsageError line.
+
+    --help still prints in full and raises SystemExit(0)."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, args=list(args), prog=prog, **kwargs)
+    except SystemExit as exit_:
+        if not exit_.code:
+            sys.stderr.write(err.getvalue())
+            raise
+        raise UsageError(_box_to_line(err.getvalue())) from None
+
+
+def _box_to_line(text: str) -> str:
+    """The first paragraph of a tyro error box, on one line (its title when it has none)."""
+    title, words = "", []
+    for line in text.splitlines():
+        if line.lstrip().startswith("╭"):
+            title = line.strip(_BOX_EDGES)
+            continue
+        body = line.strip(_BOX_EDGES)
+        if not body or set(line.strip()) <= set(_BOX_EDGES):  # blank line or separator
+            if words:
+                break
+            continue
+        words.append(body)
+    return " ".join(" ".join(words).split()) or title or "bad arguments; see --help"
+
+
 def _given(argv: Sequence[str], name: str) -> bool:
     """Whether flag `name` appears on the command line (as --a-b, --a_b, or with =value)."""
     flags = {"--" + name.replace("_", "-"), "--" + name}
@@ -395,7 +429,7 @@ def _parse_train(argv: Sequence[str]) -> tuple[TrainConfig, TrainArgs]:
     else:
         values = {}
     default = TrainArgs(**values)
-    args = tyro.cli(TrainArgs, args=list(argv), default=default, prog="jaxsac train")
+    args = parse_flags(TrainArgs, argv, default=default, prog="jaxsac train")
     return args.to_config(argv), args
 
 
@@ -450,7 +484,7 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
         raise UsageError("--resume continues with the run's own config.json; drop --preset/--config")
     rest = _without(argv, "--resume")
     default = TrainArgs(**config_to_json(saved))
-    args = tyro.cli(TrainArgs, args=rest, default=default, prog="jaxsac train")
+    args = parse_flags(TrainArgs, rest, default=default, prog="jaxsac train")
     if args.out is not None and os.path.abspath(args.out) != os.path.abspath(run_dir):
         raise UsageError(f"--resume continues in {run_dir}; drop --out")
     cfg = args.to_config(rest)
@@ -628,7 +662,7 @@ def _eval_command(argv: Sequence[str]) -> int:
     import jax
     import numpy as np
 
-    args = tyro.cli(EvalArgs, args=list(argv), prog="jaxsac eval")
+    args = parse_flags(EvalArgs, argv, prog="jaxsac eval")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be > 0, got {args.episodes}")
     cfg = load_run_config(args.run_dir).replace(eval_episodes=args.episodes)
@@ -655,7 +689,7 @@ def _eval_command(argv: Sequence[str]) -> int:
 def _plot_command(argv: Sequence[str]) -> int:
     from jaxsac.plotting import plot_runs
 
-    args = tyro.cli(PlotArgs, args=list(argv), prog="jaxsac plot")
+    args = parse_flags(PlotArgs, argv, prog="jaxsac plot")
     try:
         out = plot_runs(list(args.runs), args.out, labels=args.labels, title=args.title)
     except ValueError as error:
@@ -668,7 +702,7 @@ def _render_command(argv: Sequence[str]) -> int:
     from jaxsac.envs import BraxEnv
     from jaxsac.render import render_state
 
-    args = tyro.cli(RenderArgs, args=list(argv), prog="jaxsac render")
+    args = parse_flags(RenderArgs, argv, prog="jaxsac render")
     cfg = load_run_config(args.run_dir)
     if not 0 <= args.seed < cfg.num_seeds:
         raise UsageError(f"--seed must be in 0 .. {cfg.num_seeds - 1}, got {args.seed}")

@@ -635,12 +635,15 @@ def parse_members(text: str) -> list[dict]:
 
 def main(argv: Optional[list[str]] = None) -> int:
     """`jaxsac sweep`: returns the exit status (0 ok, 2 bad arguments)."""
-    import tyro
+    from jaxsac.cli import UsageError, parse_flags
 
     try:
-        args = tyro.cli(SweepArgs, args=sys.argv[1:] if argv is None else argv, prog="jaxsac sweep")
-    except SystemExit as exit_:  # --help, or a flag the parser rejected (it printed why)
+        args = parse_flags(SweepArgs, sys.argv[1:] if argv is None else argv, prog="jaxsac sweep")
+    except SystemExit as exit_:  # --help
         return int(exit_.code or 0)
+    except UsageError as error:  # a flag the parser rejected
+        print(f"jaxsac: error: {error}", file=sys.stderr)
+        return 2
     try:
         base = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
         if args.grid and args.members:

@@ -234,6 +234,11 @@ def _fails(capsys, argv, message) -> str:
          r"the replay buffer \(2,000,000,000 transitions x 64 seeds\) needs 4\.6 TB, more than the .* of "
          r"(host RAM|free .* memory); lower --buffer-size"),
         (["--preset", "v1-paper", "--config", "x.json"], r"--preset and --config cannot be combined"),
+        # what the flag parser itself rejects
+        (["--lr", "fast"], r"Error parsing --lr: .*\['fast'\]"),
+        (["--num-seeds", "2.5"], r"Error parsing --num-seeds: invalid literal for int\(\) with base 10: '2.5'"),
+        (["--num-seeds"], r"Missing value for argument '--num-seeds'"),
+        (["--no-such-flag", "1"], r"Unrecognized options: --no-such-flag, 1"),
     ],
 )
 def test_bad_train_flags_are_one_line_errors(tmp_path, monkeypatch, capsys, flags, message):
@@ -357,6 +362,9 @@ def test_a_run_directory_is_trained_by_one_process_at_a_time(trained, tmp_path, 
 
 
 def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
+    _fails(capsys, ["eval"], r"Missing from jaxsac eval: RUN_DIR")
+    _fails(capsys, ["eval", str(trained), "--episodes", "many"], r"Error parsing --episodes")
+    _fails(capsys, ["sweep", "--grid", "lr=1e-3", "--num-seeds", "x"], r"Error parsing --num-seeds")
     _fails(capsys, ["frobnicate"], r"unknown command 'frobnicate'; choose one of train, sweep, eval, plot, render")
     _fails(capsys, ["eval", str(tmp_path / "nowhere")], r"run directory .*nowhere does not exist")
     _fails(capsys, ["eval", str(trained), "--episodes", "0"], r"--episodes must be > 0")
