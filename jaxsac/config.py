@@ -9,6 +9,9 @@ from typing import Literal, Optional
 from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS
 
 ALGOS = ("v1", "v2")
+FLOAT32_MAX = 3.4028234663852886e38
+UINT32_MAX = 2**32 - 1
+INT32_MAX = 2**31 - 1
 
 
 class ConfigError(ValueError):
@@ -100,6 +103,11 @@ def validate_sac(cfg: SACConfig) -> None:
             raise ConfigError(f"{name} must be a number, got {getattr(cfg, name)!r}")
     if cfg.target_entropy is not None and not _is_number(cfg.target_entropy):
         raise ConfigError(f"target_entropy must be a number or None, got {cfg.target_entropy!r}")
+    # The update computes in float32: a value that is not a finite float32 turns the run NaN.
+    for name in (*_SAC_NUMBERS, "target_entropy"):
+        value = getattr(cfg, name)
+        if value is not None and not (math.isfinite(value) and abs(value) <= FLOAT32_MAX):
+            raise ConfigError(f"{name} must be finite and within float32 range (|x| <= 3.4e38), got {value}")
     for name in ("algo", "activation", "log_std_param"):
         if not isinstance(getattr(cfg, name), str):
             raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
@@ -130,10 +138,6 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(f"gamma must be in [0, 1], got {cfg.gamma}")
     if not 0.0 < cfg.tau <= 1.0:
         raise ConfigError(f"tau must be in (0, 1], got {cfg.tau}")
-    for name in ("target_entropy", "target_entropy_per_action"):
-        value = getattr(cfg, name)
-        if value is not None and not math.isfinite(value):
-            raise ConfigError(f"{name} must be finite, got {value}")
     if cfg.log_std_min >= cfg.log_std_max:
         raise ConfigError(
             f"log_std_min must be < log_std_max, got {cfg.log_std_min} >= {cfg.log_std_max}"
@@ -223,7 +227,11 @@ def validate_train(cfg: TrainConfig) -> None:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{name} must be an integer, got {value!r}")
         _positive(name, value)
-    # Env step counters are int32 on the device.
+    # Seeds become uint32 keys on the device, episode lengths and env step counters int32.
+    if cfg.seed + cfg.num_seeds - 1 > UINT32_MAX:
+        raise ConfigError(f"seed + num_seeds - 1 must be <= 2**32 - 1, got seed {cfg.seed} with {cfg.num_seeds} seeds")
+    if cfg.episode_length is not None and cfg.episode_length > INT32_MAX:
+        raise ConfigError(f"episode_length must be <= 2**31 - 1, got {cfg.episode_length}")
     if cfg.total_steps > 2**31 - 1 - cfg.log_every - cfg.num_envs:
         raise ConfigError(f"total_steps must be below 2**31 - log_every - num_envs, got {cfg.total_steps}")
     if cfg.episode_length is not None and cfg.episode_length <= 0:
