@@ -46,15 +46,29 @@ def _one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
+# How a failed tensorstore read describes itself: older orbax quotes the read's spec, newer
+# names the array index it was reading and prints the TensorStore.
+_STRAY_READ_MARKS = ("tensorstore_spec", "Encountered error while reading array index", "TensorStore(")
+
+
+def _is_stray(error: Optional[BaseException]) -> bool:
+    """A failed tensorstore read, or the closed event loop that the reads still in flight hit."""
+    if error is None:
+        return False
+    text = str(error)
+    return (isinstance(error, RuntimeError) and text == "Event loop is closed") or any(
+        mark in text for mark in _STRAY_READ_MARKS)
+
+
 class _DropStrayReadRecords(logging.Filter):
     """Drops asyncio's report of a task's or future's exception that nothing retrieved, where
-    the exception is a failed tensorstore read (its message holds the read's `tensorstore_spec`)."""
+    the exception is a stray read's (`_is_stray`)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         error = record.exc_info[1] if record.exc_info else None
         unretrieved = record.getMessage().startswith(("Task exception was never retrieved",
                                                       "Future exception was never retrieved"))
-        return not (unretrieved and error is not None and "tensorstore_spec" in str(error))
+        return not (unretrieved and _is_stray(error))
 
 
 def _drop_stray_read_reports() -> None:
@@ -63,8 +77,8 @@ def _drop_stray_read_reports() -> None:
     When one array cannot be read, orbax gives up on the restore and closes its event loop while
     tensorstore's reads of the other arrays are still in flight, and each of those reports its
     own end with a traceback: one that ends after the loop closed through `sys.unraisablehook`
-    ("Event loop is closed", possibly before the restore's error reaches us), one that failed
-    before through asyncio's logger when its task or future is garbage-collected ("Task (Future)
+    ("Event loop is closed", possibly before the restore's error reaches us) or as the coroutine
+    that was reading (its own read error), one that failed before through asyncio's logger when its task or future is garbage-collected ("Task (Future)
     exception was never retrieved"). Which a read takes depends on timing. The restore's failure
     is reported as one line, so from the first restore on exactly those reports are dropped; any
     other unraisable exception or asyncio record still gets through. Installed once."""
@@ -72,9 +86,7 @@ def _drop_stray_read_reports() -> None:
         previous = sys.unraisablehook
 
         def hook(unraisable):
-            error = unraisable.exc_value
-            if not (unraisable.object is None and isinstance(error, RuntimeError)
-                    and str(error) == "Event loop is closed"):
+            if not _is_stray(unraisable.exc_value):
                 previous(unraisable)
 
         hook.drops_stray_reads = True

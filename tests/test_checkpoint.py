@@ -214,10 +214,14 @@ def test_a_restore_silences_only_the_stray_reads_report(monkeypatch):
                                                  err_msg=None, object=obj))
 
     report(RuntimeError("Event loop is closed"))
-    report(RuntimeError("Event loop is closed"), obj="a finalizer")
+    report(RuntimeError("Event loop is closed"), obj="<coroutine _read_array_index_and_device_put>")
+    # The stray read's own error, as the coroutine that was reading reports it.
+    report(Exception("Encountered error while reading array index: (slice(0, 1, 1),). See full "
+                     "TensorStore details: <bound method spec of TensorStore({})>"), obj="<coroutine>")
     report(RuntimeError("something else"))
-    assert [(str(u.exc_value), u.object) for u in seen] == [("Event loop is closed", "a finalizer"),
-                                                           ("something else", None)]
+    report(ValueError("Event loop is closed"), obj="a finalizer")
+    assert [(str(u.exc_value), u.object) for u in seen] == [("something else", None),
+                                                           ("Event loop is closed", "a finalizer")]
 
 
 def test_a_restore_silences_only_unretrieved_errors_of_orbax_reads(monkeypatch, caplog):
