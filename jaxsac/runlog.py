@@ -10,7 +10,7 @@ import math
 import os
 import sys
 import time
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -98,20 +98,34 @@ def metrics_row(row: dict, *, wall_time: float, steps_per_second: float) -> dict
 
 
 def read_metrics(run_dir: str) -> list[dict]:
-    """The rows of RUN_DIR/metrics.jsonl; a torn last line (a killed run) is skipped."""
-    path = os.path.join(run_dir, METRICS_FILE)
+    """The rows of RUN_DIR/metrics.jsonl (see `read_rows`)."""
+    return read_rows(os.path.join(run_dir, METRICS_FILE), ("env_steps",))
+
+
+def read_rows(path: str, required: Sequence[str]) -> list[dict]:
+    """The rows of a metrics .jsonl file; a torn last line (a killed run) is skipped. A file that
+    cannot be read, or a row that is not an object with integer `required` fields, is a one-line
+    ValueError naming the file and line."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise ValueError(f"cannot read {path}: {error}") from None
     rows = []
-    with open(path) as f:
-        lines = f.read().splitlines()
     for i, line in enumerate(lines):
         if not line.strip():
             continue
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
             if i == len(lines) - 1:
                 break
             raise ValueError(f"{path}: line {i + 1} is not valid JSON") from None
+        if not (isinstance(row, dict) and all(
+                isinstance(row.get(k), int) and not isinstance(row.get(k), bool) for k in required)):
+            raise ValueError(f"{path}: line {i + 1} is not a metrics row (an object with integer "
+                             f"{', '.join(required)})")
+        rows.append(row)
     return rows
 
 

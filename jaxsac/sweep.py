@@ -36,6 +36,7 @@ import numpy as np
 from jaxsac import parallel
 from jaxsac.algorithms import HParams
 from jaxsac.config import ConfigError, SACConfig, TrainConfig
+from jaxsac.runlog import LOCK_FILE, RunLock, RunLocked, read_rows
 from jaxsac.train import run_chunks
 
 LR_NAMES = ("policy_lr", "q_lr", "v_lr", "alpha_lr")
@@ -293,8 +294,21 @@ def _metric_rows(row: dict, chunk: int, base: TrainConfig, num_members: int) -> 
 def _read_rows(path: str) -> list[dict]:
     if not os.path.exists(path):
         return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    try:
+        return read_rows(path, ("env_steps", "chunk", "member", "seed"))
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
+def _read_object(path: str) -> dict:
+    try:
+        with open(path, encoding="utf-8") as f:
+            value = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ConfigError(f"cannot read {path}: {error}") from None
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path} does not hold a JSON object")
+    return value
 
 
 def _history_from_rows(rows: list[dict], num_members: int, num_seeds: int) -> list[dict]:
@@ -418,16 +432,21 @@ def _run_record(base, grid, members, expanded, mesh, size) -> dict:
 _NOT_TRAINING = ("checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
 
 
-def _same_run(stored: dict, stored_members: dict, record: dict, members: list[dict]) -> bool:
+def _run_differences(stored: dict, stored_members: dict, record: dict, members: list[dict]) -> list[str]:
+    """What a resumed sweep's flags change in what the saved one trains: "field (saved X, given
+    Y)" for each differing config field, then the seeds, population and members; empty if none."""
     def canon(x):
         return json.dumps(_jsonable(x), sort_keys=True)
 
-    def config(r):
-        return {k: v for k, v in r.get("config", {}).items() if k not in _NOT_TRAINING}
-
-    return (canon(config(stored)) == canon(config(record))
-            and all(canon(stored.get(k)) == canon(record.get(k)) for k in ("num_seeds", "population"))
-            and canon(stored_members) == canon({str(m): hp for m, hp in enumerate(members)}))
+    saved_cfg, given_cfg = stored.get("config") or {}, record["config"]
+    diffs = [f"{k} (saved {saved_cfg.get(k)!r}, given {given_cfg.get(k)!r})"
+             for k in sorted(set(saved_cfg) | set(given_cfg))
+             if k not in _NOT_TRAINING and canon(saved_cfg.get(k)) != canon(given_cfg.get(k))]
+    diffs += [f"{k} (saved {stored.get(k)!r}, given {record.get(k)!r})"
+              for k in ("num_seeds", "population") if canon(stored.get(k)) != canon(record.get(k))]
+    if canon(stored_members) != canon({str(m): hp for m, hp in enumerate(members)}):
+        diffs.append("the members (--grid / --members)")
+    return diffs
 
 
 def sweep(
@@ -475,83 +494,102 @@ def sweep(
 
     # A fresh sweep into an old run directory would mix its files with the old checkpoints.
     # Every process looks before any of them writes (the barrier), so all of them agree.
-    occupied = bool(out and not resume and os.path.isdir(out) and os.listdir(out))
+    occupied = bool(out and not resume and _holds_files(out))
     parallel.barrier("jaxsac-sweep-out-check")
     if occupied:
         raise ConfigError(f"{out} already exists and is not empty; choose another --out or pass --resume")
-
-    state, history, restored_step = None, [], None
-    if resume:
-        config_path, members_path = os.path.join(out, CONFIG_FILE), os.path.join(out, MEMBERS_FILE)
-        if not (os.path.exists(config_path) and os.path.exists(members_path)):
-            raise ConfigError(f"cannot resume: {out} holds no sweep ({CONFIG_FILE}, {MEMBERS_FILE})")
-        with open(config_path) as f, open(members_path) as g:
-            if not _same_run(json.load(f), json.load(g), record, expanded):
-                raise ConfigError(f"cannot resume {out}: it was written by a different sweep configuration")
-        if parallel.list_checkpoints(ckpt_dir):
-            from jaxsac.checkpoint import DamagedCheckpoint, set_aside
-
-            like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
-            try:
-                state, meta, damaged = parallel.restore_latest_good(ckpt_dir, like, pop.sharding)
-            except DamagedCheckpoint as error:  # nothing was changed
-                raise ConfigError(f"cannot resume: {error}") from None
-            restored_step = int(meta["env_steps"])
-            rows = [r for r in _read_rows(os.path.join(out, METRICS_FILE)) if r["env_steps"] <= restored_step]
-            history = _history_from_rows(rows, num_members, num_seeds)
-            parallel.barrier("jaxsac-sweep-resume-read")
-            if primary:
-                # A damaged newer checkpoint is renamed, not deleted; its step is saved anew.
-                for path, error in damaged:
-                    kept = set_aside(path)
-                    print(f"jaxsac: warning: {error}; it is kept as {kept} and the sweep resumes from "
-                          f"env step {restored_step:,}", file=sys.stderr, flush=True)
-                # Drop rows of chunks after the checkpoint: they are run again.
-                with open(os.path.join(out, METRICS_FILE), "w") as f:
-                    f.writelines(json.dumps(_jsonable(r)) + "\n" for r in rows)
-            parallel.barrier("jaxsac-sweep-resume-set-aside")
-
+    # The writing process holds the run directory's lock, as `jaxsac train` does: a second sweep
+    # (or a resume) into it stops at once instead of interleaving its rows with this one's.
+    lock = None
     if out and primary:
         os.makedirs(out, exist_ok=True)
-        _write_json(os.path.join(out, CONFIG_FILE), record)
-        _write_json(os.path.join(out, MEMBERS_FILE), {str(m): hp for m, hp in enumerate(expanded)})
-        if state is None:
-            open(os.path.join(out, METRICS_FILE), "w").close()
-    if state is None:
-        seeds, hparams, log_alpha = population_inputs(base, expanded, trainer.env.action_size, size)
-        g = lambda x: parallel.global_array(x, pop.sharding)  # noqa: E731
-        state = pop.init(g(seeds), jax.tree.map(g, hparams), g(log_alpha))
+        try:
+            lock = RunLock(out).acquire()
+        except RunLocked as error:
+            raise ConfigError(str(error)) from None
+    try:
+        if lock is not None and not resume and _holds_files(out):
+            raise ConfigError(f"another sweep wrote into {out} meanwhile; choose another --out")
+        state, history, restored_step = None, [], None
+        if resume:
+            config_path, members_path = os.path.join(out, CONFIG_FILE), os.path.join(out, MEMBERS_FILE)
+            if not (os.path.exists(config_path) and os.path.exists(members_path)):
+                raise ConfigError(f"cannot resume: {out} holds no sweep ({CONFIG_FILE}, {MEMBERS_FILE})")
+            diffs = _run_differences(_read_object(config_path), _read_object(members_path), record, expanded)
+            if diffs:
+                raise ConfigError(f"cannot resume {out}: give the flags of the sweep it continues; these "
+                                  f"differ: {'; '.join(diffs)}")
+            if parallel.list_checkpoints(ckpt_dir):
+                from jaxsac.checkpoint import DamagedCheckpoint, set_aside
 
-    n = num_members * num_seeds
-    shape = lambda x: np.asarray(x)[:n].reshape(num_members, num_seeds, *np.shape(x)[1:])  # noqa: E731
-    done = int(parallel.to_host(state.env_steps)[0])
-    last_ckpt = done // checkpoint_every if checkpoint_every else 0
-    chunk = len(history)
-    for state, row in run_chunks(state, pop.run_chunk, pop.evaluate, done=done, total_steps=trainer.total_steps,
-                                 eval_every=base.eval_every,
-                                 to_row=lambda tree: {k: shape(v) for k, v in parallel.to_host(tree).items()}):
-        done = int(row["env_steps"].reshape(-1)[0])
-        final = done >= trainer.total_steps
-        history.append(row)
+                like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
+                try:
+                    state, meta, damaged = parallel.restore_latest_good(ckpt_dir, like, pop.sharding)
+                except DamagedCheckpoint as error:  # nothing was changed
+                    raise ConfigError(f"cannot resume: {error}") from None
+                restored_step = int(meta["env_steps"])
+                rows = [r for r in _read_rows(os.path.join(out, METRICS_FILE)) if r["env_steps"] <= restored_step]
+                history = _history_from_rows(rows, num_members, num_seeds)
+                parallel.barrier("jaxsac-sweep-resume-read")
+                if primary:
+                    # A damaged newer checkpoint is renamed, not deleted; its step is saved anew.
+                    for path, error in damaged:
+                        kept = set_aside(path)
+                        print(f"jaxsac: warning: {error}; it is kept as {kept} and the sweep resumes from "
+                              f"env step {restored_step:,}", file=sys.stderr, flush=True)
+                    # Drop rows of chunks after the checkpoint: they are run again.
+                    with open(os.path.join(out, METRICS_FILE), "w") as f:
+                        f.writelines(json.dumps(_jsonable(r)) + "\n" for r in rows)
+                parallel.barrier("jaxsac-sweep-resume-set-aside")
+
         if out and primary:
-            with open(os.path.join(out, METRICS_FILE), "a") as f:
-                f.writelines(json.dumps(_jsonable(r)) + "\n" for r in _metric_rows(row, chunk, base, num_members))
-        if checkpoint_every and (done // checkpoint_every > last_ckpt or final):
-            last_ckpt = done // checkpoint_every
-            _checkpoint(ckpt_dir, state, done, chunk, keep_checkpoints, primary)
-        if callback is not None:
-            callback(chunk, row)
-        chunk += 1
+            os.makedirs(out, exist_ok=True)
+            _write_json(os.path.join(out, CONFIG_FILE), record)
+            _write_json(os.path.join(out, MEMBERS_FILE), {str(m): hp for m, hp in enumerate(expanded)})
+            if state is None:
+                open(os.path.join(out, METRICS_FILE), "w").close()
+        if state is None:
+            seeds, hparams, log_alpha = population_inputs(base, expanded, trainer.env.action_size, size)
+            g = lambda x: parallel.global_array(x, pop.sharding)  # noqa: E731
+            state = pop.init(g(seeds), jax.tree.map(g, hparams), g(log_alpha))
 
-    evals = [r for r in history if "eval_return_mean" in r]
-    final_eval = np.asarray(evals[-1]["eval_return_mean"]) if evals else np.full((num_members, num_seeds), np.nan)
-    summary = rank_members(expanded, final_eval)
-    if out and primary:
-        _write_summary(out, summary, base)
-        title = f"{base.algo} on {base.env}, {base.total_steps} steps, {num_seeds} seeds"
-        plot_ranking(summary, os.path.join(out, RANKING_PNG), title)
-    return SweepResult(config=base, members=expanded, history=history, summary=summary, state=state,
-                       mesh=mesh, population=pop, out=out)
+        n = num_members * num_seeds
+        shape = lambda x: np.asarray(x)[:n].reshape(num_members, num_seeds, *np.shape(x)[1:])  # noqa: E731
+        done = int(parallel.to_host(state.env_steps)[0])
+        last_ckpt = done // checkpoint_every if checkpoint_every else 0
+        chunk = len(history)
+        for state, row in run_chunks(state, pop.run_chunk, pop.evaluate, done=done, total_steps=trainer.total_steps,
+                                     eval_every=base.eval_every,
+                                     to_row=lambda tree: {k: shape(v) for k, v in parallel.to_host(tree).items()}):
+            done = int(row["env_steps"].reshape(-1)[0])
+            final = done >= trainer.total_steps
+            history.append(row)
+            if out and primary:
+                with open(os.path.join(out, METRICS_FILE), "a") as f:
+                    f.writelines(json.dumps(_jsonable(r)) + "\n" for r in _metric_rows(row, chunk, base, num_members))
+            if checkpoint_every and (done // checkpoint_every > last_ckpt or final):
+                last_ckpt = done // checkpoint_every
+                _checkpoint(ckpt_dir, state, done, chunk, keep_checkpoints, primary)
+            if callback is not None:
+                callback(chunk, row)
+            chunk += 1
+
+        evals = [r for r in history if "eval_return_mean" in r]
+        final_eval = np.asarray(evals[-1]["eval_return_mean"]) if evals else np.full((num_members, num_seeds), np.nan)
+        summary = rank_members(expanded, final_eval)
+        if out and primary:
+            _write_summary(out, summary, base)
+            title = f"{base.algo} on {base.env}, {base.total_steps} steps, {num_seeds} seeds"
+            plot_ranking(summary, os.path.join(out, RANKING_PNG), title)
+        return SweepResult(config=base, members=expanded, history=history, summary=summary, state=state,
+                           mesh=mesh, population=pop, out=out)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _holds_files(out: str) -> bool:
+    return os.path.isdir(out) and any(name != LOCK_FILE for name in os.listdir(out))
 
 
 def _checkpoint(directory: str, state, step: int, chunk: int, keep: int, primary: bool) -> None:

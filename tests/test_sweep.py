@@ -159,7 +159,18 @@ def test_sweep_command(tmp_path, capsys):
     capsys.readouterr()
     # A different sweep cannot resume this directory.
     assert sweep.main(argv + ["--grid", "lr=1e-3,1e-4", "--resume"]) == 2
-    assert "written by a different sweep configuration" in capsys.readouterr().err
+    assert ("give the flags of the sweep it continues; these differ: population (saved 8, given 4); the members"
+            in capsys.readouterr().err)
+    assert sweep.main(argv + ["--grid", "lr=1e-3,3e-4", "tau=0.005,0.01", "--resume", "--gamma", "0.9"]) == 2
+    assert "these differ: gamma (saved 0.99, given 0.9)" in capsys.readouterr().err
+    # While another process holds the directory, a resume stops at once and changes nothing.
+    from jaxsac.runlog import RunLock
+
+    before = _snapshot(out)
+    with RunLock(str(out)):  # flock: a second open file in this process conflicts as well
+        assert sweep.main(argv + ["--grid", "lr=1e-3,3e-4", "tau=0.005,0.01", "--resume"]) == 2
+    assert "is training in" in capsys.readouterr().err
+    assert _snapshot(out) == before
     # Nor can a fresh sweep write into it (its old checkpoints would be mixed in); nothing changes.
     assert sweep.main(argv + ["--grid", "lr=1e-3,1e-4"]) == 2
     assert "already exists and is not empty" in capsys.readouterr().err
