@@ -272,10 +272,29 @@ def load_run_config(run_dir: str) -> TrainConfig:
 
 def _write_json(path: str, value) -> None:
     tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(value, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(value, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.remove(tmp)
+
+
+def _check_out(out: str, run_dirs: Sequence[str]) -> None:
+    """An output path may not be a directory, nor what a run keeps (its config, metrics,
+    checkpoints, TensorBoard events or lock)."""
+    from jaxsac.runlog import LOCK_FILE, METRICS_FILE, TB_DIR
+
+    if os.path.isdir(out):
+        raise UsageError(f"--out {out} is a directory; give a file path")
+    target = os.path.realpath(out)
+    for run_dir in run_dirs:
+        for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_DIR, TB_DIR, LOCK_FILE):
+            kept = os.path.realpath(os.path.join(run_dir, name))
+            if target == kept or target.startswith(kept + os.sep):
+                raise UsageError(f"--out {out} would overwrite the {name} of {run_dir}; choose another path")
 
 
 def _import_quietly() -> None:
@@ -333,10 +352,17 @@ def check_memory(trainer) -> int:
     total = nbytes(abstract)
     limit, where = _memory_limit()
     if total > limit:
+        plural = "s" if seeds > 1 else ""
+        if buffer_bytes >= total / 2:
+            raise UsageError(
+                f"the replay buffer ({buf.capacity:,} transitions x {seeds} seed{plural}) needs "
+                f"{_fmt_bytes(buffer_bytes)}, more than the {_fmt_bytes(limit)} of {where}; "
+                "lower --buffer-size, --total-steps or --num-seeds"
+            )
         raise UsageError(
-            f"the replay buffer ({buf.capacity:,} transitions x {seeds} seed{'s' if seeds > 1 else ''}) "
-            f"needs {_fmt_bytes(buffer_bytes)}, more than the {_fmt_bytes(limit)} of {where}; "
-            "lower --buffer-size, --total-steps or --num-seeds"
+            f"the networks, optimizer and env state ({seeds} seed{plural}) need "
+            f"{_fmt_bytes(total - buffer_bytes)}, more than the {_fmt_bytes(limit)} of {where}; "
+            "lower --hidden-sizes, --num-envs or --num-seeds"
         )
     return total
 
@@ -510,6 +536,13 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
     except CheckpointError as error:
         raise UsageError(f"cannot resume: {error}") from None
     step = int(meta["env_steps"])
+    from jaxsac.runlog import METRICS_FILE, read_metrics, truncate_metrics
+
+    if os.path.lexists(os.path.join(run_dir, METRICS_FILE)):
+        try:
+            read_metrics(run_dir)  # truncate_metrics below reads it again, under the lock
+        except ValueError as error:
+            raise UsageError(f"cannot resume: {error}") from None
     # Everything is checked (reading changed nothing): from here on the run directory changes,
     # under its lock. A damaged newer checkpoint is renamed, not deleted, so that the run can
     # save that step again.
@@ -520,8 +553,6 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
         if cfg != saved:
             _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
-        from jaxsac.runlog import truncate_metrics
-
         truncate_metrics(run_dir, step)
         if step >= trainer.total_steps:
             print(f"jaxsac: {run_dir} is already at env step {step:,} of {trainer.total_steps:,}; "
@@ -665,6 +696,8 @@ def _eval_command(argv: Sequence[str]) -> int:
     args = parse_flags(EvalArgs, argv, prog="jaxsac eval")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be > 0, got {args.episodes}")
+    out = args.out or os.path.join(args.run_dir, EVAL_FILE)
+    _check_out(out, [args.run_dir])
     cfg = load_run_config(args.run_dir).replace(eval_episodes=args.episodes)
     trainer, state, meta = _restore_for_inference(args.run_dir, args.step, cfg)
     result = jax.device_get(jax.jit(jax.vmap(trainer.evaluate))(state))
@@ -678,7 +711,7 @@ def _eval_command(argv: Sequence[str]) -> int:
         "eval_returns": np.asarray(result["eval_returns"], np.float64).tolist(),
         "mean_over_seeds": float(means.mean()),
     }
-    out = args.out or os.path.join(args.run_dir, EVAL_FILE)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     _write_json(out, report)
     per_seed = ", ".join(f"seed {cfg.seed + k}: {m:.1f} ± {s:.1f}" for k, (m, s) in enumerate(zip(means, stds)))
     print(f"eval at env step {report['env_steps']:,} over {args.episodes} episodes per seed: "
@@ -690,6 +723,7 @@ def _plot_command(argv: Sequence[str]) -> int:
     from jaxsac.plotting import plot_runs
 
     args = parse_flags(PlotArgs, argv, prog="jaxsac plot")
+    _check_out(args.out, args.runs)
     try:
         out = plot_runs(list(args.runs), args.out, labels=args.labels, title=args.title)
     except ValueError as error:
@@ -709,6 +743,7 @@ def _render_command(argv: Sequence[str]) -> int:
     trainer, state, meta = _restore_for_inference(args.run_dir, args.step, cfg)
     ext = ".html" if isinstance(trainer.env.raw, BraxEnv) else ".gif"
     out = args.out or os.path.join(args.run_dir, "render" + ext)
+    _check_out(out, [args.run_dir])
     try:
         path, ret = render_state(trainer, state, out, seed=args.seed)
     except ValueError as error:
@@ -763,6 +798,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except OSError as error:  # e.g. an --out that is read-only, or a file where a directory must be
+        where = f" ({error.filename})" if error.filename else ""
+        print(f"jaxsac: error: {error.strerror or error}{where}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

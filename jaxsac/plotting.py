@@ -30,6 +30,8 @@ def load_curves(run_dir: str, name: Optional[str] = None) -> Curves:
         raise ValueError(f"run directory {run_dir} does not exist")
     if not os.path.exists(os.path.join(run_dir, METRICS_FILE)):
         raise ValueError(f"{run_dir} has no {METRICS_FILE}; is it a jaxsac run directory?")
+    if os.path.exists(os.path.join(run_dir, "members.json")):
+        raise ValueError(f"{run_dir} is a sweep directory; its ranking.png and summary.md compare the members")
     rows = read_metrics(run_dir)
     title = env = ""
     try:
@@ -48,13 +50,20 @@ def load_curves(run_dir: str, name: Optional[str] = None) -> Curves:
     def values(r):
         return [np.nan if v is None else float(v) for v in r[key]]
 
+    try:
+        returns = np.asarray([values(r) for r in points], np.float64)
+        wall_time = np.asarray([r["wall_time"] for r in points], np.float64)
+    except (KeyError, TypeError, ValueError):
+        returns = None
+    if returns is None or returns.ndim != 2:
+        raise ValueError(f"{run_dir}/{METRICS_FILE} does not hold a run's per-seed {key} and wall_time")
     return Curves(
         name=name or os.path.basename(os.path.normpath(run_dir)),
         title=title,
         env=env,
         env_steps=np.asarray([r["env_steps"] for r in points], np.float64),
-        wall_time=np.asarray([r["wall_time"] for r in points], np.float64),
-        returns=np.asarray([values(r) for r in points], np.float64),
+        wall_time=wall_time,
+        returns=returns,
         kind=kind,
     )
 
@@ -101,6 +110,8 @@ def plot_runs(run_dirs: Sequence[str], out: str, labels: Optional[Sequence[str]]
         envs = {c.env for c in curves if c.env}
         title = titles.pop() if len(titles) == 1 else envs.pop() if len(envs) == 1 else "jaxsac runs"
     fig.suptitle(f"{title}: mean over seeds, band = min to max")
+    if not os.path.splitext(out)[1]:
+        out += ".png"  # what matplotlib would write; the caller reports the real name
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     fig.savefig(out)
     return out

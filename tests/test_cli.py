@@ -234,6 +234,12 @@ def _fails(capsys, argv, message) -> str:
          r"the replay buffer \(2,000,000,000 transitions x 64 seeds\) needs 4\.6 TB, more than the .* of "
          r"(host RAM|free .* memory); lower --buffer-size"),
         (["--preset", "v1-paper", "--config", "x.json"], r"--preset and --config cannot be combined"),
+        (["--seed", str(2**32 - 1), "--num-seeds", "2"], r"seed \+ num_seeds - 1 must be <= 2\*\*32 - 1, got seed 4294967295 with 2 seeds"),
+        (["--episode-length", str(3 * 10**9)], r"episode_length must be <= 2\*\*31 - 1"),
+        (["--policy-lr", "inf"], r"policy_lr must be finite and within float32 range"),
+        (["--log-std-min", "nan"], r"log_std_min must be finite"),
+        (["--reward-scale", "1e39"], r"reward_scale must be finite and within float32 range .*got 1e\+39"),
+        (["--hidden-sizes", "100000", "100000"], r"the networks, optimizer and env state \(1 seed\) need .* lower --hidden-sizes"),
         # what the flag parser itself rejects
         (["--lr", "fast"], r"Error parsing --lr: .*\['fast'\]"),
         (["--num-seeds", "2.5"], r"Error parsing --num-seeds: invalid literal for int\(\) with base 10: '2.5'"),
@@ -310,6 +316,18 @@ def _damage(step_dir, how: str) -> None:
         (step_dir / "meta" / "metadata").write_text("garbage")
 
 
+@pytest.mark.parametrize("bad_row", ["garbage{{", "42", '{"wall_time": 1.0}'])
+def test_resume_with_damaged_metrics_changes_nothing(trained, tmp_path, capsys, bad_row):
+    run = shutil.copytree(trained, tmp_path / "run")
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    lines[0] = bad_row  # not the last line, which a killed run may leave torn
+    (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    before = snapshot(run)
+    _fails(capsys, ["train", "--resume", str(run), "--total-steps", "400"],
+           r"cannot resume: .*metrics.jsonl: line 1 is not (valid JSON|a metrics row)")
+    assert snapshot(run) == before
+
+
 def test_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(trained, tmp_path, capsys):
     run = shutil.copytree(trained, tmp_path / "run")
     _damage(run / "checkpoints" / "300", "arrays")
@@ -374,3 +392,29 @@ def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
     _fails(capsys, ["render", str(trained), "--seed", "3"], r"--seed must be in 0 .. 0, got 3")
     _fails(capsys, ["render", str(trained), "--out", str(tmp_path / "x.html")], r"Pendulum renders to an animated GIF")
     assert not (tmp_path / "x.png").exists() and not (tmp_path / "x.html").exists()
+    # Outputs never replace what a run keeps, nor a directory; nothing is written.
+    before = snapshot(trained)
+    _fails(capsys, ["eval", str(trained), "--out", str(trained / "config.json")],
+           r"--out .*config.json would overwrite the config.json of .*; choose another path")
+    _fails(capsys, ["plot", str(trained), "--out", str(trained / "checkpoints" / "x.png")],
+           r"would overwrite the checkpoints of")
+    _fails(capsys, ["eval", str(trained), "--out", str(tmp_path)], r"--out .* is a directory; give a file path")
+    assert snapshot(trained) == before and os.listdir(tmp_path) == []
+    # File-system errors are one line too.
+    (tmp_path / "afile").write_text("")
+    _fails(capsys, ["train", *TINY, "--out", str(tmp_path / "afile" / "run")], r"Not a directory \(.*afile/run\)")
+    # A sweep directory is not a run to plot; a bad metrics row is named.
+    shutil.copytree(trained, tmp_path / "swept")
+    (tmp_path / "swept" / "members.json").write_text("{}")
+    _fails(capsys, ["plot", str(tmp_path / "swept"), "--out", str(tmp_path / "s.png")],
+           r"swept is a sweep directory; its ranking.png and summary.md compare the members")
+    (tmp_path / "swept" / "members.json").unlink()
+    (tmp_path / "swept" / "metrics.jsonl").write_text('{"env_steps": 1, "eval_return_mean": 3.0, "wall_time": 1}\n')
+    _fails(capsys, ["plot", str(tmp_path / "swept"), "--out", str(tmp_path / "s.png")],
+           r"does not hold a run's per-seed eval_return_mean and wall_time")
+
+
+def test_plot_without_an_extension_writes_and_names_a_png(trained, tmp_path, capsys):
+    assert main(["plot", str(trained), "--out", str(tmp_path / "curves")]) == 0
+    assert capsys.readouterr().out.strip().endswith(f"written to {tmp_path / 'curves.png'}")
+    assert (tmp_path / "curves.png").read_bytes().startswith(b"\x89PNG")
