@@ -480,6 +480,9 @@ def _train_command(argv: Sequence[str]) -> int:
         if any(name != runlog.LOCK_FILE for name in os.listdir(run_dir)):  # another new run got here first
             raise UsageError(f"{run_dir} is being filled by another run; choose another --out")
         _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
+        if cfg.learning_starts >= trainer.total_steps:
+            print(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's "
+                  f"{trainer.total_steps:,} env steps: it takes no gradient step", file=sys.stderr)
         print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {trainer.total_steps:,} env steps "
               f"x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}; run directory {run_dir}",
               file=sys.stderr, flush=True)

@@ -694,7 +694,10 @@ def main(argv: Optional[list[str]] = None) -> int:
                 raise ConfigError(f"cpu_devices must be >= 1, got {args.cpu_devices}")
             jax.config.update("jax_num_cpu_devices", args.cpu_devices)
         parallel.initialize(args.coordinator, args.num_processes, args.process_id)
-        mesh = parallel.make_mesh(args.devices, axis=parallel.POP_AXIS)
+        try:
+            mesh = parallel.make_mesh(args.devices, axis=parallel.POP_AXIS)
+        except ConfigError as error:
+            raise ConfigError(f"--devices: {error}") from None
     except ConfigError as error:
         print(f"jaxsac: error: {error}", file=sys.stderr)
         return 2

@@ -414,6 +414,12 @@ def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
            r"does not hold a run's per-seed eval_return_mean and wall_time")
 
 
+def test_a_run_that_takes_no_gradient_step_says_so(tmp_path, capsys):
+    assert main(["train", *TINY, "--total-steps", "100", "--learning-starts", "100", "--out", str(tmp_path / "run")]) == 0
+    assert "warning: learning_starts (100) is not below the run's 100 env steps: it takes no gradient step" in (
+        capsys.readouterr().err)
+
+
 def test_plot_without_an_extension_writes_and_names_a_png(trained, tmp_path, capsys):
     assert main(["plot", str(trained), "--out", str(tmp_path / "curves")]) == 0
     assert capsys.readouterr().out.strip().endswith(f"written to {tmp_path / 'curves.png'}")

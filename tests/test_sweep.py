@@ -191,6 +191,8 @@ def test_sweep_command(tmp_path, capsys):
         (["--members", "nope.json"], "--members is neither a JSON list nor an existing file"),
         (["--members", "[{\"gamma\": 2}]"], "member 0 (gamma=2): gamma must be in [0, 1], got 2.0"),
         (["--total-steps", "0", "--grid", "lr=1e-3"], "total_steps must be > 0"),
+        (["--grid", "lr=1e-3", "--devices", "0"], "--devices: num_devices must be in [1, "),
+        (["--grid", "reward_scale=1e39"], "reward_scale must be finite and within float32 range"),
     ]:
         assert sweep.main(argv + args) == 2, args
         err = capsys.readouterr().err
