@@ -78,7 +78,8 @@ def _drop_stray_read_reports() -> None:
     tensorstore's reads of the other arrays are still in flight, and each of those reports its
     own end with a traceback: one that ends after the loop closed through `sys.unraisablehook`
     ("Event loop is closed", possibly before the restore's error reaches us) or as the coroutine
-    that was reading (its own read error), one that failed before through asyncio's logger when its task or future is garbage-collected ("Task (Future)
+    that was reading (its own read error), one that failed before through asyncio's logger when
+    its task or future is garbage-collected ("Task (Future)
     exception was never retrieved"). Which a read takes depends on timing. The restore's failure
     is reported as one line, so from the first restore on exactly those reports are dropped; any
     other unraisable exception or asyncio record still gets through. Installed once."""

@@ -438,7 +438,8 @@ def _run_differences(stored: dict, stored_members: dict, record: dict, members: 
     def canon(x):
         return json.dumps(_jsonable(x), sort_keys=True)
 
-    saved_cfg, given_cfg = stored.get("config") or {}, record["config"]
+    saved_cfg, given_cfg = stored.get("config"), record["config"]
+    saved_cfg = saved_cfg if isinstance(saved_cfg, dict) else {}
     diffs = [f"{k} (saved {saved_cfg.get(k)!r}, given {given_cfg.get(k)!r})"
              for k in sorted(set(saved_cfg) | set(given_cfg))
              if k not in _NOT_TRAINING and canon(saved_cfg.get(k)) != canon(given_cfg.get(k))]
@@ -500,6 +501,8 @@ def sweep(
         raise ConfigError(f"{out} already exists and is not empty; choose another --out or pass --resume")
     # The writing process holds the run directory's lock, as `jaxsac train` does: a second sweep
     # (or a resume) into it stops at once instead of interleaving its rows with this one's.
+    if resume and not os.path.isdir(out):
+        raise ConfigError(f"cannot resume: {out} does not exist")
     lock = None
     if out and primary:
         os.makedirs(out, exist_ok=True)

@@ -171,6 +171,8 @@ def test_sweep_command(tmp_path, capsys):
         assert sweep.main(argv + ["--grid", "lr=1e-3,3e-4", "tau=0.005,0.01", "--resume"]) == 2
     assert "is training in" in capsys.readouterr().err
     assert _snapshot(out) == before
+    assert sweep.main(argv[:-1] + [str(tmp_path / "nowhere"), "--grid", "lr=1e-3", "--resume"]) == 2
+    assert "cannot resume: " in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
     # Nor can a fresh sweep write into it (its old checkpoints would be mixed in); nothing changes.
     assert sweep.main(argv + ["--grid", "lr=1e-3,1e-4"]) == 2
     assert "already exists and is not empty" in capsys.readouterr().err
