@@ -480,6 +480,8 @@ def sweep(
     trainer = pop.trainer
     num_members, num_seeds = len(expanded), base.num_seeds
     size = parallel.padded_size(num_members * num_seeds, mesh, parallel.POP_AXIS)
+    like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
+    _check_memory(like, mesh, size)
     if checkpoint_every is None:
         checkpoint_every = getattr(base, "checkpoint_every", 0) if out else 0
     if keep_checkpoints is None:
@@ -525,7 +527,6 @@ def sweep(
             if parallel.list_checkpoints(ckpt_dir):
                 from jaxsac.checkpoint import DamagedCheckpoint, set_aside
 
-                like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
                 try:
                     state, meta, damaged = parallel.restore_latest_good(ckpt_dir, like, pop.sharding)
                 except DamagedCheckpoint as error:  # nothing was changed
@@ -589,6 +590,21 @@ def sweep(
     finally:
         if lock is not None:
             lock.release()
+
+
+def _check_memory(like, mesh, size: int) -> None:
+    """Refuse a population whose state (mostly the replay buffers) cannot fit a device, before
+    anything is allocated or written; the population is split evenly over the mesh."""
+    from jaxsac.checkpoint import nbytes
+    from jaxsac.cli import _fmt_bytes, _memory_limit
+
+    per_device = nbytes(like) / mesh.size
+    limit, where = _memory_limit()
+    if per_device > limit:
+        raise ConfigError(
+            f"the population's state ({size} agents over {mesh.size} device{'s' if mesh.size > 1 else ''}) "
+            f"needs {_fmt_bytes(per_device)} per device, more than the {_fmt_bytes(limit)} of {where}; "
+            "lower --buffer-size, --total-steps, --num-seeds or the number of members")
 
 
 def _holds_files(out: str) -> bool:

@@ -194,6 +194,8 @@ def test_sweep_command(tmp_path, capsys):
         (["--members", "[{\"gamma\": 2}]"], "member 0 (gamma=2): gamma must be in [0, 1], got 2.0"),
         (["--total-steps", "0", "--grid", "lr=1e-3"], "total_steps must be > 0"),
         (["--grid", "lr=1e-3", "--devices", "0"], "--devices: num_devices must be in [1, "),
+        (["--grid", "lr=1e-3", "--buffer-size", "2000000000", "--total-steps", "2000000000"],
+         "the population's state (2 agents over 1 device) needs 144.0 GB per device, more than the"),
         (["--grid", "reward_scale=1e39"], "reward_scale must be finite and within float32 range"),
     ]:
         assert sweep.main(argv + args) == 2, args
