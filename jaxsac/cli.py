@@ -364,7 +364,27 @@ def check_memory(trainer) -> int:
             f"{_fmt_bytes(total - buffer_bytes)}, more than the {_fmt_bytes(limit)} of {where}; "
             "lower --hidden-sizes, --num-envs or --num-seeds"
         )
+    check_eval_memory(trainer, limit - total, where)
     return total
+
+
+def check_eval_memory(trainer, limit: Optional[int] = None, where: str = "", flag: str = "--eval-episodes") -> None:
+    """Refuse an evaluation whose episodes (all run at once, every seed) cannot fit beside the
+    run's state: their env states alone, a lower bound on what the evaluation holds."""
+    import jax
+
+    from jaxsac.checkpoint import nbytes
+
+    if limit is None:
+        limit, where = _memory_limit()
+    cfg = trainer.config
+    episodes = nbytes(jax.eval_shape(trainer.env.reset, jax.random.key(0))) * cfg.eval_episodes * cfg.num_seeds
+    if episodes > limit:
+        raise UsageError(
+            f"evaluating {cfg.eval_episodes:,} episodes at once x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''} "
+            f"needs at least {_fmt_bytes(episodes)}, more than the {_fmt_bytes(limit)} of {where} left "
+            f"for it; lower {flag}"
+        )
 
 
 def _default_run_dir(cfg: TrainConfig) -> str:
@@ -673,11 +693,12 @@ def _write_curves(run_dir: str) -> None:
 # eval, plot, render
 
 
-def _restore_for_inference(run_dir: str, step: Optional[int], cfg: TrainConfig):
+def _restore_for_inference(run_dir: str, step: Optional[int], cfg: TrainConfig, flag: str = "--eval-episodes"):
     from jaxsac.checkpoint import CheckpointError, Checkpointer, DamagedCheckpoint, abstract_state
 
     _import_quietly()
     trainer = _make_trainer(cfg)
+    check_eval_memory(trainer, flag=flag)
     try:
         with Checkpointer(os.path.join(run_dir, CHECKPOINT_DIR), read_only=True) as reader:
             try:
@@ -702,7 +723,7 @@ def _eval_command(argv: Sequence[str]) -> int:
     out = args.out or os.path.join(args.run_dir, EVAL_FILE)
     _check_out(out, [args.run_dir])
     cfg = load_run_config(args.run_dir).replace(eval_episodes=args.episodes)
-    trainer, state, meta = _restore_for_inference(args.run_dir, args.step, cfg)
+    trainer, state, meta = _restore_for_inference(args.run_dir, args.step, cfg, flag="--episodes")
     result = jax.device_get(jax.jit(jax.vmap(trainer.evaluate))(state))
     means = np.asarray(result["eval_return_mean"], np.float64)
     stds = np.asarray(result["eval_return_std"], np.float64)

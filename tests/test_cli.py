@@ -239,6 +239,7 @@ def _fails(capsys, argv, message) -> str:
         (["--policy-lr", "inf"], r"policy_lr must be finite and within float32 range"),
         (["--log-std-min", "nan"], r"log_std_min must be finite"),
         (["--reward-scale", "1e39"], r"reward_scale must be finite and within float32 range .*got 1e\+39"),
+        (["--eval-episodes", str(10**11)], r"evaluating 100,000,000,000 episodes at once x 1 seed needs at least .* lower --eval-episodes"),
         (["--hidden-sizes", "100000", "100000"], r"the networks, optimizer and env state \(1 seed\) need .* lower --hidden-sizes"),
         # what the flag parser itself rejects
         (["--lr", "fast"], r"Error parsing --lr: .*\['fast'\]"),
@@ -386,6 +387,7 @@ def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
     _fails(capsys, ["frobnicate"], r"unknown command 'frobnicate'; choose one of train, sweep, eval, plot, render")
     _fails(capsys, ["eval", str(tmp_path / "nowhere")], r"run directory .*nowhere does not exist")
     _fails(capsys, ["eval", str(trained), "--episodes", "0"], r"--episodes must be > 0")
+    _fails(capsys, ["eval", str(trained), "--episodes", str(10**11)], r"evaluating 100,000,000,000 episodes .* lower --episodes")
     _fails(capsys, ["eval", str(trained), "--step", "250"], r"no checkpoint at env step 250 .*saved steps: 200, 300")
     _fails(capsys, ["plot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.png")], r"run directory .*nowhere does not exist")
     _fails(capsys, ["plot", str(trained), "--labels", "a", "b", "--out", str(tmp_path / "x.png")], r"got 2 labels for 1 runs")
