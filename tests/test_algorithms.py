@@ -125,8 +125,11 @@ def test_the_target_entropy_is_given_or_scales_with_the_action_dimensions():
         ({"alpha": -0.1}, "alpha must be > 0"),
         ({"num_critics": 0}, "num_critics must be >= 1"),
         ({"log_std_min": 3.0}, "log_std_min must be < log_std_max"),
-        ({"target_entropy": float("nan")}, "target_entropy must be finite, got nan"),
-        ({"target_entropy_per_action": float("-inf")}, "target_entropy_per_action must be finite, got -inf"),
+        ({"target_entropy": float("nan")}, r"target_entropy must be finite and within float32 range \(\|x\| <= 3.4e38\), got nan"),
+        ({"target_entropy_per_action": float("-inf")}, r"target_entropy_per_action must be finite .*, got -inf"),
+        ({"policy_lr": float("inf")}, "policy_lr must be finite"),
+        ({"reward_scale": 1e39}, r"reward_scale must be finite and within float32 range .*, got 1e\+39"),
+        ({"log_std_max": float("nan")}, "log_std_max must be finite"),
     ],
 )
 def test_config_errors_are_one_line(changes, message):
