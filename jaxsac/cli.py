@@ -29,6 +29,7 @@ import tyro
 from jaxsac import presets
 from jaxsac.config import ALGOS, ConfigError, TrainConfig
 from jaxsac.envs.pendulum import NAMES as PENDULUM_NAMES
+from jaxsac.runlog import write_json
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
@@ -270,18 +271,6 @@ def load_run_config(run_dir: str) -> TrainConfig:
     return load_config(path)
 
 
-def _write_json(path: str, value) -> None:
-    tmp = path + ".tmp"
-    try:
-        with open(tmp, "w") as f:
-            json.dump(value, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.lexists(tmp):
-            os.remove(tmp)
-
-
 def _check_out(out: str, run_dirs: Sequence[str]) -> None:
     """An output path may not be a directory, nor what a run keeps (its config, metrics,
     checkpoints, TensorBoard events or lock)."""
@@ -315,32 +304,12 @@ def _make_trainer(cfg: TrainConfig):
         raise UsageError(" ".join(str(error).split())) from None
 
 
-def _fmt_bytes(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
-        if n < 1000 or unit == "PB":
-            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
-        n /= 1000.0
-    return f"{n:.1f} PB"
-
-
-def _memory_limit() -> tuple[int, str]:
-    import jax
-
-    device = jax.devices()[0]
-    try:
-        stats = device.memory_stats()
-    except Exception:  # backends without memory statistics
-        stats = None
-    if stats and stats.get("bytes_limit"):
-        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"free {device.device_kind} memory"
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "host RAM"
-
-
 def check_memory(trainer) -> int:
-    """Refuse a run whose state (mostly the replay buffer) cannot fit the device, before
-    anything is allocated. Returns the estimated state size in bytes."""
+    """Refuse a run whose state (mostly the replay buffer) or evaluation cannot fit the device,
+    before anything is allocated. Returns the estimated state size in bytes."""
     import jax
 
+    from jaxsac import memory
     from jaxsac.buffer import estimate_nbytes
     from jaxsac.checkpoint import abstract_state, nbytes
 
@@ -348,43 +317,37 @@ def check_memory(trainer) -> int:
     buf = abstract.buffer
     example = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[2:], s.dtype), buf.data)
     seeds = trainer.config.num_seeds
+    plural = "s" if seeds > 1 else ""
     buffer_bytes = estimate_nbytes(buf.capacity, example) * seeds
     total = nbytes(abstract)
-    limit, where = _memory_limit()
-    if total > limit:
-        plural = "s" if seeds > 1 else ""
-        if buffer_bytes >= total / 2:
-            raise UsageError(
-                f"the replay buffer ({buf.capacity:,} transitions x {seeds} seed{plural}) needs "
-                f"{_fmt_bytes(buffer_bytes)}, more than the {_fmt_bytes(limit)} of {where}; "
-                "lower --buffer-size, --total-steps or --num-seeds"
-            )
-        raise UsageError(
-            f"the networks, optimizer and env state ({seeds} seed{plural}) need "
-            f"{_fmt_bytes(total - buffer_bytes)}, more than the {_fmt_bytes(limit)} of {where}; "
-            "lower --hidden-sizes, --num-envs or --num-seeds"
-        )
-    check_eval_memory(trainer, limit - total, where)
+    # The message names the larger part: the replay buffer, or everything else.
+    if buffer_bytes >= total / 2:
+        what = (f"the replay buffer ({buf.capacity:,} transitions x {seeds} seed{plural}) needs "
+                f"{memory.fmt_bytes(buffer_bytes)}")
+        hint = "lower --buffer-size, --total-steps or --num-seeds"
+    else:
+        what = (f"the networks, optimizer and env state ({seeds} seed{plural}) need "
+                f"{memory.fmt_bytes(total - buffer_bytes)}")
+        hint = "lower --hidden-sizes, --num-envs or --num-seeds"
+    free, where = memory.available()
+    memory.require(total, what, hint, (free, where))
+    check_eval_memory(trainer, (free - total, f"{where} left for it"))
     return total
 
 
-def check_eval_memory(trainer, limit: Optional[int] = None, where: str = "", flag: str = "--eval-episodes") -> None:
-    """Refuse an evaluation whose episodes (all run at once, every seed) cannot fit beside the
-    run's state: their env states alone, a lower bound on what the evaluation holds."""
+def check_eval_memory(trainer, limit: Optional[tuple[int, str]] = None, flag: str = "--eval-episodes") -> None:
+    """Refuse an evaluation whose episodes (all run at once, every seed) cannot fit in `limit`
+    (default: the device's free memory): their env states alone, a lower bound on what the
+    evaluation holds."""
     import jax
 
+    from jaxsac import memory
     from jaxsac.checkpoint import nbytes
 
-    if limit is None:
-        limit, where = _memory_limit()
     cfg = trainer.config
     episodes = nbytes(jax.eval_shape(trainer.env.reset, jax.random.key(0))) * cfg.eval_episodes * cfg.num_seeds
-    if episodes > limit:
-        raise UsageError(
-            f"evaluating {cfg.eval_episodes:,} episodes at once x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''} "
-            f"needs at least {_fmt_bytes(episodes)}, more than the {_fmt_bytes(limit)} of {where} left "
-            f"for it; lower {flag}"
-        )
+    memory.require(episodes, f"evaluating {cfg.eval_episodes:,} episodes at once x {cfg.num_seeds} "
+                   f"seed{'s' if cfg.num_seeds > 1 else ''} needs at least {{needed}}", f"lower {flag}", limit)
 
 
 def _default_run_dir(cfg: TrainConfig) -> str:
@@ -499,7 +462,7 @@ def _train_command(argv: Sequence[str]) -> int:
     with _locked(run_dir):
         if any(name != runlog.LOCK_FILE for name in os.listdir(run_dir)):  # another new run got here first
             raise UsageError(f"{run_dir} is being filled by another run; choose another --out")
-        _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
+        write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
         if cfg.learning_starts >= trainer.total_steps:
             print(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's "
                   f"{trainer.total_steps:,} env steps: it takes no gradient step", file=sys.stderr)
@@ -575,7 +538,7 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
             print(f"jaxsac: warning: {error}; it is kept as {kept} and the run resumes from env step {step:,}",
                   file=sys.stderr, flush=True)
         if cfg != saved:
-            _write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
+            write_json(os.path.join(run_dir, CONFIG_FILE), config_to_json(cfg))
         truncate_metrics(run_dir, step)
         if step >= trainer.total_steps:
             print(f"jaxsac: {run_dir} is already at env step {step:,} of {trainer.total_steps:,}; "
@@ -736,7 +699,7 @@ def _eval_command(argv: Sequence[str]) -> int:
         "mean_over_seeds": float(means.mean()),
     }
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    _write_json(out, report)
+    write_json(out, report)
     per_seed = ", ".join(f"seed {cfg.seed + k}: {m:.1f} ± {s:.1f}" for k, (m, s) in enumerate(zip(means, stds)))
     print(f"eval at env step {report['env_steps']:,} over {args.episodes} episodes per seed: "
           f"mean {means.mean():.1f} ({per_seed}); written to {out}")

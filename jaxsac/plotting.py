@@ -30,8 +30,10 @@ def load_curves(run_dir: str, name: Optional[str] = None) -> Curves:
         raise ValueError(f"run directory {run_dir} does not exist")
     if not os.path.exists(os.path.join(run_dir, METRICS_FILE)):
         raise ValueError(f"{run_dir} has no {METRICS_FILE}; is it a jaxsac run directory?")
-    if os.path.exists(os.path.join(run_dir, "members.json")):
-        raise ValueError(f"{run_dir} is a sweep directory; its ranking.png and summary.md compare the members")
+    from jaxsac.sweep import MEMBERS_FILE, RANKING_PNG, SUMMARY_MD
+
+    if os.path.exists(os.path.join(run_dir, MEMBERS_FILE)):
+        raise ValueError(f"{run_dir} is a sweep directory; its {RANKING_PNG} and {SUMMARY_MD} compare the members")
     rows = read_metrics(run_dir)
     title = env = ""
     try:

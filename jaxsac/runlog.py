@@ -97,6 +97,20 @@ def metrics_row(row: dict, *, wall_time: float, steps_per_second: float) -> dict
     return out
 
 
+def write_json(path: str, value) -> None:
+    """Write `value` as indented JSON to `path` atomically: the old file stays whole until the
+    new one is complete, and a failed write leaves no temporary file behind."""
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(value, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.remove(tmp)
+
+
 def read_metrics(run_dir: str) -> list[dict]:
     """The rows of RUN_DIR/metrics.jsonl (see `read_rows`)."""
     return read_rows(os.path.join(run_dir, METRICS_FILE), ("env_steps",))

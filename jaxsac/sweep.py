@@ -36,7 +36,7 @@ import numpy as np
 from jaxsac import parallel
 from jaxsac.algorithms import HParams
 from jaxsac.config import ConfigError, SACConfig, TrainConfig
-from jaxsac.runlog import LOCK_FILE, RunLock, RunLocked, read_rows
+from jaxsac.runlog import LOCK_FILE, RunLock, RunLocked, read_rows, write_json
 from jaxsac.train import run_chunks
 
 LR_NAMES = ("policy_lr", "q_lr", "v_lr", "alpha_lr")
@@ -273,11 +273,7 @@ def _jsonable(value):
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(_jsonable(obj), f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    write_json(path, _jsonable(obj))
 
 
 def _metric_rows(row: dict, chunk: int, base: TrainConfig, num_members: int) -> list[dict]:
@@ -595,16 +591,12 @@ def sweep(
 def _check_memory(like, mesh, size: int) -> None:
     """Refuse a population whose state (mostly the replay buffers) cannot fit a device, before
     anything is allocated or written; the population is split evenly over the mesh."""
+    from jaxsac import memory
     from jaxsac.checkpoint import nbytes
-    from jaxsac.cli import _fmt_bytes, _memory_limit
 
-    per_device = nbytes(like) / mesh.size
-    limit, where = _memory_limit()
-    if per_device > limit:
-        raise ConfigError(
-            f"the population's state ({size} agents over {mesh.size} device{'s' if mesh.size > 1 else ''}) "
-            f"needs {_fmt_bytes(per_device)} per device, more than the {_fmt_bytes(limit)} of {where}; "
-            "lower --buffer-size, --total-steps, --num-seeds or the number of members")
+    memory.require(nbytes(like) / mesh.size,
+                   f"the population's state ({size} agents over {mesh.size} device{'s' if mesh.size > 1 else ''}) "
+                   "needs {needed} per device", "lower --buffer-size, --total-steps, --num-seeds or the number of members")
 
 
 def _holds_files(out: str) -> bool:

@@ -1,0 +1,41 @@
+"""What fits: the memory free on the device a run will use, and the one-line refusal of what
+does not fit, given before anything is allocated or written."""
+
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+from jaxsac.config import ConfigError
+
+
+def fmt_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1000:
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000.0
+    return f"{n:.1f} PB"
+
+
+def available() -> tuple[int, str]:
+    """(bytes free, what they are): the first device's free memory, or host RAM on backends
+    without memory statistics (the CPU)."""
+    import jax
+
+    device = jax.devices()[0]
+    try:
+        stats = device.memory_stats()
+    except Exception:  # backends without memory statistics
+        stats = None
+    if stats and stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"free {device.device_kind} memory"
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "host RAM"
+
+
+def require(needed: float, what: str, hint: str, limit: Optional[tuple[int, str]] = None) -> None:
+    """ConfigError "<what>, more than the <free> of <where>; <hint>" when `needed` bytes exceed
+    `limit` (default `available()`); `what` says what needs them, and a "{needed}" in it
+    becomes the amount."""
+    free, where = available() if limit is None else limit
+    if needed > free:
+        raise ConfigError(f"{what.format(needed=fmt_bytes(needed))}, more than the {fmt_bytes(free)} of {where}; {hint}")
