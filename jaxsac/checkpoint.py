@@ -244,11 +244,22 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.close()
 
+    def _not_directories(self) -> set[int]:
+        """Steps whose name under the directory is taken by something other than a directory
+        (orbax's manager does not list them, which would make an older step the latest)."""
+        if not os.path.isdir(self.directory):
+            return set()
+        return {int(name) for name in os.listdir(self.directory)
+                if name.isdigit() and not os.path.isdir(os.path.join(self.directory, name))}
+
     def steps(self) -> list[int]:
-        return sorted(self._manager.all_steps())
+        """The saved steps, oldest first, counting a step name that is not a directory (it is
+        read as a damaged checkpoint)."""
+        return sorted({*self._manager.all_steps(), *self._not_directories()})
 
     def latest_step(self) -> Optional[int]:
-        return self._manager.latest_step()
+        steps = self.steps()
+        return steps[-1] if steps else None
 
     def save(self, state: TrainState, meta: Optional[dict] = None) -> int:
         """Write `state` at step `state.env_steps` and return that step. Blocks until the
@@ -273,6 +284,8 @@ class Checkpointer:
 
     def read_meta(self, step: Optional[int] = None) -> tuple[int, dict]:
         step = self._resolve(step)
+        if step in self._not_directories():
+            raise DamagedCheckpoint(f"checkpoint {self.directory}/{step} is not a directory")
         meta = orbax_restore(f"checkpoint {self.directory}/{step} cannot be read",
                              self._manager.restore, step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:

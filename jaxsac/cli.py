@@ -27,7 +27,7 @@ from typing import Annotated, Optional, Sequence
 import tyro
 
 from jaxsac import presets
-from jaxsac.config import ALGOS, ConfigError, TrainConfig
+from jaxsac.config import ALGOS, ConfigError, TrainConfig, unused_setting
 from jaxsac.envs.pendulum import NAMES as PENDULUM_NAMES
 from jaxsac.runlog import write_json
 
@@ -152,7 +152,7 @@ class RenderArgs:
     out: Optional[str] = None
     """File to write (.html for Brax envs, .gif for Pendulum; default RUN_DIR/render.html or .gif)."""
     seed: int = 0
-    """Which agent of the run, 0 .. num_seeds - 1."""
+    """Which agent of the run, 0 .. num_seeds - 1 (agent k is the one trained with the run's --seed + k, as eval labels it)."""
     step: Optional[int] = None
     """Env step of the checkpoint to render (default: the latest)."""
 
@@ -466,6 +466,10 @@ def _train_command(argv: Sequence[str]) -> int:
         if cfg.learning_starts >= trainer.total_steps:
             print(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's "
                   f"{trainer.total_steps:,} env steps: it takes no gradient step", file=sys.stderr)
+        for name in ("v_lr", "alpha_lr", "target_entropy", "target_entropy_per_action"):
+            why = _given(argv, name) and unused_setting(cfg, name)
+            if why:
+                print(f"jaxsac: warning: --{name.replace('_', '-')} is ignored: {why}", file=sys.stderr)
         print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {trainer.total_steps:,} env steps "
               f"x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}; run directory {run_dir}",
               file=sys.stderr, flush=True)
@@ -735,7 +739,7 @@ def _render_command(argv: Sequence[str]) -> int:
         path, ret = render_state(trainer, state, out, seed=args.seed)
     except ValueError as error:
         raise UsageError(str(error)) from None
-    print(f"rendered a deterministic episode of seed {args.seed} at env step {int(meta['env_steps']):,} "
+    print(f"rendered a deterministic episode of agent {args.seed} (seed {cfg.seed + args.seed}) at env step {int(meta['env_steps']):,} "
           f"(return {ret:.1f}) to {path}")
     return 0
 

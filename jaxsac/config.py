@@ -95,6 +95,20 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def unused_setting(cfg: SACConfig, name: str) -> Optional[str]:
+    """Why setting `name` could not change `cfg`'s training, or None."""
+    if name == "v_lr" and cfg.algo != "v1":
+        return "v_lr only trains the V network of algo v1"
+    if name in ("alpha_lr", "target_entropy", "target_entropy_per_action"):
+        if cfg.algo != "v2":
+            return f"{name} only affects algo v2 (v1 keeps alpha fixed)"
+        if not cfg.learn_alpha:
+            return f"{name} has no effect with learn_alpha off"
+    if name == "target_entropy_per_action" and cfg.target_entropy is not None:
+        return "target_entropy_per_action is overridden by target_entropy"
+    return None
+
+
 def validate_sac(cfg: SACConfig) -> None:
     # Types first, so a config read from JSON with a string or list in the wrong place fails
     # with the field's name rather than deep inside a comparison.

@@ -35,7 +35,7 @@ import numpy as np
 
 from jaxsac import parallel
 from jaxsac.algorithms import HParams
-from jaxsac.config import ConfigError, SACConfig, TrainConfig
+from jaxsac.config import ConfigError, SACConfig, TrainConfig, unused_setting
 from jaxsac.runlog import LOCK_FILE, RunLock, RunLocked, read_rows, write_json
 from jaxsac.train import run_chunks
 
@@ -59,18 +59,6 @@ CHECKPOINT_DIR = "checkpoints"
 # --------------------------------------------------------------------------------------------
 
 
-def _unused(base: SACConfig, name: str) -> Optional[str]:
-    """Why sweeping `name` could not change `base`'s training, or None."""
-    if name == "v_lr" and base.algo != "v1":
-        return "v_lr only trains the V network of algo v1"
-    if name in ("alpha_lr", "target_entropy"):
-        if base.algo != "v2":
-            return f"{name} only affects algo v2 (v1 keeps alpha fixed)"
-        if not base.learn_alpha:
-            return f"{name} has no effect with learn_alpha off"
-    return None
-
-
 def _check_value(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ConfigError(f"{name} values must be numbers, got {value!r}")
@@ -84,7 +72,7 @@ def _check_value(name: str, value: Any) -> float:
 
 def _check_name(base: SACConfig, name: Any) -> None:
     if name in SWEEPABLE:
-        why = _unused(base, name)
+        why = unused_setting(base, name)
         if why:
             raise ConfigError(f"cannot sweep {name}: {why}")
         return

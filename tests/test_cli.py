@@ -77,6 +77,7 @@ def test_train_eval_plot_render_end_to_end(tmp_path, tmp_path_factory):
 
     render = run_cli(["render", run, "--seed", "1", "--out", tmp_path / "episode.gif"], env, tmp_path)
     assert render.returncode == 0, render.stderr
+    assert f"episode of agent 1 (seed {cfg['seed'] + 1})" in render.stdout
     with Image.open(tmp_path / "episode.gif") as gif:
         assert gif.format == "GIF" and gif.n_frames == 51  # the reset state and 50 steps
         gif.seek(25)
@@ -349,6 +350,22 @@ def test_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(trained, tm
     assert main(["eval", str(run), "--episodes", "1"]) == 0
 
 
+def test_a_checkpoint_step_that_is_not_a_directory_is_read_as_damaged(trained, tmp_path, capsys):
+    run = shutil.copytree(trained, tmp_path / "run")
+    shutil.rmtree(run / "checkpoints" / "300")
+    (run / "checkpoints" / "300").write_text("not a checkpoint")
+    # eval and render name it rather than quietly using step 200.
+    _fails(capsys, ["eval", str(run)], r"checkpoint .*checkpoints/300 is not a directory; older checkpoints: 200")
+    assert main(["eval", str(run), "--step", "200", "--episodes", "1", "--out", str(tmp_path / "e.json")]) == 0
+    # resume sets it aside like any damaged checkpoint, then saves step 300 anew.
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run)]) == 0
+    assert re.search(r"warning: checkpoint .*checkpoints/300 is not a directory; it is kept as .*damaged-300",
+                     capsys.readouterr().err)
+    assert (run / "checkpoints" / "damaged-300").read_text() == "not a checkpoint"
+    assert (run / "checkpoints" / "300").is_dir()
+
+
 def test_resume_past_a_damaged_checkpoint_prints_only_its_warning(trained, tmp_path):
     # A restore that fails on one array leaves the reads of the others in flight; their late
     # completions must not print tracebacks over the run's output.
@@ -420,6 +437,20 @@ def test_a_run_that_takes_no_gradient_step_says_so(tmp_path, capsys):
     assert main(["train", *TINY, "--total-steps", "100", "--learning-starts", "100", "--out", str(tmp_path / "run")]) == 0
     assert "warning: learning_starts (100) is not below the run's 100 env steps: it takes no gradient step" in (
         capsys.readouterr().err)
+
+
+def test_a_flag_that_cannot_change_the_run_is_named(tmp_path, capsys):
+    argv = ["train", *TINY, "--total-steps", "100", "--learning-starts", "100", "--algo", "v2", "--no-learn-alpha",
+            "--target-entropy", "-1", "--v-lr", "1e-3", "--alpha-lr", "1e-3", "--out", str(tmp_path / "run")]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "warning: --target-entropy is ignored: target_entropy has no effect with learn_alpha off" in err
+    assert "warning: --alpha-lr is ignored: alpha_lr has no effect with learn_alpha off" in err
+    assert "warning: --v-lr is ignored: v_lr only trains the V network of algo v1" in err
+    # The same flags where they do act: no warning (--lr sets v_lr too, unasked).
+    assert main(["train", *TINY, "--total-steps", "100", "--learning-starts", "100", "--algo", "v2", "--lr", "1e-3",
+                 "--target-entropy", "-1", "--out", str(tmp_path / "run2")]) == 0
+    assert "is ignored" not in capsys.readouterr().err
 
 
 def test_plot_without_an_extension_writes_and_names_a_png(trained, tmp_path, capsys):
