@@ -23,7 +23,7 @@ from PIL import Image
 from _runs import TINY, cli_env, run_cli, snapshot
 from jaxsac import presets
 from jaxsac.cli import _parse_train, main
-from jaxsac.config import TrainConfig
+from jaxsac.config import TrainConfig, unused_setting
 
 
 def _decode_png(path) -> np.ndarray:
@@ -447,10 +447,10 @@ def test_a_flag_that_cannot_change_the_run_is_named(tmp_path, capsys):
     assert "warning: --target-entropy is ignored: target_entropy has no effect with learn_alpha off" in err
     assert "warning: --alpha-lr is ignored: alpha_lr has no effect with learn_alpha off" in err
     assert "warning: --v-lr is ignored: v_lr only trains the V network of algo v1" in err
-    # The same flags where they do act: no warning (--lr sets v_lr too, unasked).
-    assert main(["train", *TINY, "--total-steps", "100", "--learning-starts", "100", "--algo", "v2", "--lr", "1e-3",
-                 "--target-entropy", "-1", "--out", str(tmp_path / "run2")]) == 0
-    assert "is ignored" not in capsys.readouterr().err
+    # The same settings where they do act.
+    v2 = TrainConfig(algo="v2", target_entropy=-1.0)
+    assert [unused_setting(v2, n) for n in ("alpha_lr", "target_entropy")] == [None, None]
+    assert unused_setting(TrainConfig(algo="v1"), "v_lr") is None
 
 
 def test_plot_without_an_extension_writes_and_names_a_png(trained, tmp_path, capsys):
