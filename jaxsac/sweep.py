@@ -212,6 +212,8 @@ class SweepResult:
     mesh: Any
     population: parallel.Population
     out: Optional[str] = None
+    stopped: bool = False
+    """Stopped early by `should_stop`: the ranking was not written (the state is saved)."""
 
     @property
     def num_members(self) -> int:
@@ -445,6 +447,7 @@ def sweep(
     keep_checkpoints: Optional[int] = None,
     resume: bool = False,
     callback: Optional[Callable[[int, dict], Any]] = None,
+    should_stop: Optional[Callable[[], bool]] = None,
 ) -> SweepResult:
     """Train every member (from `grid` or `members`, see `expand_members`) x `base.num_seeds`
     seeds in one program, sharded over `mesh` (default: every device of every process).
@@ -454,7 +457,9 @@ def sweep(
     Checkpoints go to `out/checkpoints/step_<env_steps>` every `checkpoint_every` env steps and
     at the end (None: `base.checkpoint_every` where the config has it; 0: never), keeping the
     latest `keep_checkpoints`. `resume` continues from the latest checkpoint of `out`.
-    `callback(chunk, row)` sees each chunk's [members, seeds] metrics.
+    `callback(chunk, row)` sees each chunk's [members, seeds] metrics. `should_stop()`, asked
+    after every chunk (in every process: the sweep stops when any asks), ends the sweep there,
+    with a checkpoint when checkpoints are on; the ranking is then not written.
     """
     expanded = expand_members(base, grid, members)
     mesh = mesh if mesh is not None else parallel.make_mesh(axis=parallel.POP_AXIS)
@@ -545,7 +550,7 @@ def sweep(
         shape = lambda x: np.asarray(x)[:n].reshape(num_members, num_seeds, *np.shape(x)[1:])  # noqa: E731
         done = int(parallel.to_host(state.env_steps)[0])
         last_ckpt = done // checkpoint_every if checkpoint_every else 0
-        chunk = len(history)
+        chunk, stopped = len(history), False
         for state, row in run_chunks(state, pop.run_chunk, pop.evaluate, done=done, total_steps=trainer.total_steps,
                                      eval_every=base.eval_every,
                                      to_row=lambda tree: {k: shape(v) for k, v in parallel.to_host(tree).items()}):
@@ -555,13 +560,19 @@ def sweep(
             if out and primary:
                 with open(os.path.join(out, METRICS_FILE), "a") as f:
                     f.writelines(json.dumps(_jsonable(r)) + "\n" for r in _metric_rows(row, chunk, base, num_members))
-            if checkpoint_every and (done // checkpoint_every > last_ckpt or final):
+            stopped = not final and should_stop is not None and not parallel.all_processes(not should_stop())
+            if checkpoint_every and (done // checkpoint_every > last_ckpt or final or stopped):
                 last_ckpt = done // checkpoint_every
                 _checkpoint(ckpt_dir, state, done, chunk, keep_checkpoints, primary)
             if callback is not None:
                 callback(chunk, row)
             chunk += 1
+            if stopped:
+                break
 
+        if stopped:
+            return SweepResult(config=base, members=expanded, history=history, summary=[], state=state,
+                               mesh=mesh, population=pop, out=out, stopped=True)
         evals = [r for r in history if "eval_return_mean" in r]
         final_eval = np.asarray(evals[-1]["eval_return_mean"]) if evals else np.full((num_members, num_seeds), np.nan)
         summary = rank_members(expanded, final_eval)
@@ -710,11 +721,34 @@ def main(argv: Optional[list[str]] = None) -> int:
                 text += f", best member eval return {best:.1f}"
             print(text, flush=True)
 
+    # Ctrl-C finishes the current chunk and saves a checkpoint, as in `jaxsac train`.
+    import signal
+
+    from jaxsac.cli import _in_main_thread, _StopFlag
+
+    stop, previous = _StopFlag(), signal.getsignal(signal.SIGINT)
+    if _in_main_thread():
+        signal.signal(signal.SIGINT, stop)
     try:
-        result = sweep(base, grid, members, out=args.out, mesh=mesh, resume=args.resume, callback=report)
+        result = sweep(base, grid, members, out=args.out, mesh=mesh, resume=args.resume, callback=report,
+                       should_stop=lambda: stop.requested)
     except (ConfigError, ValueError) as error:  # bad config, unknown env or backend, bad checkpoint
         print(f"jaxsac: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("jaxsac: interrupted again: quit without saving; --resume continues from the last checkpoint",
+              file=sys.stderr)
+        return 130
+    finally:
+        if _in_main_thread():
+            signal.signal(signal.SIGINT, previous)
+    if result.stopped:
+        step = int(np.asarray(result.history[-1]["env_steps"]).reshape(-1)[0])
+        saved = "checkpoint saved" if base.checkpoint_every else "no checkpoint (--checkpoint-every 0)"
+        if parallel.is_primary():
+            print(f"jaxsac: stopped at env step {step:,}; {saved}. Continue with the same flags and --resume",
+                  file=sys.stderr, flush=True)
+        return 0
     if parallel.is_primary():
         with open(os.path.join(args.out, SUMMARY_MD)) as f:
             print(f.read(), end="")

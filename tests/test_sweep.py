@@ -246,3 +246,41 @@ def test_sweep_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(tmp_p
         sweep.sweep(base, grid=grid, out=str(run), checkpoint_every=100, keep_checkpoints=2, resume=True)
     assert "\n" not in str(info.value)
     assert _snapshot(run) == before
+
+
+def test_ctrl_c_ends_a_sweep_after_its_chunk_with_a_checkpoint_and_resume_finishes_it(tmp_path, capsys, monkeypatch):
+    import signal
+
+    flags = ["--algo", "v2", "--hidden-sizes", "16", "16", "--total-steps", "400", "--log-every", "100",
+             "--eval-every", "200", "--eval-episodes", "2", "--learning-starts", "100", "--batch-size", "32",
+             "--episode-length", "50", "--num-seeds", "2", "--seed", "3", "--grid", "lr=" + ",".join(map(str, LRS))]
+    run, whole = tmp_path / "run", tmp_path / "whole"
+    plain = sweep.sweep
+
+    def interrupted_in_chunk_1(*args, callback, **kwargs):
+        def report(chunk, row):
+            callback(chunk, row)
+            if chunk == 0:  # arrives while chunk 1 runs, as a Ctrl-C would
+                signal.raise_signal(signal.SIGINT)
+        return plain(*args, callback=report, **kwargs)
+
+    monkeypatch.setattr(sweep, "sweep", interrupted_in_chunk_1)
+    assert sweep.main([*flags, "--out", str(run)]) == 0
+    err = capsys.readouterr().err
+    assert "interrupted: finishing the current chunk and saving a checkpoint" in err
+    assert "stopped at env step 200; checkpoint saved. Continue with the same flags and --resume" in err
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step_200"]
+    assert not (run / "summary.md").exists()
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == 2 * 8
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+    monkeypatch.undo()
+    assert sweep.main([*flags, "--out", str(run), "--resume"]) == 0
+    assert sweep.main([*flags, "--out", str(whole)]) == 0
+
+    def final(path):
+        rows = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
+        return {(r["member"], r["seed"]): r["eval_return_mean"] for r in rows if r["chunk"] == 3}
+
+    assert len(final(run)) == 8 and final(run) == final(whole)
+    assert (run / "summary.csv").read_text() == (whole / "summary.csv").read_text()
