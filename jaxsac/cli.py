@@ -739,8 +739,8 @@ def _render_command(argv: Sequence[str]) -> int:
         path, ret = render_state(trainer, state, out, seed=args.seed)
     except ValueError as error:
         raise UsageError(str(error)) from None
-    print(f"rendered a deterministic episode of agent {args.seed} (seed {cfg.seed + args.seed}) at env step {int(meta['env_steps']):,} "
-          f"(return {ret:.1f}) to {path}")
+    print(f"rendered a deterministic episode of agent {args.seed} (seed {cfg.seed + args.seed}) "
+          f"at env step {int(meta['env_steps']):,} (return {ret:.1f}) to {path}")
     return 0
 
 
