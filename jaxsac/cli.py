@@ -378,6 +378,21 @@ class _StopFlag:
         )
 
 
+@contextlib.contextmanager
+def stop_on_interrupt():
+    """Within: a first SIGINT (Ctrl-C) sets the yielded flag's `requested`, for the run to stop
+    after its current chunk; a second raises KeyboardInterrupt. Signals reach only the main
+    thread, so elsewhere nothing is installed."""
+    stop, previous, main_thread = _StopFlag(), signal.getsignal(signal.SIGINT), _in_main_thread()
+    if main_thread:
+        signal.signal(signal.SIGINT, stop)
+    try:
+        yield stop
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
+
+
 def _finite_check_fn():
     import jax
     import jax.numpy as jnp
@@ -600,32 +615,26 @@ def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dic
             checkpointer.save(state, {"wall_time": wall})
             track["saved"] = step
 
-    stop = _StopFlag()
-    previous = signal.getsignal(signal.SIGINT)
-    in_main_thread = _in_main_thread()
-    if in_main_thread:
-        signal.signal(signal.SIGINT, stop)
-    try:
-        result = train(cfg, trainer=trainer, state=state, state_callback=on_chunk,
-                       should_stop=lambda: stop.requested, precompile=parallel_compile)
-        step = int(np.asarray(result.state.env_steps).reshape(-1)[0])
-        if track["saved"] != step:
-            checkpointer.save(result.state, {"wall_time": track["wall"]})
-            track["saved"] = step
-    except NonFiniteError:
-        progress.close()
-        _write_curves(run_dir)
-        raise
-    except KeyboardInterrupt:
-        last = track["saved"]
-        where = f"the last checkpoint is at env step {last:,}" if last is not None else "no checkpoint was saved"
-        raise Aborted(f"interrupted again: quit without saving; {where}") from None
-    finally:
-        if in_main_thread:
-            signal.signal(signal.SIGINT, previous)
-        progress.close()
-        logger.close()
-        checkpointer.close()
+    with stop_on_interrupt() as stop:
+        try:
+            result = train(cfg, trainer=trainer, state=state, state_callback=on_chunk,
+                           should_stop=lambda: stop.requested, precompile=parallel_compile)
+            step = int(np.asarray(result.state.env_steps).reshape(-1)[0])
+            if track["saved"] != step:
+                checkpointer.save(result.state, {"wall_time": track["wall"]})
+                track["saved"] = step
+        except NonFiniteError:
+            progress.close()
+            _write_curves(run_dir)
+            raise
+        except KeyboardInterrupt:
+            last = track["saved"]
+            where = f"the last checkpoint is at env step {last:,}" if last is not None else "no checkpoint was saved"
+            raise Aborted(f"interrupted again: quit without saving; {where}") from None
+        finally:
+            progress.close()
+            logger.close()
+            checkpointer.close()
     _write_curves(run_dir)
     if result.stopped or stop.requested:
         print(f"jaxsac: stopped at env step {step:,}; checkpoint saved. Resume with: "

@@ -570,18 +570,18 @@ def sweep(
             if stopped:
                 break
 
-        if stopped:
-            return SweepResult(config=base, members=expanded, history=history, summary=[], state=state,
-                               mesh=mesh, population=pop, out=out, stopped=True)
-        evals = [r for r in history if "eval_return_mean" in r]
-        final_eval = np.asarray(evals[-1]["eval_return_mean"]) if evals else np.full((num_members, num_seeds), np.nan)
-        summary = rank_members(expanded, final_eval)
-        if out and primary:
-            _write_summary(out, summary, base)
-            title = f"{base.algo} on {base.env}, {base.total_steps} steps, {num_seeds} seeds"
-            plot_ranking(summary, os.path.join(out, RANKING_PNG), title)
+        summary = []
+        if not stopped:  # a stopped sweep is ranked when it is resumed and finishes
+            evals = [r for r in history if "eval_return_mean" in r]
+            final_eval = (np.asarray(evals[-1]["eval_return_mean"]) if evals
+                          else np.full((num_members, num_seeds), np.nan))
+            summary = rank_members(expanded, final_eval)
+            if out and primary:
+                _write_summary(out, summary, base)
+                title = f"{base.algo} on {base.env}, {base.total_steps} steps, {num_seeds} seeds"
+                plot_ranking(summary, os.path.join(out, RANKING_PNG), title)
         return SweepResult(config=base, members=expanded, history=history, summary=summary, state=state,
-                           mesh=mesh, population=pop, out=out)
+                           mesh=mesh, population=pop, out=out, stopped=stopped)
     finally:
         if lock is not None:
             lock.release()
@@ -721,17 +721,12 @@ def main(argv: Optional[list[str]] = None) -> int:
                 text += f", best member eval return {best:.1f}"
             print(text, flush=True)
 
-    # Ctrl-C finishes the current chunk and saves a checkpoint, as in `jaxsac train`.
-    import signal
+    from jaxsac.cli import stop_on_interrupt
 
-    from jaxsac.cli import _in_main_thread, _StopFlag
-
-    stop, previous = _StopFlag(), signal.getsignal(signal.SIGINT)
-    if _in_main_thread():
-        signal.signal(signal.SIGINT, stop)
     try:
-        result = sweep(base, grid, members, out=args.out, mesh=mesh, resume=args.resume, callback=report,
-                       should_stop=lambda: stop.requested)
+        with stop_on_interrupt() as stop:  # Ctrl-C finishes the chunk and checkpoints, as in `jaxsac train`
+            result = sweep(base, grid, members, out=args.out, mesh=mesh, resume=args.resume, callback=report,
+                           should_stop=lambda: stop.requested)
     except (ConfigError, ValueError) as error:  # bad config, unknown env or backend, bad checkpoint
         print(f"jaxsac: error: {error}", file=sys.stderr)
         return 2
@@ -739,9 +734,6 @@ def main(argv: Optional[list[str]] = None) -> int:
         print("jaxsac: interrupted again: quit without saving; --resume continues from the last checkpoint",
               file=sys.stderr)
         return 130
-    finally:
-        if _in_main_thread():
-            signal.signal(signal.SIGINT, previous)
     if result.stopped:
         step = int(np.asarray(result.history[-1]["env_steps"]).reshape(-1)[0])
         saved = "checkpoint saved" if base.checkpoint_every else "no checkpoint (--checkpoint-every 0)"
