@@ -372,7 +372,8 @@ def restore_newest(candidates, restore):
 
 
 def set_aside(path: str) -> str:
-    """Rename the damaged checkpoint directory `path` to `damaged-<name>[-n]` beside it: out of
+    """Rename the damaged checkpoint `path` (a directory, or a file in its place) to
+    `damaged-<name>[-n]` beside it: out of
     the way of whatever lists checkpoints (neither orbax's manager nor
     `jaxsac.parallel.list_checkpoints` matches that name) but kept for inspection. Returns the
     new path."""

@@ -516,6 +516,8 @@ def restore_state(path: str, like, sharding: Optional[jax.sharding.Sharding] = N
             raise ValueError(f"restore_state needs a sharding for every leaf; {paths[int(name)]} has none")
     from jaxsac.checkpoint import DamagedCheckpoint, orbax_restore
 
+    if not os.path.isdir(path):
+        raise DamagedCheckpoint(f"checkpoint {path} is not a directory")
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
         layout = orbax_restore(f"checkpoint {path} cannot be read", ckptr.restore, os.path.abspath(path),
                                args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
@@ -543,14 +545,16 @@ def checkpoint_path(directory: str, step: int) -> str:
 
 
 def list_checkpoints(directory: str) -> list[tuple[int, str]]:
-    """(step, path) of the complete checkpoints under `directory`, oldest first. Orbax writes
-    into a temporary name and renames when done, so unfinished ones never match."""
+    """(step, path) of the checkpoints under `directory`, oldest first. Orbax writes into a
+    temporary name and renames when done, so unfinished ones never match. A `step_<n>` that is
+    not a directory is listed too (`restore_state` reads it as damaged): skipping it would make
+    an older step the latest without a word."""
     if not os.path.isdir(directory):
         return []
     found = []
     for name in os.listdir(directory):
         m = _STEP_DIR.match(name)
-        if m and os.path.isdir(os.path.join(directory, name)):
+        if m:
             found.append((int(m.group(1)), os.path.join(directory, name)))
     return sorted(found)
 

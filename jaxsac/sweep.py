@@ -614,7 +614,10 @@ def _checkpoint(directory: str, state, step: int, chunk: int, keep: int, primary
         import shutil
 
         for _, old in parallel.list_checkpoints(directory)[:-keep]:
-            shutil.rmtree(old, ignore_errors=True)
+            if os.path.isdir(old):
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.remove(old)
 
 
 # --------------------------------------------------------------------------------------------

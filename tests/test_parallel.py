@@ -18,6 +18,7 @@ import pytest
 
 from jaxsac import parallel
 from jaxsac.buffer import ReplayBuffer
+from jaxsac.checkpoint import DamagedCheckpoint
 from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.types import Transition
 
@@ -143,6 +144,15 @@ def test_save_and_restore_a_state_with_typed_keys(tmp_path):
         parallel.restore_state(str(tmp_path / "step_7"), jax.eval_shape(lambda: other), one)
     with pytest.raises(ValueError, match="needs a sharding for every leaf"):
         parallel.restore_state(str(tmp_path / "step_7"), jax.eval_shape(lambda: state))
+
+    # A newer step name taken by a file is listed, read as damaged, and passed over.
+    (tmp_path / "step_9").write_text("not a checkpoint")
+    assert [s for s, _ in parallel.list_checkpoints(str(tmp_path))] == [7, 9]
+    with pytest.raises(DamagedCheckpoint, match=r"^checkpoint \S*step_9 is not a directory$"):
+        parallel.restore_state(str(tmp_path / "step_9"), jax.eval_shape(lambda: state), one)
+    restored, meta, skipped = parallel.restore_latest_good(str(tmp_path), jax.eval_shape(lambda: state), one)
+    assert meta == {"env_steps": 7} and skipped == [(str(tmp_path / "step_9"), f"checkpoint {tmp_path}/step_9 is "
+                                                     "not a directory")]
 
 
 # ------------------------------------------------------------------------------------------
