@@ -373,10 +373,9 @@ def restore_newest(candidates, restore):
 
 def set_aside(path: str) -> str:
     """Rename the damaged checkpoint `path` (a directory, or a file in its place) to
-    `damaged-<name>[-n]` beside it: out of
-    the way of whatever lists checkpoints (neither orbax's manager nor
-    `jaxsac.parallel.list_checkpoints` matches that name) but kept for inspection. Returns the
-    new path."""
+    `damaged-<name>[-n]` beside it: out of the way of whatever lists checkpoints (neither
+    orbax's manager nor `jaxsac.parallel.list_checkpoints` matches that name) but kept for
+    inspection. Returns the new path."""
     head, name = os.path.split(os.path.abspath(path))
     target, n = os.path.join(head, f"damaged-{name}"), 1
     while os.path.exists(target):
