@@ -186,9 +186,10 @@ def empty_buffer(template: ReplayBuffer) -> ReplayBuffer:
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
 
 
-def grow_buffer(buffer: ReplayBuffer, capacity: int) -> ReplayBuffer:
+def grow_buffer(buffer: ReplayBuffer, capacity: int, sharding=None) -> ReplayBuffer:
     """The same transitions (seed axis first) in a larger ring, laid out so that slots
-    `[0, size)` hold them oldest first, as a buffer of that capacity would have written them."""
+    `[0, size)` hold them oldest first, as a buffer of that capacity would have written them.
+    `sharding`, if given, places every leaf of the result (e.g. a population's sharding)."""
     if capacity == buffer.capacity:
         return buffer
     if capacity < buffer.capacity:
@@ -206,7 +207,7 @@ def grow_buffer(buffer: ReplayBuffer, capacity: int) -> ReplayBuffer:
         data = jax.tree.map(move, buf.data)
         return ReplayBuffer(data=data, position=buf.size, size=buf.size, capacity=capacity)
 
-    return jax.jit(jax.vmap(one))(buffer)
+    return jax.jit(jax.vmap(one), out_shardings=sharding)(buffer)
 
 
 class Checkpointer:

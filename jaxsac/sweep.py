@@ -37,7 +37,7 @@ from jaxsac import parallel
 from jaxsac.algorithms import HParams
 from jaxsac.config import ConfigError, SACConfig, TrainConfig, unused_setting
 from jaxsac.runlog import LOCK_FILE, RunLock, RunLocked, read_rows, write_json
-from jaxsac.train import run_chunks
+from jaxsac.train import buffer_capacity, run_chunks
 
 LR_NAMES = ("policy_lr", "q_lr", "v_lr", "alpha_lr")
 # What a member may set; "lr" sets all four learning rates (a specific rate in the same member
@@ -416,6 +416,8 @@ def _run_record(base, grid, members, expanded, mesh, size) -> dict:
 
 # Settings of how a run is saved, not of what it trains: a resumed sweep may change them.
 _NOT_TRAINING = ("checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
+# What a resume may change besides them: total_steps, to extend the sweep (it may only grow).
+_RESUMABLE = _NOT_TRAINING + ("total_steps",)
 
 
 def _run_differences(stored: dict, stored_members: dict, record: dict, members: list[dict]) -> list[str]:
@@ -428,7 +430,7 @@ def _run_differences(stored: dict, stored_members: dict, record: dict, members: 
     saved_cfg = saved_cfg if isinstance(saved_cfg, dict) else {}
     diffs = [f"{k} (saved {saved_cfg.get(k)!r}, given {given_cfg.get(k)!r})"
              for k in sorted(set(saved_cfg) | set(given_cfg))
-             if k not in _NOT_TRAINING and canon(saved_cfg.get(k)) != canon(given_cfg.get(k))]
+             if k not in _RESUMABLE and canon(saved_cfg.get(k)) != canon(given_cfg.get(k))]
     diffs += [f"{k} (saved {stored.get(k)!r}, given {record.get(k)!r})"
               for k in ("num_seeds", "population") if canon(stored.get(k)) != canon(record.get(k))]
     if canon(stored_members) != canon({str(m): hp for m, hp in enumerate(members)}):
@@ -456,7 +458,8 @@ def sweep(
     member and seed each chunk), summary.md / summary.csv (the ranking) and ranking.png.
     Checkpoints go to `out/checkpoints/step_<env_steps>` every `checkpoint_every` env steps and
     at the end (None: `base.checkpoint_every` where the config has it; 0: never), keeping the
-    latest `keep_checkpoints`. `resume` continues from the latest checkpoint of `out`.
+    latest `keep_checkpoints`. `resume` continues from the latest checkpoint of `out`, with a
+    larger `base.total_steps` than the saved sweep's extending it.
     `callback(chunk, row)` sees each chunk's [members, seeds] metrics. `should_stop()`, asked
     after every chunk (in every process: the sweep stops when any asks), ends the sweep there,
     with a checkpoint when checkpoints are on; the ranking is then not written.
@@ -513,13 +516,23 @@ def sweep(
             if diffs:
                 raise ConfigError(f"cannot resume {out}: give the flags of the sweep it continues; these "
                                   f"differ: {'; '.join(diffs)}")
+            saved_total = _saved_total_steps(_read_object(config_path), base)
+            if base.total_steps < saved_total:
+                raise ConfigError(f"cannot resume {out}: --total-steps can only grow on resume "
+                                  f"(saved {saved_total}, given {base.total_steps})")
             if parallel.list_checkpoints(ckpt_dir):
-                from jaxsac.checkpoint import DamagedCheckpoint, set_aside
+                from jaxsac.checkpoint import DamagedCheckpoint, grow_buffer, set_aside
 
+                # A checkpoint written before the sweep was extended holds a smaller buffer: it is
+                # read at its own capacity, then grown to this sweep's.
+                old_capacity = buffer_capacity(base.replace(total_steps=saved_total))
+                at_capacity = lambda meta: _with_buffer_capacity(  # noqa: E731
+                    like, int(meta.get("buffer_capacity", old_capacity)))
                 try:
-                    state, meta, damaged = parallel.restore_latest_good(ckpt_dir, like, pop.sharding)
+                    state, meta, damaged = parallel.restore_latest_good(ckpt_dir, at_capacity, pop.sharding)
                 except DamagedCheckpoint as error:  # nothing was changed
                     raise ConfigError(f"cannot resume: {error}") from None
+                state = state.replace(buffer=grow_buffer(state.buffer, like.buffer.capacity, pop.sharding))
                 restored_step = int(meta["env_steps"])
                 rows = [r for r in _read_rows(os.path.join(out, METRICS_FILE)) if r["env_steps"] <= restored_step]
                 history = _history_from_rows(rows, num_members, num_seeds)
@@ -598,6 +611,21 @@ def _check_memory(like, mesh, size: int) -> None:
                    "needs {needed} per device", "lower --buffer-size, --total-steps, --num-seeds or the number of members")
 
 
+def _saved_total_steps(stored: dict, base: TrainConfig) -> int:
+    saved = stored.get("config", {}).get("total_steps") if isinstance(stored.get("config"), dict) else None
+    return saved if isinstance(saved, int) and not isinstance(saved, bool) else base.total_steps
+
+
+def _with_buffer_capacity(like, capacity: int):
+    """The abstract population state `like` with `capacity` replay slots per agent."""
+    buffer = like.buffer
+
+    def resized(x):
+        return jax.ShapeDtypeStruct((x.shape[0], capacity, *x.shape[2:]), x.dtype, sharding=getattr(x, "sharding", None))
+
+    return like.replace(buffer=buffer.replace(capacity=capacity, data=jax.tree.map(resized, buffer.data)))
+
+
 def _holds_files(out: str) -> bool:
     return os.path.isdir(out) and any(name != LOCK_FILE for name in os.listdir(out))
 
@@ -608,7 +636,8 @@ def _checkpoint(directory: str, state, step: int, chunk: int, keep: int, primary
         os.makedirs(directory, exist_ok=True)
     parallel.barrier("jaxsac-sweep-checkpoint-dir")
     if not os.path.exists(path):
-        parallel.save_state(path, state, metadata={"env_steps": step, "chunk": chunk})
+        parallel.save_state(path, state, metadata={"env_steps": step, "chunk": chunk,
+                                                   "buffer_capacity": int(state.buffer.capacity)})
     parallel.barrier("jaxsac-sweep-checkpoint-saved")
     if primary:
         import shutil

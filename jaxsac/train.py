@@ -120,6 +120,14 @@ def chunking(cfg: TrainConfig) -> tuple[int, int]:
     return iterations_per_chunk, num_chunks
 
 
+def buffer_capacity(cfg: TrainConfig) -> int:
+    """Replay slots of a run (per agent): a buffer larger than the run would never fill, so only
+    what the run can write, and at least one batch and one step of every env."""
+    iterations_per_chunk, num_chunks = chunking(cfg)
+    capacity = min(cfg.buffer_size, num_chunks * iterations_per_chunk * cfg.num_envs)
+    return max(capacity, cfg.batch_size, cfg.num_envs)
+
+
 def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> Trainer:
     """Build the pure functions of a run. `env` overrides `envs.make(cfg.env, ...)`.
 
@@ -132,9 +140,7 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
     shape_algo = algo if grad_axis is None else make_sac(cfg, env.observation_size, env.action_size)
     iterations_per_chunk, num_chunks = chunking(cfg)
     num_envs, action_size = cfg.num_envs, env.action_size
-    # A buffer larger than the run would never fill: allocate only what the run can write.
-    capacity = min(cfg.buffer_size, num_chunks * iterations_per_chunk * num_envs)
-    capacity = max(capacity, cfg.batch_size, num_envs)
+    capacity = buffer_capacity(cfg)
     example = Transition(
         obs=jax.ShapeDtypeStruct((env.observation_size,), jnp.float32),
         action=jax.ShapeDtypeStruct((action_size,), jnp.float32),

@@ -216,10 +216,39 @@ def _damage_arrays(step_dir):
         blob.write_bytes(b"\0" * 7)
 
 
-def test_sweep_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def whole_sweep(tmp_path_factory):
+    """A 400-step sweep checkpointed every 100 steps, keeping 2: (its result, its directory)."""
+    run = tmp_path_factory.mktemp("whole") / "run"
     base = TrainConfig(num_seeds=2, seed=3, **TINY)
-    run, grid = tmp_path / "run", {"lr": LRS}
-    full = sweep.sweep(base, grid=grid, out=str(run), checkpoint_every=100, keep_checkpoints=2)
+    return sweep.sweep(base, grid={"lr": LRS}, out=str(run), checkpoint_every=100, keep_checkpoints=2), run
+
+
+def test_a_finished_sweep_extended_with_more_steps_equals_the_longer_sweep(tmp_path, whole_sweep):
+    full, _ = whole_sweep
+    base, grid, run = TrainConfig(num_seeds=2, seed=3, **TINY), {"lr": LRS}, tmp_path / "run"
+    # The 200-step sweep's buffers hold 200 slots; extending it to 400 steps grows them to 400.
+    short = sweep.sweep(base.replace(total_steps=200), grid=grid, out=str(run), checkpoint_every=100)
+    assert short.state.buffer.capacity == 200 and not (run / "checkpoints" / "step_400").exists()
+    with pytest.raises(ConfigError, match=r"--total-steps can only grow on resume \(saved 200, given 100\)$"):
+        sweep.sweep(base.replace(total_steps=100), grid=grid, out=str(run), checkpoint_every=100, resume=True)
+    extended = sweep.sweep(base, grid=grid, out=str(run), checkpoint_every=100, resume=True)
+    assert extended.state.buffer.capacity == 400
+    assert extended.state.buffer.data.obs.sharding == full.state.buffer.data.obs.sharding
+    jax.tree.map(np.testing.assert_array_equal, _params(extended.state.agent), _params(full.state.agent))
+    np.testing.assert_array_equal(extended.final_eval, full.final_eval)
+    assert json.loads((run / "config.json").read_text())["config"]["total_steps"] == 400
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == 4 * 8
+    assert [r["member"] for r in extended.summary] == [r["member"] for r in full.summary]
+
+
+def test_sweep_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(tmp_path, capsys, whole_sweep):
+    import shutil
+
+    base = TrainConfig(num_seeds=2, seed=3, **TINY)
+    full, grid = whole_sweep[0], {"lr": LRS}
+    run = tmp_path / "run"
+    shutil.copytree(whole_sweep[1], run)
     ckpts = run / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir()) == ["step_300", "step_400"]
     _damage_arrays(ckpts / "step_400")
