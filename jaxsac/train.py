@@ -249,8 +249,9 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
     def run_chunk(ts: TrainState) -> tuple[TrainState, dict]:
         ts, out = jax.lax.scan(iteration, ts, None, length=iterations_per_chunk)
         learned = jnp.sum(out["learning"])
-        weight = out["learning"] / jnp.maximum(learned, 1.0)
-        metrics = {k: jnp.sum(v * weight) for k, v in out["metrics"].items()}
+        # Sum, then divide: a constant (v1's alpha) averages to itself, which summing the
+        # iterations times 1/learned (rounded) would not.
+        metrics = {k: jnp.sum(v * out["learning"]) / jnp.maximum(learned, 1.0) for k, v in out["metrics"].items()}
         episodes = jnp.sum(out["episodes"])
         metrics.update(
             env_steps=ts.env_steps,

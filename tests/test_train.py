@@ -28,6 +28,8 @@ def test_solves_pendulum_within_20k_steps(algo, extra):
     evals = [row["eval_return_mean"][0] for row in result.history if "eval_return_mean" in row]
     print(f"SAC {algo} Pendulum eval returns (every 5k steps):", [round(r, 1) for r in evals])
     assert result.history[-1]["env_steps"][0] == 20_000
+    if algo == "v1":  # a fixed temperature is reported as itself, not a rounded mean of it
+        assert [row["alpha"][0] for row in result.history[-3:]] == [1.0] * 3
     assert len(result.final_eval["eval_returns"][0]) == 10
     assert result.final_eval["eval_return_mean"][0] >= -250.0
     # It really learned: the same evaluation of the untrained agent is far from solved.
