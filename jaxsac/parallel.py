@@ -601,14 +601,20 @@ def restore_latest_good(directory: str, like, sharding: Optional[jax.sharding.Sh
     a damaged one (files that cannot be read back) gives way to the next older one, by the
     agreement of all processes. `like` may also be a function of a checkpoint's metadata that
     returns the state to restore it onto (for checkpoints whose shapes differ, such as the
-    buffer of a run written before it was extended). Returns (state, metadata, skipped) with
+    buffer of a run written before it was extended); a ValueError from it marks that
+    checkpoint damaged. Returns (state, metadata, skipped) with
     `skipped` the newer damaged (path, error). Raises `jaxsac.checkpoint.DamagedCheckpoint`
     when every checkpoint is damaged."""
     from jaxsac.checkpoint import DamagedCheckpoint, restore_newest
 
     def agreed(path):
         try:
-            target = like(read_metadata(path)) if callable(like) else like
+            target = like
+            if callable(like):
+                try:
+                    target = like(read_metadata(path))
+                except ValueError as bad:  # metadata that does not describe a state of this run
+                    raise DamagedCheckpoint(f"checkpoint {path} {bad}") from None
             restored, error = restore_state(path, target, sharding), None
         except DamagedCheckpoint as damaged:
             restored, error = None, damaged

@@ -19,6 +19,7 @@ Command line: `python -m jaxsac.sweep --grid lr=1e-3,3e-4 --num-seeds 2 --out ru
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import itertools
@@ -527,7 +528,7 @@ def sweep(
                 # read at its own capacity, then grown to this sweep's.
                 old_capacity = buffer_capacity(base.replace(total_steps=saved_total))
                 at_capacity = lambda meta: _with_buffer_capacity(  # noqa: E731
-                    like, int(meta.get("buffer_capacity", old_capacity)))
+                    like, meta.get("buffer_capacity", old_capacity))
                 try:
                     state, meta, damaged = parallel.restore_latest_good(ckpt_dir, at_capacity, pop.sharding)
                 except DamagedCheckpoint as error:  # nothing was changed
@@ -616,12 +617,16 @@ def _saved_total_steps(stored: dict, base: TrainConfig) -> int:
     return saved if isinstance(saved, int) and not isinstance(saved, bool) else base.total_steps
 
 
-def _with_buffer_capacity(like, capacity: int):
-    """The abstract population state `like` with `capacity` replay slots per agent."""
+def _with_buffer_capacity(like, capacity):
+    """The abstract population state `like` with `capacity` replay slots per agent (a saved
+    checkpoint's, which can only be smaller: a resume may only add steps)."""
     buffer = like.buffer
+    if not (isinstance(capacity, int) and not isinstance(capacity, bool) and 0 < capacity <= buffer.capacity):
+        raise ValueError(f"has no valid buffer_capacity in its metadata (got {capacity!r}, at most {buffer.capacity})")
 
     def resized(x):
-        return jax.ShapeDtypeStruct((x.shape[0], capacity, *x.shape[2:]), x.dtype, sharding=getattr(x, "sharding", None))
+        shape = (x.shape[0], capacity, *x.shape[2:])
+        return jax.ShapeDtypeStruct(shape, x.dtype, sharding=getattr(x, "sharding", None))
 
     return like.replace(buffer=buffer.replace(capacity=capacity, data=jax.tree.map(resized, buffer.data)))
 
@@ -645,8 +650,9 @@ def _checkpoint(directory: str, state, step: int, chunk: int, keep: int, primary
         for _, old in parallel.list_checkpoints(directory)[:-keep]:
             if os.path.isdir(old):
                 shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.remove(old)
+            else:  # a file in a checkpoint's place (read as damaged)
+                with contextlib.suppress(OSError):
+                    os.remove(old)
 
 
 # --------------------------------------------------------------------------------------------

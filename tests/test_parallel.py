@@ -153,6 +153,19 @@ def test_save_and_restore_a_state_with_typed_keys(tmp_path):
     restored, meta, skipped = parallel.restore_latest_good(str(tmp_path), jax.eval_shape(lambda: state), one)
     assert meta == {"env_steps": 7} and skipped == [(str(tmp_path / "step_9"), f"checkpoint {tmp_path}/step_9 is "
                                                      "not a directory")]
+    # The target may depend on each checkpoint's metadata; a ValueError from it marks that one damaged.
+    parallel.save_state(str(tmp_path / "step_8"), state, metadata={"env_steps": 8})
+
+    def like_at(meta):
+        if meta["env_steps"] != 7:
+            raise ValueError(f"is not step 7 (metadata {meta})")
+        return jax.eval_shape(lambda: state)
+
+    restored, meta, skipped = parallel.restore_latest_good(str(tmp_path), like_at, one)
+    assert meta == {"env_steps": 7} and [error for _, error in skipped] == [
+        f"checkpoint {tmp_path}/step_9 is not a directory",
+        f"checkpoint {tmp_path}/step_8 is not step 7 (metadata {{'env_steps': 8}})"]
+    assert parallel.read_metadata(str(tmp_path / "step_8")) == {"env_steps": 8}
 
 
 # ------------------------------------------------------------------------------------------
