@@ -548,6 +548,9 @@ def sweep(
                     with open(os.path.join(out, METRICS_FILE), "w") as f:
                         f.writelines(json.dumps(_jsonable(r)) + "\n" for r in rows)
                 parallel.barrier("jaxsac-sweep-resume-set-aside")
+            elif primary:
+                print(f"jaxsac: warning: {out} holds no checkpoint; the sweep starts again from env step 0",
+                      file=sys.stderr, flush=True)
 
         if out and primary:
             os.makedirs(out, exist_ok=True)

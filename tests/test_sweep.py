@@ -4,6 +4,7 @@ validation of the grid, and the `jaxsac sweep` command."""
 import csv
 import re
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -157,6 +158,12 @@ def test_sweep_command(tmp_path, capsys):
     assert (out / "summary.csv").read_text() == summary
     assert len((out / "metrics.jsonl").read_text().splitlines()) == 4 * 8
     capsys.readouterr()
+    # With no checkpoint left, a resume says that it starts again; the run is the same.
+    shutil.rmtree(out / "checkpoints")
+    assert sweep.main(argv + ["--grid", "lr=1e-3,3e-4", "tau=0.005,0.01", "--resume"]) == 0
+    assert f"warning: {out} holds no checkpoint; the sweep starts again from env step 0\n" in capsys.readouterr().err
+    assert (out / "summary.csv").read_text() == summary
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 4 * 8
     # A different sweep cannot resume this directory.
     assert sweep.main(argv + ["--grid", "lr=1e-3,1e-4", "--resume"]) == 2
     assert ("give the flags of the sweep it continues; these differ: population (saved 8, given 4); the members"
@@ -243,8 +250,6 @@ def test_a_finished_sweep_extended_with_more_steps_equals_the_longer_sweep(tmp_p
 
 
 def test_sweep_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(tmp_path, capsys, whole_sweep):
-    import shutil
-
     base = TrainConfig(num_seeds=2, seed=3, **TINY)
     full, grid = whole_sweep[0], {"lr": LRS}
     run = tmp_path / "run"
