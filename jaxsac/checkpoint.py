@@ -186,6 +186,17 @@ def empty_buffer(template: ReplayBuffer) -> ReplayBuffer:
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
 
 
+def with_capacity(buffer: ReplayBuffer, capacity: int) -> ReplayBuffer:
+    """The abstract `buffer` (seed axis first) with `capacity` slots per agent: the shapes a
+    checkpoint written at that capacity holds (see `grow_buffer`)."""
+
+    def resized(x):
+        shape = (x.shape[0], capacity, *x.shape[2:])
+        return jax.ShapeDtypeStruct(shape, x.dtype, sharding=getattr(x, "sharding", None))
+
+    return buffer.replace(capacity=capacity, data=jax.tree.map(resized, buffer.data))
+
+
 def grow_buffer(buffer: ReplayBuffer, capacity: int, sharding=None) -> ReplayBuffer:
     """The same transitions (seed axis first) in a larger ring, laid out so that slots
     `[0, size)` hold them oldest first, as a buffer of that capacity would have written them.
@@ -321,19 +332,15 @@ class Checkpointer:
         buffer_tree = tree.pop("buffer")
         want_buffer = with_buffer and meta["has_buffer"]
         items = {"state": ocp.args.StandardRestore(_restore_target(tree))}
-        saved_capacity = int(meta["buffer_capacity"])
+        saved_buffer = with_capacity(template.buffer, int(meta["buffer_capacity"]))
         if want_buffer:
-            def resized(x):
-                return jax.ShapeDtypeStruct((x.shape[0], saved_capacity, *x.shape[2:]), x.dtype)
-            buffer_tree = {**buffer_tree, "data": jax.tree.map(resized, buffer_tree["data"])}
-            items["buffer"] = ocp.args.StandardRestore(_restore_target(buffer_tree))
+            items["buffer"] = ocp.args.StandardRestore(_restore_target(to_tree(saved_buffer)))
         restored = orbax_restore(f"{where} cannot be restored", self._manager.restore, step,
                                  args=ocp.args.Composite(**items))
         tree = dict(restored.state)
-        tree["buffer"] = restored.buffer if want_buffer else to_tree(template.buffer)
+        tree["buffer"] = restored.buffer if want_buffer else buffer_tree
         try:
-            skeleton = template.replace(buffer=template.buffer.replace(capacity=saved_capacity)) if want_buffer else template
-            state = from_tree(tree, skeleton)
+            state = from_tree(tree, template.replace(buffer=saved_buffer) if want_buffer else template)
         except (KeyError, TypeError, ValueError) as error:
             raise CheckpointError(f"{where} does not match this run's config ({_one_line(error)})") from None
         if want_buffer:

@@ -506,18 +506,30 @@ def abstract_state(like, sharding: Optional[jax.sharding.Sharding] = None):
 def restore_state(path: str, like, sharding: Optional[jax.sharding.Sharding] = None):
     """Read a `save_state` checkpoint onto the shardings of `like` (a state of the same structure,
     real or abstract: `jax.eval_shape` output with shardings, or `abstract_state(...)`).
-    Returns (state, metadata)."""
+    `like` may also be a function of the checkpoint's metadata that returns that state (for
+    checkpoints whose shapes differ, such as the buffer of a run written before it was
+    extended); a ValueError from it marks the checkpoint damaged. Returns (state, metadata)."""
     import orbax.checkpoint as ocp
 
-    target = abstract_state(like, sharding)
-    flat, paths, _, treedef = _flatten(target)
-    for name, leaf in flat.items():
-        if getattr(leaf, "sharding", None) is None:
-            raise ValueError(f"restore_state needs a sharding for every leaf; {paths[int(name)]} has none")
-    from jaxsac.checkpoint import orbax_restore
+    from jaxsac.checkpoint import DamagedCheckpoint, orbax_restore
 
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        layout = _read_layout(ckptr, path)
+        if not os.path.isdir(path):
+            raise DamagedCheckpoint(f"checkpoint {path} is not a directory")
+        layout = orbax_restore(f"checkpoint {path} cannot be read", ckptr.restore, os.path.abspath(path),
+                               args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
+        if not (isinstance(layout, dict) and isinstance(layout.get("paths"), list)
+                and isinstance(layout.get("key_impls"), dict) and isinstance(layout.get("metadata"), dict)):
+            raise DamagedCheckpoint(f"checkpoint {path} has no valid layout")
+        if callable(like):
+            try:
+                like = like(layout["metadata"])
+            except ValueError as bad:  # metadata that does not describe a state of this run
+                raise DamagedCheckpoint(f"checkpoint {path} {bad}") from None
+        flat, paths, _, treedef = _flatten(abstract_state(like, sharding))
+        for name, leaf in flat.items():
+            if getattr(leaf, "sharding", None) is None:
+                raise ValueError(f"restore_state needs a sharding for every leaf; {paths[int(name)]} has none")
         if layout["paths"] != paths:
             raise ValueError(
                 f"checkpoint {path} holds a different state structure ({len(layout['paths'])} leaves, "
@@ -568,54 +580,17 @@ def all_processes(flag: bool) -> bool:
     return bool(np.all(multihost_utils.process_allgather(np.asarray(int(bool(flag)), np.int32))))
 
 
-def read_metadata(path: str) -> dict:
-    """The `metadata` that `save_state` wrote with the checkpoint `path`, without its arrays."""
-    import orbax.checkpoint as ocp
-
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        return _read_layout(ckptr, path)["metadata"]
-
-
-def _layout_args():
-    import orbax.checkpoint as ocp
-
-    return ocp.args.Composite(layout=ocp.args.JsonRestore())
-
-
-def _read_layout(ckptr, path: str) -> dict:
-    """The layout record of the checkpoint `path`, checked; `DamagedCheckpoint` if unreadable."""
-    from jaxsac.checkpoint import DamagedCheckpoint, orbax_restore
-
-    if not os.path.isdir(path):
-        raise DamagedCheckpoint(f"checkpoint {path} is not a directory")
-    layout = orbax_restore(f"checkpoint {path} cannot be read", ckptr.restore, os.path.abspath(path),
-                           args=_layout_args())["layout"]
-    if not (isinstance(layout, dict) and isinstance(layout.get("paths"), list)
-            and isinstance(layout.get("key_impls"), dict) and isinstance(layout.get("metadata"), dict)):
-        raise DamagedCheckpoint(f"checkpoint {path} has no valid layout")
-    return layout
-
-
 def restore_latest_good(directory: str, like, sharding: Optional[jax.sharding.Sharding] = None):
     """`restore_state` of the newest checkpoint under `directory` that every process can read:
     a damaged one (files that cannot be read back) gives way to the next older one, by the
-    agreement of all processes. `like` may also be a function of a checkpoint's metadata that
-    returns the state to restore it onto (for checkpoints whose shapes differ, such as the
-    buffer of a run written before it was extended); a ValueError from it marks that
-    checkpoint damaged. Returns (state, metadata, skipped) with
-    `skipped` the newer damaged (path, error). Raises `jaxsac.checkpoint.DamagedCheckpoint`
-    when every checkpoint is damaged."""
+    agreement of all processes (`like` as for `restore_state`). Returns (state, metadata,
+    skipped) with `skipped` the newer damaged (path, error). Raises
+    `jaxsac.checkpoint.DamagedCheckpoint` when every checkpoint is damaged."""
     from jaxsac.checkpoint import DamagedCheckpoint, restore_newest
 
     def agreed(path):
         try:
-            target = like
-            if callable(like):
-                try:
-                    target = like(read_metadata(path))
-                except ValueError as bad:  # metadata that does not describe a state of this run
-                    raise DamagedCheckpoint(f"checkpoint {path} {bad}") from None
-            restored, error = restore_state(path, target, sharding), None
+            restored, error = restore_state(path, like, sharding), None
         except DamagedCheckpoint as damaged:
             restored, error = None, damaged
         if not all_processes(error is None):

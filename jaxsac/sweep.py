@@ -623,15 +623,12 @@ def _saved_total_steps(stored: dict, base: TrainConfig) -> int:
 def _with_buffer_capacity(like, capacity):
     """The abstract population state `like` with `capacity` replay slots per agent (a saved
     checkpoint's, which can only be smaller: a resume may only add steps)."""
-    buffer = like.buffer
-    if not (isinstance(capacity, int) and not isinstance(capacity, bool) and 0 < capacity <= buffer.capacity):
-        raise ValueError(f"has no valid buffer_capacity in its metadata (got {capacity!r}, at most {buffer.capacity})")
+    from jaxsac.checkpoint import with_capacity
 
-    def resized(x):
-        shape = (x.shape[0], capacity, *x.shape[2:])
-        return jax.ShapeDtypeStruct(shape, x.dtype, sharding=getattr(x, "sharding", None))
-
-    return like.replace(buffer=buffer.replace(capacity=capacity, data=jax.tree.map(resized, buffer.data)))
+    most = like.buffer.capacity
+    if not (isinstance(capacity, int) and not isinstance(capacity, bool) and 0 < capacity <= most):
+        raise ValueError(f"has no valid buffer_capacity in its metadata (got {capacity!r}, at most {most})")
+    return like.replace(buffer=with_capacity(like.buffer, capacity))
 
 
 def _holds_files(out: str) -> bool:

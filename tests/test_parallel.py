@@ -165,7 +165,7 @@ def test_save_and_restore_a_state_with_typed_keys(tmp_path):
     assert meta == {"env_steps": 7} and [error for _, error in skipped] == [
         f"checkpoint {tmp_path}/step_9 is not a directory",
         f"checkpoint {tmp_path}/step_8 is not step 7 (metadata {{'env_steps': 8}})"]
-    assert parallel.read_metadata(str(tmp_path / "step_8")) == {"env_steps": 8}
+    assert parallel.restore_state(str(tmp_path / "step_8"), like_at(meta), one)[1] == {"env_steps": 8}
 
 
 # ------------------------------------------------------------------------------------------
