@@ -299,6 +299,7 @@ def test_ctrl_c_ends_a_sweep_after_its_chunk_with_a_checkpoint_and_resume_finish
         return plain(*args, callback=report, **kwargs)
 
     monkeypatch.setattr(sweep, "sweep", interrupted_in_chunk_1)
+    handler = signal.getsignal(signal.SIGINT)  # SIG_IGN where the suite runs as a background job
     assert sweep.main([*flags, "--out", str(run)]) == 0
     err = capsys.readouterr().err
     assert "interrupted: finishing the current chunk and saving a checkpoint" in err
@@ -306,7 +307,7 @@ def test_ctrl_c_ends_a_sweep_after_its_chunk_with_a_checkpoint_and_resume_finish
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step_200"]
     assert not (run / "summary.md").exists()
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 2 * 8
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is handler
 
     monkeypatch.undo()
     assert sweep.main([*flags, "--out", str(run), "--resume"]) == 0
