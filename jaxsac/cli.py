@@ -306,7 +306,8 @@ def _make_trainer(cfg: TrainConfig):
 
 def check_memory(trainer) -> int:
     """Refuse a run whose state (mostly the replay buffer) or evaluation cannot fit the device,
-    before anything is allocated. Returns the estimated state size in bytes."""
+    before anything is compiled or allocated: lower bounds, exact for the state
+    (`compile_within_memory` checks the programs). Returns the estimated state size in bytes."""
     import jax
 
     from jaxsac import memory
@@ -348,6 +349,35 @@ def check_eval_memory(trainer, limit: Optional[tuple[int, str]] = None, flag: st
     episodes = nbytes(jax.eval_shape(trainer.env.reset, jax.random.key(0))) * cfg.eval_episodes * cfg.num_seeds
     memory.require(episodes, f"evaluating {cfg.eval_episodes:,} episodes at once x {cfg.num_seeds} "
                    f"seed{'s' if cfg.num_seeds > 1 else ''} needs at least {{needed}}", f"lower {flag}", limit)
+
+
+def compile_within_memory(trainer, state=None, parallel: bool = False) -> None:
+    """Compile the run's programs (`Trainer.precompile`: the run then finds them compiled) and
+    refuse, in one line, a run that one of them cannot fit: while the chunk or the evaluation
+    runs, the device holds the run's state and what XLA allocates for that program beside its
+    arguments. `check_memory` gave the lower bounds before, without compiling. `state`: a
+    resumed run's restored state, already on the device (None: the run creates it)."""
+    from jaxsac import memory
+    from jaxsac.checkpoint import abstract_state, nbytes
+
+    cfg = trainer.config
+    compiled = trainer.precompile(state, parallel=parallel)
+    state_bytes = nbytes(abstract_state(trainer))
+    needs = {}
+    for name, (program, _) in compiled.items():
+        extra = memory.beyond_arguments(program)
+        if extra is None:  # the backend reports no memory analysis: the lower bounds stand
+            return
+        needs[name] = extra + (0 if name == "init" else state_bytes)  # init's output is the state
+    name = max(needs, key=needs.get)
+    seeds = f"{cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}"
+    if name == "eval":
+        what = f"evaluating {cfg.eval_episodes:,} episodes at once x {seeds} needs {{needed}} with the run's state"
+        hint = "lower --eval-episodes"
+    else:
+        what = f"training {cfg.num_envs:,} envs x {seeds} needs {{needed}} with the run's state"
+        hint = "lower --buffer-size, --num-envs, --batch-size or --num-seeds"
+    memory.require(needs[name], what, hint, memory.available(held=0 if state is None else state_bytes))
 
 
 def _default_run_dir(cfg: TrainConfig) -> str:
@@ -471,6 +501,7 @@ def _train_command(argv: Sequence[str]) -> int:
             f"{run_dir} already exists and is not empty; continue it with --resume {run_dir} "
             "or choose another --out"
         )
+    compile_within_memory(trainer, parallel=args.parallel_compile)
     from jaxsac import runlog
 
     os.makedirs(run_dir, exist_ok=True)
@@ -488,7 +519,7 @@ def _train_command(argv: Sequence[str]) -> int:
         print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {trainer.total_steps:,} env steps "
               f"x {cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}; run directory {run_dir}",
               file=sys.stderr, flush=True)
-        return _run(cfg, trainer, run_dir, parallel_compile=args.parallel_compile)
+        return _run(cfg, trainer, run_dir)
 
 
 @contextlib.contextmanager
@@ -548,6 +579,8 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
             read_metrics(run_dir)  # truncate_metrics below reads it again, under the lock
         except ValueError as error:
             raise UsageError(f"cannot resume: {error}") from None
+    if step < trainer.total_steps:
+        compile_within_memory(trainer, state, parallel=args.parallel_compile)
     # Everything is checked (reading changed nothing): from here on the run directory changes,
     # under its lock. A damaged newer checkpoint is renamed, not deleted, so that the run can
     # save that step again.
@@ -566,11 +599,12 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
         note = "" if meta["has_buffer"] else " (its checkpoint has no replay buffer: it refills from here)"
         print(f"jaxsac: resuming {run_dir} at env step {step:,} of {trainer.total_steps:,}{note}",
               file=sys.stderr, flush=True)
-        return _run(cfg, trainer, run_dir, state=state, meta=meta, parallel_compile=args.parallel_compile)
+        return _run(cfg, trainer, run_dir, state=state, meta=meta)
 
 
-def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dict] = None,
-         parallel_compile: bool = False) -> int:
+def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dict] = None) -> int:
+    """Train (the programs are compiled already: `compile_within_memory`) with logging,
+    checkpoints and Ctrl-C handling."""
     import numpy as np
 
     from jaxsac.checkpoint import Checkpointer
@@ -618,7 +652,7 @@ def _run(cfg: TrainConfig, trainer, run_dir: str, state=None, meta: Optional[dic
     with stop_on_interrupt() as stop:
         try:
             result = train(cfg, trainer=trainer, state=state, state_callback=on_chunk,
-                           should_stop=lambda: stop.requested, precompile=parallel_compile)
+                           should_stop=lambda: stop.requested)
             step = int(np.asarray(result.state.env_steps).reshape(-1)[0])
             if track["saved"] != step:
                 checkpointer.save(result.state, {"wall_time": track["wall"]})
@@ -693,6 +727,8 @@ def _eval_command(argv: Sequence[str]) -> int:
     import jax
     import numpy as np
 
+    from jaxsac import memory
+
     args = parse_flags(EvalArgs, argv, prog="jaxsac eval")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be > 0, got {args.episodes}")
@@ -700,7 +736,13 @@ def _eval_command(argv: Sequence[str]) -> int:
     _check_out(out, [args.run_dir])
     cfg = load_run_config(args.run_dir).replace(eval_episodes=args.episodes)
     trainer, state, meta = _restore_for_inference(args.run_dir, args.step, cfg, flag="--episodes")
-    result = jax.device_get(jax.jit(jax.vmap(trainer.evaluate))(state))
+    evaluate = jax.jit(jax.vmap(trainer.evaluate)).lower(state).compile()
+    extra = memory.beyond_arguments(evaluate)  # the restored state is on the device already
+    if extra is not None:
+        seeds = f"{cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}"
+        memory.require(extra, f"evaluating {args.episodes:,} episodes at once x {seeds} needs {{needed}} "
+                       "beside the run's parameters", "lower --episodes")
+    result = jax.device_get(evaluate(state))
     means = np.asarray(result["eval_return_mean"], np.float64)
     stds = np.asarray(result["eval_return_std"], np.float64)
     report = {

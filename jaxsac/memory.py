@@ -17,9 +17,10 @@ def fmt_bytes(n: float) -> str:
     return f"{n:.1f} PB"
 
 
-def available() -> tuple[int, str]:
+def available(held: int = 0) -> tuple[int, str]:
     """(bytes free, what they are): the first device's free memory, or host RAM on backends
-    without memory statistics (the CPU)."""
+    without memory statistics (the CPU). `held`: bytes this process already holds on the device
+    that the caller counts in what it needs; they are free for it."""
     import jax
 
     device = jax.devices()[0]
@@ -28,7 +29,8 @@ def available() -> tuple[int, str]:
     except Exception:  # backends without memory statistics
         stats = None
     if stats and stats.get("bytes_limit"):
-        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"free {device.device_kind} memory"
+        in_use = max(int(stats.get("bytes_in_use", 0)) - held, 0)
+        return int(stats["bytes_limit"]) - in_use, f"free {device.device_kind} memory"
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "host RAM"
 
 
@@ -39,3 +41,16 @@ def require(needed: float, what: str, hint: str, limit: Optional[tuple[int, str]
     free, where = available() if limit is None else limit
     if needed > free:
         raise ConfigError(f"{what.format(needed=fmt_bytes(needed))}, more than the {fmt_bytes(free)} of {where}; {hint}")
+
+
+def beyond_arguments(compiled) -> Optional[int]:
+    """Bytes a compiled XLA program allocates besides its arguments while it runs: its
+    temporaries and the outputs that reuse no donated input, as its buffer assignment reports;
+    None where the backend reports none."""
+    try:
+        stats = compiled.memory_analysis()
+    except Exception:  # backends without memory analysis
+        return None
+    if stats is None:
+        return None
+    return int(stats.temp_size_in_bytes + stats.output_size_in_bytes - stats.alias_size_in_bytes)

@@ -280,6 +280,58 @@ def test_resume_with_a_conflicting_config_changes_nothing(trained, capsys, flags
     assert snapshot(trained) == before
 
 
+def _between_bounds_and_needs(trainer, episodes: int) -> tuple[int, dict]:
+    """(The run's state and its evaluation episodes' env states: the lower bound that
+    `check_memory` passes; name -> bytes each compiled program needs with the state, as
+    `jaxsac train` counts them.)"""
+    from jaxsac import memory
+    from jaxsac.checkpoint import abstract_state, nbytes
+
+    state = nbytes(abstract_state(trainer))
+    lower = state + nbytes(jax.eval_shape(trainer.env.reset, jax.random.key(0))) * episodes
+    needs = {name: memory.beyond_arguments(program) + (0 if name == "init" else state)
+             for name, (program, _) in trainer.precompile(parallel=False).items()}
+    return lower, needs
+
+
+def test_a_run_whose_programs_do_not_fit_is_refused_before_anything_is_written(trained, tmp_path, monkeypatch, capsys):
+    from jaxsac import memory
+    from jaxsac.checkpoint import nbytes
+    from jaxsac.cli import _make_trainer, load_run_config
+
+    def limit_to(nbytes):
+        monkeypatch.setattr(memory, "available", lambda held=0: (int(nbytes), "test memory"))
+
+    # A new run: 20,000 evaluation episodes need several times their env states.
+    flags = [*TINY, "--total-steps", "300", "--eval-episodes", "20000"]
+    lower, needs = _between_bounds_and_needs(_make_trainer(_parse_train(flags)[0]), 20_000)
+    assert needs["eval"] == max(needs.values()) and needs["eval"] > lower + 1_000_000
+    limit_to((lower + needs["eval"]) / 2)
+    _fails(capsys, ["train", *flags, "--out", str(tmp_path / "new")],
+           r"evaluating 20,000 episodes at once x 1 seed needs .* MB with the run's state, more than the .* MB of "
+           r"test memory; lower --eval-episodes")
+    assert not (tmp_path / "new").exists()
+
+    # A resumed run: the training chunk needs more than the state, and the run stays as it was.
+    run = shutil.copytree(trained, tmp_path / "run")
+    before = snapshot(run)
+    lower, needs = _between_bounds_and_needs(_make_trainer(load_run_config(run).replace(total_steps=600)), 2)
+    assert needs["chunk"] == max(needs.values()) and needs["chunk"] > lower
+    limit_to((lower + needs["chunk"]) / 2)
+    _fails(capsys, ["train", "--resume", str(run), "--total-steps", "600"],
+           r"training \d+ envs x 1 seed needs .* KB with the run's state, more than the .* KB of test memory; "
+           r"lower --buffer-size, --num-envs, --batch-size or --num-seeds")
+    assert snapshot(run) == before
+
+    # The eval command: its evaluation beside the restored parameters.
+    env = _make_trainer(load_run_config(run)).env
+    limit_to(2 * nbytes(jax.eval_shape(env.reset, jax.random.key(0))) * 20_000)  # twice the env states
+    _fails(capsys, ["eval", str(run), "--episodes", "20000"],
+           r"evaluating 20,000 episodes at once x 1 seed needs .* MB beside the run's parameters, more than the "
+           r".* MB of test memory; lower --episodes")
+    assert snapshot(run) == before
+
+
 def test_resume_from_a_missing_or_damaged_run_is_a_one_line_error(trained, tmp_path, capsys):
     _fails(capsys, ["train", "--resume", str(tmp_path / "nowhere")], r"run directory .*nowhere does not exist")
 
