@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _runs import TINY, assert_trees_bitwise_equal, cli_env, restore_tree, run_cli
+from _runs import TINY, assert_trees_bitwise_equal, restore_tree
 from jaxsac import envs, parallel
+from jaxsac.cli import main
 from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.train import make_train, train
 
@@ -79,16 +80,12 @@ def test_each_env_restarts_once_per_chunk_from_a_new_state_and_repeats_are_count
 
 
 def test_resuming_a_pooled_run_equals_running_it_longer(tmp_path):
-    env = cli_env(tmp_path / "jax-cache")
+    # In one process (the programs compile once); test_checkpoint resumes across processes.
     flags = [*TINY, "--pooled-resets", "--checkpoint-every", "300"]
-    whole = tmp_path / "whole"
-    done = run_cli(["train", *flags, "--total-steps", "600", "--out", whole], env, tmp_path)
-    assert done.returncode == 0, done.stderr
-    short = tmp_path / "short"
-    done = run_cli(["train", *flags, "--total-steps", "300", "--buffer-size", "600", "--out", short], env, tmp_path)
-    assert done.returncode == 0, done.stderr
-    done = run_cli(["train", "--resume", short, "--total-steps", "600"], env, tmp_path)
-    assert done.returncode == 0, done.stderr
+    whole, short = tmp_path / "whole", tmp_path / "short"
+    assert main(["train", *flags, "--total-steps", "600", "--out", str(whole)]) == 0
+    assert main(["train", *flags, "--total-steps", "300", "--buffer-size", "600", "--out", str(short)]) == 0
+    assert main(["train", "--resume", str(short), "--total-steps", "600"]) == 0
     assert json.loads((short / "config.json").read_text())["pooled_resets"] is True
     a, b = restore_tree(whole)[0], restore_tree(short)[0]
     assert "reset_pool" in a
