@@ -552,6 +552,9 @@ def sweep(
                 print(f"jaxsac: warning: {out} holds no checkpoint; the sweep starts again from env step 0",
                       file=sys.stderr, flush=True)
 
+        run_chunk, evaluate = pop.run_chunk, pop.evaluate
+        if (restored_step or 0) < trainer.total_steps:
+            run_chunk, evaluate = _compile_within_memory(pop, like, mesh, size, base, restored=state is not None)
         if out and primary:
             os.makedirs(out, exist_ok=True)
             _write_json(os.path.join(out, CONFIG_FILE), record)
@@ -568,7 +571,7 @@ def sweep(
         done = int(parallel.to_host(state.env_steps)[0])
         last_ckpt = done // checkpoint_every if checkpoint_every else 0
         chunk, stopped = len(history), False
-        for state, row in run_chunks(state, pop.run_chunk, pop.evaluate, done=done, total_steps=trainer.total_steps,
+        for state, row in run_chunks(state, run_chunk, evaluate, done=done, total_steps=trainer.total_steps,
                                      eval_every=base.eval_every,
                                      to_row=lambda tree: {k: shape(v) for k, v in parallel.to_host(tree).items()}):
             done = int(row["env_steps"].reshape(-1)[0])
@@ -613,6 +616,34 @@ def _check_memory(like, mesh, size: int) -> None:
     memory.require(nbytes(like) / mesh.size,
                    f"the population's state ({size} agents over {mesh.size} device{'s' if mesh.size > 1 else ''}) "
                    "needs {needed} per device", "lower --buffer-size, --total-steps, --num-seeds or the number of members")
+
+
+def _compile_within_memory(pop, like, mesh, size: int, base: TrainConfig, restored: bool):
+    """The population's chunk and evaluation, compiled; refused in one line when one of them
+    does not fit a device beside the population's state (already there when `restored`), as
+    XLA's buffer assignment counts it. Called before the sweep writes anything."""
+    from jaxsac import memory
+    from jaxsac.checkpoint import nbytes
+
+    compiled = {"chunk": pop.run_chunk.lower(like).compile(), "eval": pop.evaluate.lower(like).compile()}
+    state = nbytes(like) // mesh.size
+    needs = {}
+    for name, program in compiled.items():
+        extra = memory.beyond_arguments(program)
+        if extra is None:  # the backend reports no memory analysis: the lower bound stands
+            return compiled["chunk"], compiled["eval"]
+        needs[name] = state + extra
+    name = max(needs, key=needs.get)
+    agents = f"{size} agents over {mesh.size} device{'s' if mesh.size > 1 else ''}"
+    if name == "eval":
+        what = f"evaluating {base.eval_episodes:,} episodes at once x {agents} needs {{needed}} per device"
+        hint = "lower --eval-episodes"
+    else:
+        what = f"a chunk of {agents} needs {{needed}} per device"
+        hint = "lower --num-envs, --batch-size, --buffer-size, --num-seeds or the number of members"
+    memory.require(needs[name], what + " with the population's state", hint,
+                   memory.available(held=state if restored else 0))
+    return compiled["chunk"], compiled["eval"]
 
 
 def _saved_total_steps(stored: dict, base: TrainConfig) -> int:

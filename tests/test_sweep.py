@@ -2,8 +2,8 @@
 validation of the grid, and the `jaxsac sweep` command."""
 
 import csv
-import re
 import json
+import re
 import shutil
 
 import jax
@@ -210,6 +210,25 @@ def test_sweep_command(tmp_path, capsys):
         assert message in err and err.count("\n") == 1, err
     assert sweep.expand_members(TrainConfig(**TINY), members=sweep.parse_members(str(members_file)))[1] == {
         "gamma": 0.95, "alpha": 0.5}
+
+
+def test_a_sweep_whose_evaluation_does_not_fit_is_refused_before_it_writes(tmp_path, monkeypatch, capsys):
+    from jaxsac import memory
+
+    # 4 agents' state is about 0.3 MB, so it passes the state's check; their 20,000 evaluation
+    # episodes each are the compiled evaluation's several MB.
+    monkeypatch.setattr(memory, "available", lambda held=0: (2_000_000, "test memory"))
+    out = tmp_path / "run"
+    argv = ["--algo", "v2", "--hidden-sizes", "16", "16", "--total-steps", "200", "--log-every", "100",
+            "--eval-episodes", "20000", "--learning-starts", "100", "--batch-size", "32", "--episode-length", "50",
+            "--num-seeds", "2", "--grid", "lr=1e-3,3e-4", "--out", str(out)]
+    assert sweep.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(
+        "jaxsac: error: evaluating 20,000 episodes at once x 4 agents over 1 device needs "), err
+    assert re.search(r"needs [\d.]+ MB per device with the population's state, more than the 2\.0 MB of test "
+                     r"memory; lower --eval-episodes$", err.strip()), err
+    assert [p.name for p in out.iterdir()] == [".lock"]  # no config, members or metrics
 
 
 def _snapshot(root):
