@@ -361,15 +361,13 @@ def compile_within_memory(trainer, state=None, parallel: bool = False) -> None:
     from jaxsac.checkpoint import abstract_state, nbytes
 
     cfg = trainer.config
-    compiled = trainer.precompile(state, parallel=parallel)
+    programs = {name: program for name, (program, _) in trainer.precompile(state, parallel=parallel).items()}
     state_bytes = nbytes(abstract_state(trainer))
-    needs = {}
-    for name, (program, _) in compiled.items():
-        extra = memory.beyond_arguments(program)
-        if extra is None:  # the backend reports no memory analysis: the lower bounds stand
-            return
-        needs[name] = extra + (0 if name == "init" else state_bytes)  # init's output is the state
-    name = max(needs, key=needs.get)
+    # init's output is the state; the other programs run beside it.
+    largest = memory.largest_need(programs, {name: 0 if name == "init" else state_bytes for name in programs})
+    if largest is None:  # the backend reports no memory analysis: the lower bounds stand
+        return
+    name, need = largest
     seeds = f"{cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}"
     if name == "eval":
         what = f"evaluating {cfg.eval_episodes:,} episodes at once x {seeds} needs {{needed}} with the run's state"
@@ -377,7 +375,7 @@ def compile_within_memory(trainer, state=None, parallel: bool = False) -> None:
     else:
         what = f"training {cfg.num_envs:,} envs x {seeds} needs {{needed}} with the run's state"
         hint = "lower --buffer-size, --num-envs, --batch-size or --num-seeds"
-    memory.require(needs[name], what, hint, memory.available(held=0 if state is None else state_bytes))
+    memory.require(need, what, hint, memory.available(held=0 if state is None else state_bytes))
 
 
 def _default_run_dir(cfg: TrainConfig) -> str:

@@ -54,3 +54,17 @@ def beyond_arguments(compiled) -> Optional[int]:
     if stats is None:
         return None
     return int(stats.temp_size_in_bytes + stats.output_size_in_bytes - stats.alias_size_in_bytes)
+
+
+def largest_need(programs: dict, resident: dict) -> Optional[tuple[str, int]]:
+    """(name, bytes) of the compiled program in `programs` (name -> program) that needs the most
+    memory while it runs: `beyond_arguments` plus `resident[name]`, the bytes the device holds
+    meanwhile (a run's state). None where the backend reports no memory analysis."""
+    needs = {}
+    for name, program in programs.items():
+        extra = beyond_arguments(program)
+        if extra is None:
+            return None
+        needs[name] = extra + resident[name]
+    name = max(needs, key=needs.get)
+    return name, needs[name]

@@ -627,13 +627,10 @@ def _compile_within_memory(pop, like, mesh, size: int, base: TrainConfig, restor
 
     compiled = {"chunk": pop.run_chunk.lower(like).compile(), "eval": pop.evaluate.lower(like).compile()}
     state = nbytes(like) // mesh.size
-    needs = {}
-    for name, program in compiled.items():
-        extra = memory.beyond_arguments(program)
-        if extra is None:  # the backend reports no memory analysis: the lower bound stands
-            return compiled["chunk"], compiled["eval"]
-        needs[name] = state + extra
-    name = max(needs, key=needs.get)
+    largest = memory.largest_need(compiled, {name: state for name in compiled})
+    if largest is None:  # the backend reports no memory analysis: the lower bound stands
+        return compiled["chunk"], compiled["eval"]
+    name, need = largest
     agents = f"{size} agents over {mesh.size} device{'s' if mesh.size > 1 else ''}"
     if name == "eval":
         what = f"evaluating {base.eval_episodes:,} episodes at once x {agents} needs {{needed}} per device"
@@ -641,7 +638,7 @@ def _compile_within_memory(pop, like, mesh, size: int, base: TrainConfig, restor
     else:
         what = f"a chunk of {agents} needs {{needed}} per device"
         hint = "lower --num-envs, --batch-size, --buffer-size, --num-seeds or the number of members"
-    memory.require(needs[name], what + " with the population's state", hint,
+    memory.require(need, what + " with the population's state", hint,
                    memory.available(held=state if restored else 0))
     return compiled["chunk"], compiled["eval"]
 
