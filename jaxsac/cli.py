@@ -361,7 +361,11 @@ def compile_within_memory(trainer, state=None, parallel: bool = False) -> None:
     from jaxsac.checkpoint import abstract_state, nbytes
 
     cfg = trainer.config
-    programs = {name: program for name, (program, _) in trainer.precompile(state, parallel=parallel).items()}
+    from jaxsac.runlog import compiling
+
+    with compiling(f"compiling SAC {cfg.algo} on {cfg.env}"):
+        compiled = trainer.precompile(state, parallel=parallel)
+    programs = {name: program for name, (program, _) in compiled.items()}
     state_bytes = nbytes(abstract_state(trainer))
     # init's output is the state; the other programs run beside it.
     largest = memory.largest_need(programs, {name: 0 if name == "init" else state_bytes for name in programs})

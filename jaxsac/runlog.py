@@ -203,6 +203,20 @@ def _format_return(value: Optional[float]) -> str:
     return "-" if value is None else f"{value:.1f}"
 
 
+def compiling(what: str, stream=None, show: bool = True):
+    """A context that shows a transient spinner with `what` on a terminal while it lasts (a
+    compile can take a minute before the first chunk's progress); nothing elsewhere, or when
+    not `show`."""
+    import contextlib
+
+    stream = stream or sys.stderr
+    if not (show and getattr(stream, "isatty", lambda: False)()):
+        return contextlib.nullcontext()
+    from rich.console import Console
+
+    return Console(file=stream).status(what)
+
+
 class Progress:
     """A rich progress bar (env steps, steps/s, ETA, latest eval return) on a terminal; plain
     lines at every evaluation otherwise (logs, pipes, tests)."""

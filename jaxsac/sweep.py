@@ -625,7 +625,10 @@ def _compile_within_memory(pop, like, mesh, size: int, base: TrainConfig, restor
     from jaxsac import memory
     from jaxsac.checkpoint import nbytes
 
-    compiled = {"chunk": pop.run_chunk.lower(like).compile(), "eval": pop.evaluate.lower(like).compile()}
+    from jaxsac.runlog import compiling
+
+    with compiling(f"compiling the sweep ({size} agents)", show=parallel.is_primary()):
+        compiled = {"chunk": pop.run_chunk.lower(like).compile(), "eval": pop.evaluate.lower(like).compile()}
     state = nbytes(like) // mesh.size
     largest = memory.largest_need(compiled, {name: state for name in compiled})
     if largest is None:  # the backend reports no memory analysis: the lower bound stands

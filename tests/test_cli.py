@@ -509,3 +509,22 @@ def test_plot_without_an_extension_writes_and_names_a_png(trained, tmp_path, cap
     assert main(["plot", str(trained), "--out", str(tmp_path / "curves")]) == 0
     assert capsys.readouterr().out.strip().endswith(f"written to {tmp_path / 'curves.png'}")
     assert (tmp_path / "curves.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_a_compile_shows_a_transient_spinner_only_on_a_terminal():
+    import io
+    import time
+
+    from jaxsac.runlog import compiling
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    shown, hidden, log = Terminal(), Terminal(), io.StringIO()
+    for stream, show in ((shown, True), (hidden, False), (log, True)):
+        with compiling("compiling the programs", stream=stream, show=show):
+            time.sleep(0.2)
+    assert "compiling the programs" in shown.getvalue()
+    assert shown.getvalue().endswith("\x1b[2K")  # the line is erased when the compile ends
+    assert hidden.getvalue() == log.getvalue() == ""
