@@ -351,22 +351,20 @@ def check_eval_memory(trainer, limit: Optional[tuple[int, str]] = None, flag: st
                    f"seed{'s' if cfg.num_seeds > 1 else ''} needs at least {{needed}}", f"lower {flag}", limit)
 
 
-def compile_within_memory(trainer, state=None, parallel: bool = False) -> None:
+def compile_within_memory(trainer, state_bytes: int, state=None, parallel: bool = False) -> None:
     """Compile the run's programs (`Trainer.precompile`: the run then finds them compiled) and
     refuse, in one line, a run that one of them cannot fit: while the chunk or the evaluation
     runs, the device holds the run's state and what XLA allocates for that program beside its
-    arguments. `check_memory` gave the lower bounds before, without compiling. `state`: a
-    resumed run's restored state, already on the device (None: the run creates it)."""
+    arguments. `state_bytes`: the state's size, from `check_memory`, which gave the lower
+    bounds before, without compiling. `state`: a resumed run's restored state, already on the
+    device (None: the run creates it)."""
     from jaxsac import memory
-    from jaxsac.checkpoint import abstract_state, nbytes
-
-    cfg = trainer.config
     from jaxsac.runlog import compiling
 
+    cfg = trainer.config
     with compiling(f"compiling SAC {cfg.algo} on {cfg.env}"):
         compiled = trainer.precompile(state, parallel=parallel)
     programs = {name: program for name, (program, _) in compiled.items()}
-    state_bytes = nbytes(abstract_state(trainer))
     # init's output is the state; the other programs run beside it.
     largest = memory.largest_need(programs, {name: 0 if name == "init" else state_bytes for name in programs})
     if largest is None:  # the backend reports no memory analysis: the lower bounds stand
@@ -496,14 +494,14 @@ def _train_command(argv: Sequence[str]) -> int:
     cfg, args = _parse_train(argv)
     _import_quietly()
     trainer = _make_trainer(cfg)
-    check_memory(trainer)
+    state_bytes = check_memory(trainer)
     run_dir = args.out or _default_run_dir(cfg)
     if os.path.exists(run_dir) and (not os.path.isdir(run_dir) or os.listdir(run_dir)):
         raise UsageError(
             f"{run_dir} already exists and is not empty; continue it with --resume {run_dir} "
             "or choose another --out"
         )
-    compile_within_memory(trainer, parallel=args.parallel_compile)
+    compile_within_memory(trainer, state_bytes, parallel=args.parallel_compile)
     from jaxsac import runlog
 
     os.makedirs(run_dir, exist_ok=True)
@@ -566,7 +564,7 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
         raise UsageError(f"--total-steps can only grow on resume (saved {saved.total_steps}, given {cfg.total_steps})")
     _import_quietly()
     trainer = _make_trainer(cfg)
-    check_memory(trainer)
+    state_bytes = check_memory(trainer)
     ckpt_dir = os.path.join(run_dir, CHECKPOINT_DIR)
     try:
         with Checkpointer(ckpt_dir, read_only=True) as reader:
@@ -582,7 +580,7 @@ def _resume_command(argv: Sequence[str], pre: argparse.Namespace) -> int:
         except ValueError as error:
             raise UsageError(f"cannot resume: {error}") from None
     if step < trainer.total_steps:
-        compile_within_memory(trainer, state, parallel=args.parallel_compile)
+        compile_within_memory(trainer, state_bytes, state, parallel=args.parallel_compile)
     # Everything is checked (reading changed nothing): from here on the run directory changes,
     # under its lock. A damaged newer checkpoint is renamed, not deleted, so that the run can
     # save that step again.
