@@ -18,9 +18,9 @@ def fmt_bytes(n: float) -> str:
 
 
 def available(held: int = 0) -> tuple[int, str]:
-    """(bytes free, what they are): the first device's free memory, or host RAM on backends
-    without memory statistics (the CPU). `held`: bytes this process already holds on the device
-    that the caller counts in what it needs; they are free for it."""
+    """(bytes free, what they are): the first device's free memory, or the host RAM available
+    on backends without memory statistics (the CPU). `held`: bytes this process already holds
+    on the device that the caller counts in what it needs; they are free for it."""
     import jax
 
     device = jax.devices()[0]
@@ -31,7 +31,24 @@ def available(held: int = 0) -> tuple[int, str]:
     if stats and stats.get("bytes_limit"):
         in_use = max(int(stats.get("bytes_in_use", 0)) - held, 0)
         return int(stats["bytes_limit"]) - in_use, f"free {device.device_kind} memory"
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "host RAM"
+    return host_available() + held, "available host RAM"
+
+
+def host_available(meminfo: str = "/proc/meminfo") -> int:
+    """Bytes of host RAM a new allocation can take without swapping: the kernel's MemAvailable
+    (free pages plus the caches it can drop), or all physical RAM where the system reports no
+    such figure."""
+    try:
+        with open(meminfo) as f:
+            for line in f:
+                name, _, value = line.partition(":")
+                if name == "MemAvailable":
+                    number, unit = value.split()[:2]
+                    if unit == "kB":
+                        return int(number) * 1024
+    except (OSError, ValueError):
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
 def require(needed: float, what: str, hint: str, limit: Optional[tuple[int, str]] = None) -> None:

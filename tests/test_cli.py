@@ -233,7 +233,7 @@ def _fails(capsys, argv, message) -> str:
         (["--batch-size", "512", "--buffer-size", "100"], r"batch_size \(512\) is larger than buffer_size \(100\)"),
         (["--buffer-size", str(10**12), "--total-steps", "2000000000", "--num-seeds", "64"],
          r"the replay buffer \(2,000,000,000 transitions x 64 seeds\) needs 4\.6 TB, more than the .* of "
-         r"(host RAM|free .* memory); lower --buffer-size"),
+         r"(available host RAM|free .* memory); lower --buffer-size"),
         (["--preset", "v1-paper", "--config", "x.json"], r"--preset and --config cannot be combined"),
         (["--seed", str(2**32 - 1), "--num-seeds", "2"], r"seed \+ num_seeds - 1 must be <= 2\*\*32 - 1, got seed 4294967295 with 2 seeds"),
         (["--episode-length", str(3 * 10**9)], r"episode_length must be <= 2\*\*31 - 1"),
@@ -278,6 +278,23 @@ def test_resume_with_a_conflicting_config_changes_nothing(trained, capsys, flags
     before = snapshot(trained)
     _fails(capsys, ["train", "--resume", str(trained), *flags], message)
     assert snapshot(trained) == before
+
+
+def test_on_the_cpu_the_memory_check_counts_the_host_ram_still_available(tmp_path):
+    from jaxsac import memory
+
+    meminfo = tmp_path / "meminfo"
+    meminfo.write_text("MemTotal:       24000000 kB\nMemFree:          100000 kB\nMemAvailable:    3000000 kB\n")
+    assert memory.host_available(str(meminfo)) == 3_000_000 * 1024
+    # Without the kernel's figure, all physical RAM: the check then errs on the side of running.
+    meminfo.write_text("MemTotal:       24000000 kB\n")
+    physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    assert memory.host_available(str(meminfo)) == physical
+    assert memory.host_available(str(tmp_path / "absent")) == physical
+    # The CPU backend reports no memory statistics: bytes already held count as free for their owner.
+    free, where = memory.available()
+    assert where == "available host RAM" and 0 < free <= physical
+    assert memory.available(held=5 * 10**9)[0] - free == pytest.approx(5 * 10**9, abs=10**8)
 
 
 def _between_bounds_and_needs(trainer, episodes: int) -> tuple[int, dict]:
