@@ -580,6 +580,38 @@ def all_processes(flag: bool) -> bool:
     return bool(np.all(multihost_utils.process_allgather(np.asarray(int(bool(flag)), np.int32))))
 
 
+_MESSAGE_BYTES = 2048
+
+
+def agree(check: Callable[[], Any]) -> Any:
+    """`check()` in every process, refused by all of them alike: when it raises `ConfigError`
+    in any process, every process raises one, with its own message where its check refused and
+    otherwise the first refusing process's, named. A check that can refuse in one process and
+    not another (each measures its own devices' memory) would otherwise leave the others
+    waiting in the next collective for good. Returns `check()`'s value. A collective in a
+    multi-process run, so every process must call it."""
+    try:
+        value, error = check(), None
+    except ConfigError as refused:
+        value, error = None, refused
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        mine = np.zeros(_MESSAGE_BYTES, np.uint8)
+        if error is not None:
+            text = (str(error) or "refused").encode()[:_MESSAGE_BYTES]
+            mine[:len(text)] = np.frombuffer(text, np.uint8)
+        every = np.asarray(multihost_utils.process_allgather(mine)).reshape(jax.process_count(), -1)
+        if error is None:
+            for process, row in enumerate(every):
+                if row.any():
+                    text = bytes(row).rstrip(b"\0").decode("utf-8", errors="ignore")
+                    raise ConfigError(f"process {process} refused: {text}")
+    if error is not None:
+        raise error
+    return value
+
+
 def restore_latest_good(directory: str, like, sharding: Optional[jax.sharding.Sharding] = None):
     """`restore_state` of the newest checkpoint under `directory` that every process can read:
     a damaged one (files that cannot be read back) gives way to the next older one, by the

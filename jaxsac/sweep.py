@@ -474,7 +474,7 @@ def sweep(
     num_members, num_seeds = len(expanded), base.num_seeds
     size = parallel.padded_size(num_members * num_seeds, mesh, parallel.POP_AXIS)
     like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
-    _check_memory(like, mesh, size)
+    parallel.agree(lambda: _check_memory(like, mesh, size))
     if checkpoint_every is None:
         checkpoint_every = getattr(base, "checkpoint_every", 0) if out else 0
     if keep_checkpoints is None:
@@ -554,7 +554,8 @@ def sweep(
 
         run_chunk, evaluate = pop.run_chunk, pop.evaluate
         if (restored_step or 0) < trainer.total_steps:
-            run_chunk, evaluate = _compile_within_memory(pop, like, mesh, size, base, restored=state is not None)
+            run_chunk, evaluate = parallel.agree(
+                lambda: _compile_within_memory(pop, like, mesh, size, base, restored=state is not None))
         if out and primary:
             os.makedirs(out, exist_ok=True)
             _write_json(os.path.join(out, CONFIG_FILE), record)

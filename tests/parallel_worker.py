@@ -232,6 +232,17 @@ def multihost(result_path: str, tmp: str, process_id: str, port: str) -> dict:
         out["damaged_resume"] = "resumed"
     except ConfigError as error:
         out["damaged_resume"] = str(error)
+    # A memory check that refuses in one process only (each measures its own devices): both
+    # processes refuse, and neither waits for the other in a collective.
+    from jaxsac import memory
+
+    if jax.process_index() == 1:
+        memory.available = lambda held=0: (1000, "test memory")
+    try:
+        sweep.sweep(multihost_base(), {"lr": LRS[:2]}, out=os.path.join(tmp, "refused"))
+        out["one_refuses"] = "ran"
+    except ConfigError as error:
+        out["one_refuses"] = str(error)
     return out
 
 

@@ -258,3 +258,8 @@ def test_two_processes_run_a_sharded_population(tmp_path):
         assert p["agree_all"] is True and p["agree_mixed"] is False
         assert re.match(r"cannot resume: checkpoint \S*step_300 cannot be (read|restored) \(", p["damaged_resume"]), p
     assert sorted(os.listdir(run / "checkpoints")) == ["step_300"]
+    # Process 1's memory check refused; process 0 refused with its message instead of waiting.
+    assert re.fullmatch(r"the population's state \(4 agents over 4 devices\) needs .* per device, more than the "
+                        r"1\.0 KB of test memory; lower --buffer-size, .*", p1["one_refuses"]), p1["one_refuses"]
+    assert p0["one_refuses"] == "process 1 refused: " + p1["one_refuses"]
+    assert not (tmp_path / "refused").exists()
