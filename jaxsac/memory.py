@@ -17,21 +17,30 @@ def fmt_bytes(n: float) -> str:
     return f"{n:.1f} PB"
 
 
-def available(held: int = 0) -> tuple[int, str]:
-    """(bytes free, what they are): the first device's free memory, or the host RAM available
-    on backends without memory statistics (the CPU). `held`: bytes this process already holds
-    on the device that the caller counts in what it needs; they are free for it."""
+def available(held: int = 0, devices=None) -> tuple[int, str]:
+    """(bytes free, what they are): the free memory of the fullest of `devices` (default: the
+    first device, where a single run lives), or the host RAM available on backends without
+    memory statistics (the CPU). `held`: bytes this process already holds on each device that
+    the caller counts in what it needs; they are free for it."""
     import jax
 
-    device = jax.devices()[0]
-    try:
-        stats = device.memory_stats()
-    except Exception:  # backends without memory statistics
-        stats = None
-    if stats and stats.get("bytes_limit"):
+    least = None
+    for device in devices if devices is not None else jax.devices()[:1]:
+        try:
+            stats = device.memory_stats()
+        except Exception:  # backends without memory statistics
+            stats = None
+        if not (stats and stats.get("bytes_limit")):
+            return host_available() + held, "available host RAM"
         in_use = max(int(stats.get("bytes_in_use", 0)) - held, 0)
-        return int(stats["bytes_limit"]) - in_use, f"free {device.device_kind} memory"
-    return host_available() + held, "available host RAM"
+        free = int(stats["bytes_limit"]) - in_use
+        if least is None or free < least[0]:
+            least = free, device
+    if least is None:
+        raise ValueError("available() needs at least one device")
+    free, device = least
+    many = devices is not None and len(devices) > 1
+    return free, f"free {device.device_kind} memory" + (f" on device {device.id}" if many else "")
 
 
 def host_available(meminfo: str = "/proc/meminfo") -> int:

@@ -237,7 +237,7 @@ def multihost(result_path: str, tmp: str, process_id: str, port: str) -> dict:
     from jaxsac import memory
 
     if jax.process_index() == 1:
-        memory.available = lambda held=0: (1000, "test memory")
+        memory.available = lambda held=0, devices=None: (1000, "test memory")
     try:
         sweep.sweep(multihost_base(), {"lr": LRS[:2]}, out=os.path.join(tmp, "refused"))
         out["one_refuses"] = "ran"

@@ -297,6 +297,28 @@ def test_on_the_cpu_the_memory_check_counts_the_host_ram_still_available(tmp_pat
     assert memory.available(held=5 * 10**9)[0] - free == pytest.approx(5 * 10**9, abs=10**8)
 
 
+def test_on_accelerators_the_memory_check_counts_the_fullest_device():
+    from jaxsac import memory
+
+    class Device:
+        device_kind = "Fake GPU"
+
+        def __init__(self, id, limit, in_use):
+            self.id, self.stats = id, {"bytes_limit": limit, "bytes_in_use": in_use}
+
+        def memory_stats(self):
+            return self.stats
+
+    devices = [Device(0, 80 * 10**9, 10**9), Device(1, 80 * 10**9, 30 * 10**9), Device(2, 80 * 10**9, 0)]
+    assert memory.available(devices=devices) == (50 * 10**9, "free Fake GPU memory on device 1")
+    # What this process already holds there counts as free for it, on each device.
+    assert memory.available(held=10**9, devices=devices)[0] == 51 * 10**9
+    assert memory.available(devices=devices[:1]) == (79 * 10**9, "free Fake GPU memory")
+    # One device without statistics: the host's figure stands (no device of the CPU backend reports any).
+    devices[2].stats = None
+    assert memory.available(devices=devices)[1] == "available host RAM"
+
+
 def _between_bounds_and_needs(trainer, episodes: int) -> tuple[int, dict]:
     """(The run's state and its evaluation episodes' env states: the lower bound that
     `check_memory` passes; name -> bytes each compiled program needs with the state, as
@@ -317,7 +339,7 @@ def test_a_run_whose_programs_do_not_fit_is_refused_before_anything_is_written(t
     from jaxsac.cli import _make_trainer, load_run_config
 
     def limit_to(nbytes):
-        monkeypatch.setattr(memory, "available", lambda held=0: (int(nbytes), "test memory"))
+        monkeypatch.setattr(memory, "available", lambda held=0, devices=None: (int(nbytes), "test memory"))
 
     # A new run: 20,000 evaluation episodes need several times their env states.
     flags = [*TINY, "--total-steps", "300", "--eval-episodes", "20000"]

@@ -217,7 +217,7 @@ def test_a_sweep_whose_evaluation_does_not_fit_is_refused_before_it_writes(tmp_p
 
     # 4 agents' state is about 0.3 MB, so it passes the state's check; their 20,000 evaluation
     # episodes each are the compiled evaluation's several MB.
-    monkeypatch.setattr(memory, "available", lambda held=0: (2_000_000, "test memory"))
+    monkeypatch.setattr(memory, "available", lambda held=0, devices=None: (2_000_000, "test memory"))
     out = tmp_path / "run"
     argv = ["--algo", "v2", "--hidden-sizes", "16", "16", "--total-steps", "200", "--log-every", "100",
             "--eval-episodes", "20000", "--learning-starts", "100", "--batch-size", "32", "--episode-length", "50",
