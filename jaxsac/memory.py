@@ -20,18 +20,23 @@ def fmt_bytes(n: float) -> str:
 def available(held: int = 0, devices=None) -> tuple[int, str]:
     """(bytes free, what they are): the free memory of the fullest of `devices` (default: the
     first device, where a single run lives), or the host RAM available on backends without
-    memory statistics (the CPU). `held`: bytes this process already holds on each device that
-    the caller counts in what it needs; they are free for it."""
+    memory statistics (the CPU; several such devices share it evenly). `held`: bytes this
+    process already holds on each device that the caller counts in what it needs; they are
+    free for it."""
     import jax
 
+    devices = list(devices) if devices is not None else jax.devices()[:1]
     least = None
-    for device in devices if devices is not None else jax.devices()[:1]:
+    for device in devices:
         try:
             stats = device.memory_stats()
         except Exception:  # backends without memory statistics
             stats = None
         if not (stats and stats.get("bytes_limit")):
-            return host_available() + held, "available host RAM"
+            # Devices without their own memory (the CPU's) share the host's: each gets its part.
+            share = len(devices) > 1
+            return (host_available() // len(devices) + held,
+                    "available host RAM" + (f" per device ({len(devices)} devices share it)" if share else ""))
         in_use = max(int(stats.get("bytes_in_use", 0)) - held, 0)
         free = int(stats["bytes_limit"]) - in_use
         if least is None or free < least[0]:
@@ -39,8 +44,7 @@ def available(held: int = 0, devices=None) -> tuple[int, str]:
     if least is None:
         raise ValueError("available() needs at least one device")
     free, device = least
-    many = devices is not None and len(devices) > 1
-    return free, f"free {device.device_kind} memory" + (f" on device {device.id}" if many else "")
+    return free, f"free {device.device_kind} memory" + (f" on device {device.id}" if len(devices) > 1 else "")
 
 
 def host_available(meminfo: str = "/proc/meminfo") -> int:

@@ -314,9 +314,12 @@ def test_on_accelerators_the_memory_check_counts_the_fullest_device():
     # What this process already holds there counts as free for it, on each device.
     assert memory.available(held=10**9, devices=devices)[0] == 51 * 10**9
     assert memory.available(devices=devices[:1]) == (79 * 10**9, "free Fake GPU memory")
-    # One device without statistics: the host's figure stands (no device of the CPU backend reports any).
-    devices[2].stats = None
-    assert memory.available(devices=devices)[1] == "available host RAM"
+    # Devices without statistics (the CPU's) share the host RAM available, a part each.
+    for device in devices:
+        device.stats = None
+    free, where = memory.available(held=10**6, devices=devices)
+    assert where == "available host RAM per device (3 devices share it)"
+    assert free - 10**6 == pytest.approx(memory.host_available() / 3, rel=0.05)
 
 
 def _between_bounds_and_needs(trainer, episodes: int) -> tuple[int, dict]:
