@@ -17,6 +17,15 @@ def fmt_bytes(n: float) -> str:
     return f"{n:.1f} PB"
 
 
+def _memory_stats(device) -> Optional[dict]:
+    """The device's memory statistics, or None on backends without them (the CPU)."""
+    try:
+        stats = device.memory_stats()
+    except Exception:  # backends without memory statistics
+        return None
+    return stats if stats and stats.get("bytes_limit") else None
+
+
 def available(held: int = 0, devices=None) -> tuple[int, str]:
     """(bytes free, what they are): the free memory of the fullest of `devices` (default: the
     first device, where a single run lives), or the host RAM available on backends without
@@ -26,25 +35,15 @@ def available(held: int = 0, devices=None) -> tuple[int, str]:
     import jax
 
     devices = list(devices) if devices is not None else jax.devices()[:1]
-    least = None
-    for device in devices:
-        try:
-            stats = device.memory_stats()
-        except Exception:  # backends without memory statistics
-            stats = None
-        if not (stats and stats.get("bytes_limit")):
-            # Devices without their own memory (the CPU's) share the host's: each gets its part.
-            share = len(devices) > 1
-            return (host_available() // len(devices) + held,
-                    "available host RAM" + (f" per device ({len(devices)} devices share it)" if share else ""))
-        in_use = max(int(stats.get("bytes_in_use", 0)) - held, 0)
-        free = int(stats["bytes_limit"]) - in_use
-        if least is None or free < least[0]:
-            least = free, device
-    if least is None:
+    if not devices:
         raise ValueError("available() needs at least one device")
-    free, device = least
-    return free, f"free {device.device_kind} memory" + (f" on device {device.id}" if len(devices) > 1 else "")
+    n = len(devices)
+    stats = [_memory_stats(device) for device in devices]
+    if not all(stats):  # devices without their own memory (the CPU's) share the host's
+        return host_available() // n + held, "available host RAM" + (f" per device ({n} devices share it)" if n > 1 else "")
+    free = [int(s["bytes_limit"]) - max(int(s.get("bytes_in_use", 0)) - held, 0) for s in stats]
+    i = min(range(n), key=free.__getitem__)
+    return free[i], f"free {devices[i].device_kind} memory" + (f" on device {devices[i].id}" if n > 1 else "")
 
 
 def host_available(meminfo: str = "/proc/meminfo") -> int:

@@ -631,7 +631,6 @@ def _compile_within_memory(pop, like, mesh, size: int, base: TrainConfig, restor
     XLA's buffer assignment counts it. Called before the sweep writes anything."""
     from jaxsac import memory
     from jaxsac.checkpoint import nbytes
-
     from jaxsac.runlog import compiling
 
     with compiling(f"compiling the sweep ({size} agents)", show=parallel.is_primary()):
