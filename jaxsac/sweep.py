@@ -474,6 +474,9 @@ def sweep(
     num_members, num_seeds = len(expanded), base.num_seeds
     size = parallel.padded_size(num_members * num_seeds, mesh, parallel.POP_AXIS)
     like = jax.eval_shape(pop.init, *population_inputs(base, expanded, trainer.env.action_size, size))
+    # eval_shape keeps no sharding; every leaf of the state is the population's. With it, the
+    # programs compiled on `like` take the real state's types (else jit would compile again).
+    like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=pop.sharding), like)
     parallel.agree(lambda: _check_memory(like, mesh, size))
     if checkpoint_every is None:
         checkpoint_every = getattr(base, "checkpoint_every", 0) if out else 0

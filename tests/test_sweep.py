@@ -3,6 +3,7 @@ validation of the grid, and the `jaxsac sweep` command."""
 
 import csv
 import json
+import logging
 import re
 import shutil
 
@@ -33,7 +34,22 @@ def _assert_same_agents(result, member, single, num_seeds):
                                    rtol=1e-5, atol=1e-3)
 
 
-def test_a_sweep_of_four_learning_rates_equals_each_member_run_alone(tmp_path):
+def _assert_nothing_left_to_compile(result, caplog):
+    """The sweep compiled its programs on its abstract state before anything ran: a jit call on
+    the real state must find them (same types, shardings included), not compile them again."""
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            caplog.clear()
+            result.population.evaluate(result.state)
+            result.population.run_chunk(result.state)  # donates the state: call it last
+            compiled = [r.getMessage() for r in caplog.records if "Finished XLA compilation" in r.getMessage()]
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    assert compiled == []
+
+
+def test_a_sweep_of_four_learning_rates_equals_each_member_run_alone(tmp_path, caplog):
     base = TrainConfig(num_seeds=2, seed=3, **TINY)
     result = sweep.sweep(base, grid={"lr": LRS}, out=str(tmp_path), checkpoint_every=0)
     assert result.members == [{"lr": lr} for lr in LRS] and result.padding == 0
@@ -70,6 +86,7 @@ def test_a_sweep_of_four_learning_rates_equals_each_member_run_alone(tmp_path):
     png = (tmp_path / "ranking.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     assert result.summary[0]["member"] == int(table[0]["member"])
+    _assert_nothing_left_to_compile(result, caplog)
 
 
 def test_every_traced_hyperparameter_is_applied_per_member():
@@ -250,7 +267,7 @@ def whole_sweep(tmp_path_factory):
     return sweep.sweep(base, grid={"lr": LRS}, out=str(run), checkpoint_every=100, keep_checkpoints=2), run
 
 
-def test_a_finished_sweep_extended_with_more_steps_equals_the_longer_sweep(tmp_path, whole_sweep):
+def test_a_finished_sweep_extended_with_more_steps_equals_the_longer_sweep(tmp_path, whole_sweep, caplog):
     full, _ = whole_sweep
     base, grid, run = TrainConfig(num_seeds=2, seed=3, **TINY), {"lr": LRS}, tmp_path / "run"
     # The 200-step sweep's buffers hold 200 slots; extending it to 400 steps grows them to 400.
@@ -266,6 +283,7 @@ def test_a_finished_sweep_extended_with_more_steps_equals_the_longer_sweep(tmp_p
     assert json.loads((run / "config.json").read_text())["config"]["total_steps"] == 400
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 4 * 8
     assert [r["member"] for r in extended.summary] == [r["member"] for r in full.summary]
+    _assert_nothing_left_to_compile(extended, caplog)  # the resumed state, grown to 400 slots
 
 
 def test_sweep_resume_passes_over_a_damaged_newest_checkpoint_and_keeps_it(tmp_path, capsys, whole_sweep):
