@@ -40,7 +40,8 @@ def available(held: int = 0, devices=None) -> tuple[int, str]:
     n = len(devices)
     stats = [_memory_stats(device) for device in devices]
     if not all(stats):  # devices without their own memory (the CPU's) share the host's
-        return host_available() // n + held, "available host RAM" + (f" per device ({n} devices share it)" if n > 1 else "")
+        shared = f" per device ({n} devices share it)" if n > 1 else ""
+        return host_available() // n + held, "available host RAM" + shared
     free = [int(s["bytes_limit"]) - max(int(s.get("bytes_in_use", 0)) - held, 0) for s in stats]
     i = min(range(n), key=free.__getitem__)
     return free[i], f"free {devices[i].device_kind} memory" + (f" on device {devices[i].id}" if n > 1 else "")

@@ -620,12 +620,7 @@ def _check_memory(like, mesh, size: int) -> None:
     memory.require(nbytes(like) / mesh.size,
                    f"the population's state ({size} agents over {mesh.size} device{'s' if mesh.size > 1 else ''}) "
                    "needs {needed} per device", "lower --buffer-size, --total-steps, --num-seeds or the number of members",
-                   memory.available(devices=_local_devices(mesh)))
-
-
-def _local_devices(mesh) -> list:
-    """The devices of `mesh` that this process holds its share of the population on."""
-    return [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+                   memory.available(devices=mesh.local_devices))
 
 
 def _compile_within_memory(pop, like, mesh, size: int, base: TrainConfig, restored: bool):
@@ -651,7 +646,7 @@ def _compile_within_memory(pop, like, mesh, size: int, base: TrainConfig, restor
         what = f"a chunk of {agents} needs {{needed}} per device"
         hint = "lower --num-envs, --batch-size, --buffer-size, --num-seeds or the number of members"
     memory.require(need, what + " with the population's state", hint,
-                   memory.available(held=state if restored else 0, devices=_local_devices(mesh)))
+                   memory.available(held=state if restored else 0, devices=mesh.local_devices))
     return compiled["chunk"], compiled["eval"]
 
 
