@@ -8,7 +8,6 @@ from typing import Literal, Optional
 
 from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS
 
-ALGOS = ("v1", "v2")
 FLOAT32_MAX = 3.4028234663852886e38
 UINT32_MAX = 2**32 - 1
 INT32_MAX = 2**31 - 1
@@ -28,7 +27,7 @@ def _positive(name: str, value, *, allow_zero: bool = False) -> None:
 class SACConfig:
     """Hyperparameters of the SAC update (both variants)."""
 
-    algo: Literal["v1", "v2"] = "v1"
+    algo: str = "v1"
     """SAC variant: v1 (soft V, twin Q, target V, fixed alpha) or v2 (twin Q, target Q, learned alpha)."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layer widths of every network."""
@@ -67,13 +66,6 @@ class SACConfig:
     """How the policy's std head becomes a std: clip (log-std = clamp(x); no gradient outside
     the bounds) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC; a gradient
     for every x)."""
-    flat_optimizer: bool = False
-    """Run each network's Adam step over one flat vector of its parameters (optax.flatten): the
-    same arithmetic (to float32 rounding) in fewer, larger optimizer kernels. On an H200 it
-    made one agent's updates 4-5% faster and 32 vmapped agents' 12-13% slower
-    (benchmarks/NOTES.md), so it is off by default. The optimizer state is then one vector
-    per network, so a run cannot switch it when resumed."""
-
     def __post_init__(self) -> None:
         validate_sac(self)
 
@@ -93,20 +85,6 @@ _SAC_NUMBERS = ("policy_lr", "q_lr", "v_lr", "alpha_lr", "gamma", "tau", "alpha"
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def unused_setting(cfg: SACConfig, name: str) -> Optional[str]:
-    """Why setting `name` could not change `cfg`'s training, or None."""
-    if name == "v_lr" and cfg.algo != "v1":
-        return "v_lr only trains the V network of algo v1"
-    if name in ("alpha_lr", "target_entropy", "target_entropy_per_action"):
-        if cfg.algo != "v2":
-            return f"{name} only affects algo v2 (v1 keeps alpha fixed)"
-        if not cfg.learn_alpha:
-            return f"{name} has no effect with learn_alpha off"
-    if name == "target_entropy_per_action" and cfg.target_entropy is not None:
-        return "target_entropy_per_action is overridden by target_entropy"
-    return None
 
 
 def validate_sac(cfg: SACConfig) -> None:
@@ -131,11 +109,12 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(f"hidden_sizes must be a sequence of integers, got {cfg.hidden_sizes!r}")
     if isinstance(cfg.num_critics, bool) or not isinstance(cfg.num_critics, int):
         raise ConfigError(f"num_critics must be an integer, got {cfg.num_critics!r}")
-    for name in ("learn_alpha", "flat_optimizer"):
-        if not isinstance(getattr(cfg, name), bool):
-            raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
-    if cfg.algo not in ALGOS:
-        raise ConfigError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(ALGOS)}")
+    if not isinstance(cfg.learn_alpha, bool):
+        raise ConfigError(f"learn_alpha must be true or false, got {cfg.learn_alpha!r}")
+    from jaxsac import agents  # the registry: a variant registered by the user is valid too
+
+    if cfg.algo not in agents.names():
+        raise ConfigError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(agents.names())}")
     if cfg.log_std_param not in LOG_STD_PARAMS:
         raise ConfigError(f"unknown log_std_param {cfg.log_std_param!r}; choose one of {', '.join(LOG_STD_PARAMS)}")
     if cfg.activation not in ACTIVATIONS:
@@ -184,18 +163,8 @@ class TrainConfig(SACConfig):
     """Env steps of uniform random actions before the policy acts and updates begin."""
     updates_per_iteration: int = 1
     """Gradient steps after each iteration (each step of all num_envs envs)."""
-    update_unroll: int = 1
-    """Updates per step of the compiled loop over an iteration's updates (lax.scan unroll;
-    results are the same, only the program's shape and speed change)."""
     normalize_obs: bool = False
     """Normalize observations by running mean and variance (the buffer keeps raw ones)."""
-    pooled_resets: bool = False
-    """Restart finished envs from initial states drawn before each chunk by a separate
-    program, instead of a reset computed inside the chunk, so the chunk compiles without the
-    env's reset (a third of halfcheetah's chunk compile). Each env gets one new initial state
-    per chunk: with episodes longer than a chunk every episode starts fresh, as without it;
-    an env that ends a second episode within one chunk restarts from that same state
-    (counted in the metric repeated_starts). Single and multi-seed runs only."""
     eval_every: int = 5_000
     """Deterministic evaluation every this many env steps (at the end of a chunk)."""
     eval_episodes: int = 10
@@ -224,11 +193,11 @@ def validate_train(cfg: TrainConfig) -> None:
         raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
     if cfg.episode_length is not None and (isinstance(cfg.episode_length, bool) or not isinstance(cfg.episode_length, int)):
         raise ConfigError(f"episode_length must be an integer, got {cfg.episode_length!r}")
-    for name in ("normalize_obs", "pooled_resets", "checkpoint_buffer"):
+    for name in ("normalize_obs", "checkpoint_buffer"):
         if not isinstance(getattr(cfg, name, False), bool):
             raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size",
-                 "updates_per_iteration", "update_unroll", "eval_every", "eval_episodes", "log_every"):
+                 "updates_per_iteration", "eval_every", "eval_episodes", "log_every"):
         value = getattr(cfg, name)
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{name} must be an integer, got {value!r}")

@@ -1,16 +1,15 @@
-"""Learning curves of one or more run directories: eval return against env steps and against
-wall-clock time, the mean over seeds with the min-max band."""
+"""Learning curves of run directories: eval return against env steps and against wall-clock time
+(compile included), the mean over seeds with the min-max band; a curve per member of a sweep."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from typing import Optional, Sequence
 
 import numpy as np
 
-from jaxsac.runlog import METRICS_FILE, read_metrics
+from jaxsac.run.rundir import METRICS_FILE, RunDirError, read_record, read_rows
 
 
 @dataclasses.dataclass
@@ -24,50 +23,34 @@ class Curves:
     kind: str  # "eval" or "training": what `returns` holds
 
 
-def load_curves(run_dir: str, name: Optional[str] = None) -> Curves:
-    """Eval returns of a run (training episode returns when it never evaluated)."""
-    if not os.path.isdir(run_dir):
-        raise ValueError(f"run directory {run_dir} does not exist")
-    if not os.path.exists(os.path.join(run_dir, METRICS_FILE)):
-        raise ValueError(f"{run_dir} has no {METRICS_FILE}; is it a jaxsac run directory?")
-    from jaxsac.sweep import MEMBERS_FILE, RANKING_PNG, SUMMARY_MD
-
-    if os.path.exists(os.path.join(run_dir, MEMBERS_FILE)):
-        raise ValueError(f"{run_dir} is a sweep directory; its {RANKING_PNG} and {SUMMARY_MD} compare the members")
-    rows = read_metrics(run_dir)
-    title = env = ""
+def load_curves(run_dir: str, name: Optional[str] = None) -> list[Curves]:
+    """Eval returns of a run (training episode returns where it never evaluated): one Curves per
+    member, each [points, seeds]."""
     try:
-        with open(os.path.join(run_dir, "config.json")) as f:
-            cfg = json.load(f)
-        env = str(cfg.get("env", ""))
-        title = f"{env} SAC {cfg.get('algo', '')}".strip()
-    except (OSError, ValueError):
-        pass
+        record = read_record(run_dir)
+        rows = read_rows(run_dir)
+    except RunDirError as error:
+        raise ValueError(str(error)) from None
+    cfg, members = record["config"], record["members"]
+    env = str(cfg.get("env", ""))
     kind = "eval" if any("eval_return_mean" in r for r in rows) else "training"
     key = "eval_return_mean" if kind == "eval" else "episode_return"
     points = [r for r in rows if key in r]
     if not points:
         raise ValueError(f"{run_dir}/{METRICS_FILE} has no returns to plot yet")
-
-    def values(r):
-        return [np.nan if v is None else float(v) for v in r[key]]
-
     try:
-        returns = np.asarray([values(r) for r in points], np.float64)
+        returns = np.asarray([[np.nan if v is None else float(v) for v in r[key]] for r in points], np.float64)
         wall_time = np.asarray([r["wall_time"] for r in points], np.float64)
+        returns = returns.reshape(len(points), len(members), -1)
     except (KeyError, TypeError, ValueError):
-        returns = None
-    if returns is None or returns.ndim != 2:
-        raise ValueError(f"{run_dir}/{METRICS_FILE} does not hold a run's per-seed {key} and wall_time")
-    return Curves(
-        name=name or os.path.basename(os.path.normpath(run_dir)),
-        title=title,
-        env=env,
-        env_steps=np.asarray([r["env_steps"] for r in points], np.float64),
-        wall_time=wall_time,
-        returns=returns,
-        kind=kind,
-    )
+        raise ValueError(f"{run_dir}/{METRICS_FILE} does not hold per-agent {key} and wall_time") from None
+    from jaxsac.sweep import describe
+
+    base = name or os.path.basename(os.path.normpath(run_dir))
+    return [Curves(name=base if len(members) == 1 else f"{base} [{m}: {describe(member)}]",
+                   title=f"{env} SAC {cfg.get('algo', '')}".strip(), env=env,
+                   env_steps=np.asarray([r["env_steps"] for r in points], np.float64), wall_time=wall_time,
+                   returns=returns[:, m], kind=kind) for m, member in enumerate(members)]
 
 
 def plot_runs(run_dirs: Sequence[str], out: str, labels: Optional[Sequence[str]] = None,
@@ -80,7 +63,7 @@ def plot_runs(run_dirs: Sequence[str], out: str, labels: Optional[Sequence[str]]
         raise ValueError("give at least one run directory to plot")
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"got {len(labels)} labels for {len(run_dirs)} runs")
-    curves = [load_curves(d, None if labels is None else labels[i]) for i, d in enumerate(run_dirs)]
+    curves = [c for i, d in enumerate(run_dirs) for c in load_curves(d, None if labels is None else labels[i])]
 
     longest = max(float(np.nanmax(c.wall_time)) for c in curves)
     wall_unit, wall_scale = ("minutes", 60.0) if longest > 180 else ("seconds", 1.0)
@@ -103,7 +86,7 @@ def plot_runs(run_dirs: Sequence[str], out: str, labels: Optional[Sequence[str]]
     ylabel = "eval return (deterministic)" if kinds == {"eval"} else "episode return"
     ax_steps.set_xlabel("env steps per agent")
     ax_steps.set_ylabel(ylabel)
-    ax_wall.set_xlabel(f"wall-clock time ({wall_unit})")
+    ax_wall.set_xlabel(f"wall-clock time, compile included ({wall_unit})")
     for ax in (ax_steps, ax_wall):
         ax.grid(alpha=0.3)
     ax_steps.legend(loc="lower right", fontsize="small")

@@ -13,32 +13,32 @@ import numpy as np
 from jaxsac.envs import BraxEnv, Pendulum
 
 
-def rollout(trainer, state, seed: int = 0) -> tuple[Any, np.ndarray, float]:
-    """One episode of agent `seed` with actions tanh(mean), on the raw env (no autoreset, so
-    the last frame is the real last state).
+def rollout(loop, state, index: int = 0) -> tuple[Any, np.ndarray, float]:
+    """One episode of agent `index` (of a population state, replica 0) with actions tanh(mean),
+    on the raw env (no autoreset, so the last frame is the real last state).
 
     The episode starts where the first evaluation episode at this env step starts, so its
     return matches that episode's. Returns (inner states stacked over time, starting with the
     reset state; alive mask per frame; episode return).
     """
-    env = trainer.env
+    env = loop.env
     raw = env.raw
-    num_eval = trainer.config.eval_episodes
-    agent = jax.tree.map(lambda x: x[seed], state.agent)
-    stats = jax.tree.map(lambda x: x[seed], state.obs_stats)
-    eval_key = state.eval_key[seed]
-    env_steps = state.env_steps[seed]
+    num_eval = loop.config.eval_episodes
+    agent = jax.tree.map(lambda x: x[index, 0], state.agent)
+    stats = jax.tree.map(lambda x: x[index, 0], state.obs_stats)
+    eval_key = state.eval_key[index, 0]
+    env_steps = state.env_steps[index, 0]
 
     @jax.jit
     def run(agent, stats, eval_key, env_steps):
-        # The same key path as `Trainer.evaluate` followed by `AutoResetEnv.reset`.
+        # The same key path as the loop's `evaluate` followed by `AutoResetEnv.reset`.
         key = jax.random.split(jax.random.fold_in(eval_key, env_steps), num_eval)[0]
         _, reset_key = jax.random.split(key)
         inner, obs = raw.reset(reset_key)
 
         def body(carry, _):
             inner, obs, ret, alive = carry
-            action = trainer.act(agent, stats, obs[None])[0]
+            action = loop.act(agent, stats, obs[None])[0]
             inner, obs, reward, terminated = raw.step(inner, env.scale_action(action))
             ret = ret + alive * reward
             alive = alive * (1.0 - (terminated > 0).astype(jnp.float32))
@@ -96,17 +96,18 @@ def write_pendulum_gif(thetas: np.ndarray, path: str, *, fps: int = 20, title: s
     return path
 
 
-def render_state(trainer, state, out: str, seed: int = 0) -> tuple[str, float]:
-    """Write the viewer for agent `seed` of `state`; returns (path, episode return)."""
-    raw = trainer.env.raw
+def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
+    """Write the viewer for agent `index` of `state`; returns (path, episode return). Brax's
+    viewer page loads three.js from the internet when it is opened."""
+    raw = loop.env.raw
     ext = os.path.splitext(out)[1].lower()
     if isinstance(raw, BraxEnv) and ext not in (".html", ".htm"):
         raise ValueError(f"a Brax env renders to an HTML viewer; use an --out ending in .html, got {out}")
     if isinstance(raw, Pendulum) and ext != ".gif":
         raise ValueError(f"Pendulum renders to an animated GIF; use an --out ending in .gif, got {out}")
     if not isinstance(raw, (BraxEnv, Pendulum)):
-        raise ValueError(f"no renderer for env {trainer.env.name!r}")
-    inners, shown, ret = rollout(trainer, state, seed)
+        raise ValueError(f"no renderer for env {loop.env.name!r}")
+    inners, shown, ret = rollout(loop, state, index)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     frames = np.flatnonzero(shown)
     if isinstance(raw, BraxEnv):

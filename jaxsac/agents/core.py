@@ -1,0 +1,88 @@
+"""The interface every agent implements, the registry of agents, and the update helpers they share.
+
+The loop, the driver, checkpoints, sweeps and the CLI see an agent only through `Agent`: a
+variant is one module that builds an `Agent` and registers it under a name (`register`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Optional
+
+import jax
+import optax
+
+from jaxsac.types import Params, PRNGKey, Transition
+
+# Adam with PyTorch's defaults, followed by `-lr` applied by hand: every learning rate is then
+# a traced value, so members of a population may differ in it inside one vmapped program.
+ADAM = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+    """An agent bound to one observation and action size.
+
+    hparams(cfg) -> {name: float}   the traced hyperparameters, read from a config on the host
+    init(key, hparams) -> state     hparams as float32 scalars (arrays under vmap)
+    update(state, batch, key) -> (state, metrics)   pure; metrics are float32 scalars
+    act(policy_params, obs, key, deterministic) -> action in [-1, 1]
+    policy_params(state) -> the parameters `act` needs
+    sweepable: the config fields that enter only through `hparams` (a sweep may vary them)
+    """
+
+    name: str
+    sweepable: tuple[str, ...]
+    hparams: Callable[[Any], dict]
+    init: Callable[[PRNGKey, dict], Any]
+    update: Callable[[Any, Transition, PRNGKey], tuple[Any, dict]]
+    act: Callable[..., jax.Array]
+    policy_params: Callable[[Any], Params]
+
+
+# name -> make(cfg, observation_size, action_size, axis_name) -> Agent
+_REGISTRY: dict[str, Callable[..., Agent]] = {}
+
+
+def register(name: str, make: Callable[..., Agent]) -> None:
+    """Make `--algo name` build agents with `make(cfg, observation_size, action_size, axis_name)`."""
+    _REGISTRY[name] = make
+
+
+def names() -> list[str]:
+    return list(_REGISTRY)
+
+
+def make(cfg, observation_size: int, action_size: int, axis_name: Optional[str] = None) -> Agent:
+    """The agent of `cfg.algo`. `axis_name`: a mapped axis of data-parallel replicas over which
+    gradients and metrics are averaged before every optimizer step."""
+    if observation_size < 1 or action_size < 1:
+        raise ValueError(f"observation_size and action_size must be >= 1, got {observation_size}, {action_size}")
+    if cfg.algo not in _REGISTRY:
+        raise ValueError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(_REGISTRY)}")
+    return _REGISTRY[cfg.algo](cfg, observation_size, action_size, axis_name)
+
+
+def mean_over(tree, axis_name: Optional[str]):
+    """Average over the replicas' axis (none: unchanged), so every replica takes the same step."""
+    return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+
+
+def adam_step(params: Params, grads: Params, opt_state, lr: jax.Array):
+    """params - lr * adam_direction(grads)."""
+    direction, opt_state = ADAM.update(grads, opt_state, params)
+    return jax.tree.map(lambda p, d: p - lr * d, params, direction), opt_state
+
+
+def gradient_step(loss_fn: Callable, params: Params, opt_state, lr: jax.Array, *args,
+                  axis_name: Optional[str] = None, **kwargs):
+    """loss -> gradient -> average over the replicas -> Adam step. `loss_fn(params, *args,
+    **kwargs)` returns (loss, aux). Returns (params, opt_state, loss, aux)."""
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args, **kwargs)
+    params, opt_state = adam_step(params, mean_over(grads, axis_name), opt_state, lr)
+    return params, opt_state, loss, aux
+
+
+def polyak(target: Params, online: Params, tau: jax.Array) -> Params:
+    """target <- tau * online + (1 - tau) * target."""
+    return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)

@@ -1,0 +1,165 @@
+"""The training loop of one agent as pure functions: act in N envs, store, sample, update.
+
+`make_loop(cfg, env, agent)` returns `init(key, hparams)`, `run_chunk(state)` (a `lax.scan`
+over iterations, each one step of every env and `updates_per_iteration` updates) and
+`evaluate(state)`, all for ONE agent; `jaxsac.run.population` maps them over agents and
+data-parallel replicas and compiles them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from jaxsac.buffer import ReplayBuffer
+from jaxsac.envs import EnvState
+from jaxsac.normalization import RunningStats
+from jaxsac.types import PRNGKey, Transition
+
+
+@flax.struct.dataclass
+class LoopState:
+    """Everything one agent (or one data-parallel replica of it) carries between chunks."""
+
+    agent: Any
+    buffer: ReplayBuffer
+    env_state: EnvState  # batched over num_envs
+    obs_stats: RunningStats
+    key: PRNGKey  # acting, sampling and updates
+    eval_key: PRNGKey  # evaluation only, so evaluating never changes training
+    env_steps: jax.Array  # int32, summed over this replica's envs
+    grad_steps: jax.Array  # int32
+
+
+class Loop(NamedTuple):
+    config: Any
+    env: Any
+    agent: Any
+    iterations_per_chunk: int
+    num_chunks: int
+    init: Callable[..., LoopState]
+    run_chunk: Callable[[LoopState], tuple[LoopState, dict]]
+    evaluate: Callable[[LoopState], dict]
+    act: Callable[..., jax.Array]
+
+    @property
+    def steps_per_chunk(self) -> int:
+        return self.iterations_per_chunk * self.config.num_envs
+
+    @property
+    def total_steps(self) -> int:
+        return self.num_chunks * self.steps_per_chunk
+
+
+def chunking(cfg) -> tuple[int, int]:
+    """(iterations per chunk, chunks) of a run: whole chunks of >= log_every env steps."""
+    iterations = max(1, math.ceil(cfg.log_every / cfg.num_envs))
+    return iterations, max(1, math.ceil(cfg.total_steps / (iterations * cfg.num_envs)))
+
+
+def buffer_capacity(cfg) -> int:
+    """Replay slots per agent: no more than the run writes, at least one batch and one step."""
+    iterations, chunks = chunking(cfg)
+    return max(min(cfg.buffer_size, iterations * chunks * cfg.num_envs), cfg.batch_size, cfg.num_envs)
+
+
+def make_loop(cfg, env, agent, axis_name: Optional[str] = None) -> Loop:
+    """`cfg` is one replica's share of the run (`replica_config`); `axis_name` names the mapped
+    axis of the replicas (None: one replica), over which episode counts are summed."""
+    iterations_per_chunk, num_chunks = chunking(cfg)
+    num_envs, action_size, updates = cfg.num_envs, env.action_size, cfg.updates_per_iteration
+    obs_spec = jax.ShapeDtypeStruct((env.observation_size,), jnp.float32)
+    example = Transition(obs=obs_spec, action=jax.ShapeDtypeStruct((action_size,), jnp.float32),
+                         reward=jax.ShapeDtypeStruct((), jnp.float32), next_obs=obs_spec,
+                         terminated=jax.ShapeDtypeStruct((), jnp.float32))
+    psum = (lambda x: x) if axis_name is None else (lambda x: jax.lax.psum(x, axis_name))
+
+    def normalize(stats: RunningStats, obs):
+        return stats.normalize(obs) if cfg.normalize_obs else obs
+
+    def init(key: PRNGKey, hparams: dict, replica=None) -> LoopState:
+        # A replica other than 0 folds its index into the key for its own envs and sampling; the
+        # agent always comes from the seed's key, so every replica starts from the same one.
+        own = key
+        if replica is not None:
+            data = jnp.where(replica == 0, jax.random.key_data(key), jax.random.key_data(jax.random.fold_in(key, replica)))
+            own = jax.random.wrap_key_data(data, impl=jax.random.key_impl(key))
+        key_agent = jax.random.split(key, 4)[0]
+        _, key_env, key_eval, key_loop = jax.random.split(own, 4)
+        return LoopState(
+            agent=agent.init(key_agent, hparams),
+            buffer=ReplayBuffer.create(buffer_capacity(cfg), example, batch_size=cfg.batch_size, num_envs=num_envs),
+            env_state=jax.vmap(env.reset)(jax.random.split(key_env, num_envs)),
+            obs_stats=RunningStats.create(env.observation_size), key=key_loop, eval_key=key_eval,
+            env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
+
+    def update_all(agent_state, buffer: ReplayBuffer, stats: RunningStats, key):
+        # The iteration's batches in one gather and one normalization, then the updates in turn.
+        key_sample, key_updates = jax.random.split(key)
+        batches = buffer.sample_batches(key_sample, updates, cfg.batch_size)
+        batches = batches._replace(obs=normalize(stats, batches.obs), next_obs=normalize(stats, batches.next_obs))
+        agent_state, metrics = jax.lax.scan(lambda s, xs: agent.update(s, *xs), agent_state,
+                                            (batches, jax.random.split(key_updates, updates)))
+        return agent_state, jax.tree.map(jnp.mean, metrics)
+
+    def no_update(agent_state, buffer, stats, key):
+        shapes = jax.eval_shape(update_all, agent_state, buffer, stats, key)[1]
+        return agent_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    def iteration(ts: LoopState, _):
+        key, key_act, key_random, key_update = jax.random.split(ts.key, 4)
+        obs = ts.env_state.obs
+        policy_action = agent.act(agent.policy_params(ts.agent), normalize(ts.obs_stats, obs), key_act)
+        random_action = jax.random.uniform(key_random, (num_envs, action_size), jnp.float32, -1.0, 1.0)
+        action = jnp.where(ts.env_steps < cfg.learning_starts, random_action, policy_action)
+        env_state, step = env.step_batch(ts.env_state, action)
+        # Truncated transitions keep terminated = 0 and their true next_obs: they bootstrap.
+        buffer = ts.buffer.add(Transition(obs, action, step.reward, step.next_obs, step.terminated))
+        stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats
+        env_steps = ts.env_steps + num_envs
+        learning = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
+        agent_state, metrics = jax.lax.cond(learning, update_all, no_update, ts.agent, buffer, stats, key_update)
+        ts = ts.replace(agent=agent_state, buffer=buffer, env_state=env_state, obs_stats=stats, key=key,
+                        env_steps=env_steps, grad_steps=ts.grad_steps + learning.astype(jnp.int32) * updates)
+        # Physics that went NaN or inf: the driver stops the run before anything is saved.
+        finite = jnp.all(jnp.isfinite(step.next_obs), axis=-1) & jnp.isfinite(step.reward)
+        return ts, {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
+                    "return_sum": jnp.sum(step.done * step.episode_return),
+                    "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(~finite)}
+
+    def run_chunk(ts: LoopState) -> tuple[LoopState, dict]:
+        ts, out = jax.lax.scan(iteration, ts, None, length=iterations_per_chunk)
+        learned = jnp.sum(out["learning"])
+        # Sum, then divide: a constant (v1's alpha) averages to itself.
+        metrics = {k: jnp.sum(v * out["learning"]) / jnp.maximum(learned, 1.0) for k, v in out["metrics"].items()}
+        episodes = psum(jnp.sum(out["episodes"]))
+        per_episode = lambda x: jnp.where(episodes > 0, psum(jnp.sum(x)) / jnp.maximum(episodes, 1.0), jnp.nan)  # noqa: E731
+        metrics.update(env_steps=psum(ts.env_steps), grad_steps=ts.grad_steps, episodes=episodes,
+                       episode_return=per_episode(out["return_sum"]), episode_length=per_episode(out["length_sum"]),
+                       invalid_steps=psum(jnp.sum(out["invalid"])))
+        return ts, metrics
+
+    def act(agent_state, stats: RunningStats, obs, key=None, deterministic: bool = True):
+        """The policy on raw observations: an action in [-1, 1]."""
+        return agent.act(agent.policy_params(agent_state), normalize(stats, obs), key, deterministic)
+
+    def evaluate(ts: LoopState) -> dict:
+        """`eval_episodes` episodes on fresh envs with the deterministic action tanh(mean)."""
+        states = jax.vmap(env.reset)(jax.random.split(jax.random.fold_in(ts.eval_key, ts.env_steps), cfg.eval_episodes))
+
+        def body(carry, _):
+            states, returns, alive = carry
+            # Episodes start together and only the first end counts: no resets, the rest masked.
+            states, step = env.advance_batch(states, act(ts.agent, ts.obs_stats, states.obs))
+            return (states, returns + jnp.where(alive > 0, step.reward, 0.0), alive * (1.0 - step.done)), None
+
+        zeros = jnp.zeros((cfg.eval_episodes,), jnp.float32)
+        (_, returns, _), _ = jax.lax.scan(body, (states, zeros, zeros + 1.0), None, length=env.episode_length)
+        return {"eval_return_mean": jnp.mean(returns), "eval_return_std": jnp.std(returns), "eval_returns": returns}
+
+    return Loop(config=cfg, env=env, agent=agent, iterations_per_chunk=iterations_per_chunk, num_chunks=num_chunks,
+                init=init, run_chunk=run_chunk, evaluate=evaluate, act=act)

@@ -1,0 +1,266 @@
+"""One checkpoint format for every run: `checkpoints/step_<env_steps>/`, an orbax directory of the
+whole population state (parameters, optimizer states, buffers, env states, keys, counters; the
+buffer optional), its layout and metadata, and `checksums.json`, the SHA-256 of every file.
+
+Orbax writes into a temporary name and renames when done, so a process killed mid-save leaves
+no partial checkpoint; the checksums are written last, so a checkpoint without them, or whose
+files no longer match them, is damaged: it is set aside and the next older one restores.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsac.run.population import all_processes, barrier, is_primary
+
+FORMAT = 2
+CHECKSUMS = "checksums.json"
+_STEP = re.compile(r"^step_(\d+)$")
+
+
+class CheckpointError(Exception):
+    """A checkpoint is missing or does not fit the run; the message is one line."""
+
+
+class DamagedCheckpoint(CheckpointError):
+    """A checkpoint's files cannot be read back as they were written."""
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return f"{type(error).__name__}: {text[:160]}" if text else type(error).__name__
+
+
+def _is_key(x) -> bool:
+    return jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key)
+
+
+def _flatten(tree):
+    """Leaves under index names (orbax keys must be plain), their key paths, and the PRNG
+    implementation of each typed key (stored as its key data)."""
+    path_leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    flat, paths, key_impls = {}, [], {}
+    for i, (path, leaf) in enumerate(path_leaves):
+        name = f"{i:05d}"
+        paths.append(jax.tree_util.keystr(path))
+        if _is_key(leaf):
+            if isinstance(leaf, jax.Array):
+                key_impls[name] = str(jax.random.key_impl(leaf))
+                leaf = jax.random.key_data(leaf)
+            else:
+                data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(leaf.shape, leaf.dtype))
+                leaf = jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=leaf.sharding)
+        flat[name] = leaf
+    return flat, paths, key_impls, treedef
+
+
+def _digests(path: str) -> dict[str, str]:
+    out = {}
+    for root, _, files in os.walk(path):
+        for name in sorted(files):
+            full = os.path.join(root, name)
+            rel = os.path.relpath(full, path)
+            if not rel.startswith(CHECKSUMS):
+                with open(full, "rb") as f:
+                    out[rel] = hashlib.file_digest(f, "sha256").hexdigest()
+    return out
+
+
+def list_steps(directory: str) -> list[tuple[int, str]]:
+    """(step, path) of the checkpoints under `directory`, oldest first (a `step_<n>` that is not
+    a directory is listed too, and reads as damaged)."""
+    if not os.path.isdir(directory):
+        return []
+    found = [(int(m.group(1)), os.path.join(directory, n)) for n in os.listdir(directory) if (m := _STEP.match(n))]
+    return sorted(found)
+
+
+def save(directory: str, state, metadata: dict, *, keep: int, with_buffer: bool = True) -> str:
+    """Write `state` (sharded or not; every process calls this) as the checkpoint of
+    `metadata["env_steps"]`, then its checksums, then drop all but the newest `keep`. Returns
+    when the checkpoint is complete, so the caller may donate `state`."""
+    import orbax.checkpoint as ocp
+
+    path = os.path.join(directory, f"step_{int(metadata['env_steps'])}")
+    if is_primary():
+        os.makedirs(directory, exist_ok=True)
+        if os.path.lexists(path):  # a step saved again after a resume from an older checkpoint
+            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+    barrier("jaxsac-checkpoint-dir")
+    meta = dict(metadata, format=FORMAT, has_buffer=with_buffer, buffer_capacity=int(state.buffer.capacity))
+    flat, paths, key_impls, _ = _flatten(state.replace(buffer=None))
+    items = {"state": ocp.args.StandardSave(flat),
+             "layout": ocp.args.JsonSave({"paths": paths, "key_impls": key_impls, "metadata": meta})}
+    if with_buffer:
+        items["buffer"] = ocp.args.StandardSave(_flatten(state.buffer)[0])
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+        ckptr.save(os.path.abspath(path), args=ocp.args.Composite(**items))
+    barrier("jaxsac-checkpoint-saved")
+    if is_primary():
+        digests, tmp = _digests(path), os.path.join(path, CHECKSUMS + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(digests, f)
+        os.replace(tmp, os.path.join(path, CHECKSUMS))
+        for _, old in list_steps(directory)[:-keep]:
+            shutil.rmtree(old, ignore_errors=True) if os.path.isdir(old) else os.remove(old)
+    barrier("jaxsac-checkpoint-done")
+    return path
+
+
+def verify(path: str) -> None:
+    """DamagedCheckpoint unless every file of `path` matches the checksums written with it."""
+    if not os.path.isdir(path):
+        raise DamagedCheckpoint(f"checkpoint {path} is not a directory")
+    try:
+        with open(os.path.join(path, CHECKSUMS)) as f:
+            expected = json.load(f)
+    except (OSError, ValueError):
+        raise DamagedCheckpoint(f"checkpoint {path} has no readable {CHECKSUMS} (it was not completely written)") from None
+    found = _digests(path)
+    for name in sorted(set(expected) | set(found)):
+        if expected.get(name) != found.get(name):
+            what = "is missing" if name not in found else "is not in the checksums" if name not in expected else \
+                "does not match its checksum"
+            raise DamagedCheckpoint(f"checkpoint {path}: file {name} {what}")
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Orbax logs its own read errors (absl, asyncio); ours is one line."""
+    loggers = [logging.getLogger(n) for n in ("absl", "asyncio")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+
+
+def read_metadata(path: str) -> dict:
+    import orbax.checkpoint as ocp
+
+    verify(path)
+    try:
+        with _quiet(), ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+            layout = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
+    except Exception as error:  # orbax raises many types for a directory it cannot read
+        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({_one_line(error)})") from None
+    meta = layout.get("metadata") if isinstance(layout, dict) else None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not in jaxsac's checkpoint format {FORMAT} "
+                              f"(format {meta.get('format', 1) if isinstance(meta, dict) else 'unknown'})")
+    return layout
+
+
+def restore(path: str, like: Callable[[dict], Any], with_buffer: bool = True) -> tuple[Any, dict]:
+    """The state at `path`, verified, onto the abstract state `like(metadata)` returns (shapes and
+    shardings, its buffer at the saved capacity). Without a saved buffer, or with
+    `with_buffer=False`, the state's buffer is None. Returns (state, metadata)."""
+    import orbax.checkpoint as ocp
+
+    layout = read_metadata(path)
+    meta = layout["metadata"]
+    try:
+        template = like(meta)
+    except ValueError as error:
+        raise DamagedCheckpoint(f"checkpoint {path} {error}") from None
+    flat, paths, _, treedef = _flatten(template.replace(buffer=None))
+    if layout.get("paths") != paths:
+        raise CheckpointError(f"checkpoint {path} holds another state than this run's config builds")
+    items = {"state": ocp.args.StandardRestore(flat)}
+    read_buffer = bool(meta.get("has_buffer")) and with_buffer
+    if read_buffer:
+        flat_buffer, _, _, buffer_def = _flatten(template.buffer)
+        items["buffer"] = ocp.args.StandardRestore(flat_buffer)
+    try:
+        with _quiet(), ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+            restored = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(**items))
+    except Exception as error:
+        raise DamagedCheckpoint(f"checkpoint {path} cannot be restored ({_one_line(error)})") from None
+    keys = layout["key_impls"]
+    leaves = [jax.random.wrap_key_data(restored["state"][n], impl=keys[n]) if n in keys else restored["state"][n]
+              for n in flat]
+    state = jax.tree_util.tree_unflatten(treedef, leaves)
+    if read_buffer:
+        state = state.replace(buffer=jax.tree_util.tree_unflatten(buffer_def, [restored["buffer"][n] for n in flat_buffer]))
+    return state, meta
+
+
+def restore_newest(directory: str, like: Callable[[dict], Any], with_buffer: bool = True):
+    """`restore` of the newest checkpoint that every process reads intact; the newer damaged ones
+    are skipped. Returns (state, metadata, [(path, error) of each skipped one])."""
+    skipped = []
+    for _, path in reversed(list_steps(directory)):
+        try:
+            result, error = restore(path, like, with_buffer), None
+        except DamagedCheckpoint as damaged:
+            result, error = None, damaged
+        if not all_processes(error is None):
+            error = error or DamagedCheckpoint(f"checkpoint {path} cannot be restored by another process")
+        if error is None:
+            return (*result, skipped)
+        skipped.append((path, str(error)))
+    if not skipped:
+        raise CheckpointError(f"no checkpoints in {directory}")
+    more = f" (and {len(skipped) - 1} older)" if len(skipped) > 1 else ""
+    raise DamagedCheckpoint(f"{skipped[0][1]}{more}")
+
+
+def set_aside(path: str) -> str:
+    """Rename a damaged checkpoint to `damaged-<name>[-n]` beside it (kept for inspection, out
+    of the way of `list_steps`). Returns the new path."""
+    head, name = os.path.split(os.path.abspath(path))
+    target, n = os.path.join(head, f"damaged-{name}"), 1
+    while os.path.lexists(target):
+        target, n = os.path.join(head, f"damaged-{name}-{n}"), n + 1
+    os.rename(path, target)
+    return target
+
+
+def with_capacity(buffer, capacity: int):
+    """The abstract population buffer with `capacity` slots per replica (a checkpoint's)."""
+    def resized(x):
+        return jax.ShapeDtypeStruct((*x.shape[:2], capacity, *x.shape[3:]), x.dtype, sharding=x.sharding)
+
+    return buffer.replace(capacity=capacity, data=jax.tree.map(resized, buffer.data))
+
+
+def grow_buffer(buffer, capacity: int, sharding=None):
+    """The same transitions ([agents, replicas] first) in a larger ring, oldest first from slot 0,
+    as a buffer of that capacity would hold them (a run extended on resume)."""
+    if capacity == buffer.capacity:
+        return buffer
+
+    def one(buf):
+        shift = jnp.where(buf.size >= buf.capacity, buf.position, 0)
+
+        def move(x):
+            x = jnp.roll(x, -shift, axis=0)
+            return jnp.concatenate([x, jnp.zeros((capacity - buf.capacity, *x.shape[1:]), x.dtype)])
+
+        return buf.replace(data=jax.tree.map(move, buf.data), position=buf.size, capacity=capacity)
+
+    return jax.jit(jax.vmap(jax.vmap(one)), out_shardings=sharding)(buffer)
+
+
+def empty_buffer(abstract, sharding):
+    return jax.jit(lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), abstract), out_shardings=sharding)()
+
+
+def nbytes(abstract) -> int:
+    """Bytes of an abstract pytree (keys as their key data)."""
+    flat = _flatten(abstract)[0]
+    return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in flat.values()))

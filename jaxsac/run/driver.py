@@ -1,0 +1,352 @@
+"""The one host driver: every run (one agent, seeds, a sweep, data-parallel replicas, one or
+many processes) is `train(cfg, members, ...)` over one compiled population program. It runs
+the chunks, evaluates, stops on NaN/inf, warns on divergence, checkpoints, resumes, logs
+metrics and shows progress; Ctrl-C (`should_stop`) ends it after a chunk with a checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+from typing import Any, Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsac.config import ConfigError
+from jaxsac.run import checkpoint, memory, rundir
+from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_primary, make_mesh, make_program,
+                                   population_inputs, to_host)
+
+# A loss or value estimate past this size marks a diverged agent: with rewards of order 10 per
+# step and gamma 0.99, healthy Q values stay under about 1e4 (losses about 1e8).
+DIVERGED = 1e10
+# Metrics of the loop (not of the agent's update), some NaN by design.
+LOOP_METRICS = ("env_steps", "grad_steps", "episodes", "episode_return", "episode_length", "invalid_steps")
+
+
+class RunStopped(Exception):
+    """The run stopped on NaN/inf (in a metric, parameters or the physics); one line."""
+
+
+@dataclasses.dataclass
+class Result:
+    """A finished (or stopped) run. `history`: one dict a chunk, every metric an array over the
+    agents (agent m * num_seeds + k: member m, seed k), evaluations included where they ran."""
+
+    config: Any
+    members: list[dict]
+    program: Program
+    state: Any
+    history: list[dict]
+    stopped: bool = False
+    already_done: bool = False  # resumed at or past total_steps: nothing ran
+    diverged: dict = dataclasses.field(default_factory=dict)  # agent -> "q_loss is 3e30 at env step N"
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.members) * self.config.num_seeds
+
+    def index(self, member: int = 0, seed: int = 0) -> int:
+        if not (0 <= member < len(self.members) and 0 <= seed < self.config.num_seeds):
+            raise IndexError(f"member {member}, seed {seed} out of {len(self.members)} x {self.config.num_seeds}")
+        return member * self.config.num_seeds + seed
+
+    @property
+    def final_eval(self) -> Optional[np.ndarray]:
+        """Final deterministic eval return, [members, seeds] (None before any evaluation)."""
+        evals = [r for r in self.history if "eval_return_mean" in r]
+        return None if not evals else np.asarray(evals[-1]["eval_return_mean"]).reshape(len(self.members), -1)
+
+    def agent(self, member: int = 0, seed: int = 0):
+        """That agent's state (replica 0), as numpy."""
+        i = self.index(member, seed)
+        return to_host(jax.jit(lambda s: jax.tree.map(lambda x: x[i, 0], s))(self.state.agent))
+
+    def policy(self, obs, member: int = 0, seed: int = 0, deterministic: bool = True, key=None):
+        """Action in [-1, 1] from that agent for raw observations `obs`."""
+        i = self.index(member, seed)
+        pick = lambda tree: jax.tree.map(lambda x: x[i, 0], tree)  # noqa: E731
+        return self.program.loop.act(pick(self.state.agent), pick(self.state.obs_stats), jnp.asarray(obs, jnp.float32),
+                                     key, deterministic)
+
+
+def member_config(cfg, member: dict, seed_index: int = 0):
+    """The single run that member `member`, seed `seed_index` of a population equals."""
+    from jaxsac import sweep
+
+    fields = sweep.member_fields(member, sweep.LR_FIELDS + tuple(member))
+    return cfg.replace(**fields, seed=cfg.seed + seed_index, num_seeds=1)
+
+
+def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: int = 1, devices: Optional[int] = None):
+    """(program, per-agent hparams, seeds) of a population of members x cfg.num_seeds agents."""
+    members = [dict(m) for m in (members or [{}])]
+    mesh = mesh if mesh is not None else make_mesh(devices, replicas)
+    n = len(members) * cfg.num_seeds
+    size = -(-n // mesh.shape[AGENTS]) * mesh.shape[AGENTS]  # padded with copies of agent 0
+    try:
+        program = make_program(cfg, size, mesh, replicas)
+    except ValueError as error:  # an unknown env or backend, bad sizes
+        raise ConfigError(" ".join(str(error).split())) from None
+    from jaxsac import sweep
+
+    members = sweep.expand(cfg, program.loop.agent.sweepable, members=members)
+    agent = program.loop.agent
+    hparams = [agent.hparams(cfg.replace(**sweep.member_fields(m, agent.sweepable)))
+               for m in members for _ in range(cfg.num_seeds)]
+    seeds = [cfg.seed + k for _ in members for k in range(cfg.num_seeds)]
+    return program, members, hparams, seeds
+
+
+def _finite_by_part(agent_state) -> dict:
+    """For each top-level part of the agent's state (its parameters, optimizer states, ...):
+    [agents] True where every value is finite."""
+    out: dict = {}
+    for path, x in jax.tree_util.tree_flatten_with_path(agent_state)[0]:
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            name = jax.tree_util.keystr(path[:1]).strip(".[]'")
+            ok = jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1)
+            out[name] = ok & out.get(name, True)
+    return out
+
+
+def _like_at(abstract, capacity_of_run: int) -> Callable[[dict], Any]:
+    """The abstract state with a checkpoint's buffer capacity (smaller before an extension)."""
+    def like(meta):
+        capacity = meta.get("buffer_capacity")
+        if not (isinstance(capacity, int) and 0 < capacity <= capacity_of_run):
+            raise ValueError(f"has no valid buffer_capacity in its metadata (got {capacity!r})")
+        return abstract.replace(buffer=checkpoint.with_capacity(abstract.buffer, capacity))
+
+    return like
+
+
+def check_memory(program: Program, like, state_bytes: int) -> None:
+    """Refuse, before anything is compiled or allocated, a state (mostly the replay buffer) or an
+    evaluation that cannot fit: lower bounds, exact for the state."""
+    n = program.size
+    agents_ = f"{n} agent{'s' * (n > 1)}"
+    buffer_bytes = checkpoint.nbytes(like.buffer)
+    if buffer_bytes >= state_bytes / 2:
+        what = f"the replay buffer ({like.buffer.capacity:,} transitions x {agents_}) needs {{needed}}"
+        hint = "lower --buffer-size, --total-steps or --num-seeds"
+    else:
+        what = f"the networks, optimizer and env state ({agents_}) need {{needed}}"
+        hint = "lower --hidden-sizes, --num-envs or --num-seeds"
+    free, where = memory.available(devices=program.mesh.local_devices)
+    memory.require(state_bytes / program.mesh.size, what, hint, (free, where))
+    check_eval_memory(program, "--eval-episodes", (free - state_bytes // program.mesh.size, f"{where} left for it"))
+
+
+def check_eval_memory(program: Program, flag: str, limit=None) -> None:
+    """Refuse an evaluation whose episodes (all at once, every agent) cannot fit: their env
+    states alone, a lower bound."""
+    cfg, env = program.loop.config, program.loop.env
+    need = checkpoint.nbytes(jax.eval_shape(env.reset, jax.random.key(0))) * cfg.eval_episodes * program.size
+    memory.require(need / program.mesh.size, f"evaluating {cfg.eval_episodes:,} episodes at once x {program.size} "
+                   f"agent{'s' * (program.size > 1)} needs at least {{needed}}", f"lower {flag}",
+                   limit or memory.available(devices=program.mesh.local_devices))
+
+
+def compile_within_memory(program: Program, like, state_bytes: int, restored: bool, show: bool):
+    """The chunk and evaluation compiled (the run then finds them); a one-line ConfigError
+    where one of them cannot fit a device beside the state, as XLA's buffer assignment counts."""
+    cfg = program.loop.config
+    with rundir.compiling(f"compiling SAC {cfg.algo} on {cfg.env} ({program.size} agent{'s' * (program.size > 1)})", show):
+        compiled = program.compile(like)
+    per_device = state_bytes // program.mesh.size
+
+    def check():
+        largest = memory.largest_need({k: p for k, (p, _) in compiled.items()}, {k: per_device for k in compiled})
+        if largest is not None:
+            name, need = largest
+            what = (f"evaluating {cfg.eval_episodes:,} episodes at once x {program.size} agents" if name == "eval"
+                    else f"a chunk of {program.size} agent{'s' * (program.size > 1)}")
+            hint = "lower --eval-episodes" if name == "eval" else "lower --num-envs, --batch-size, --buffer-size or --num-seeds"
+            memory.require(need, what + " needs {needed} with the run's state", hint,
+                           memory.available(held=per_device if restored else 0, devices=program.mesh.local_devices))
+
+    agree(check)
+    return compiled["chunk"][0], compiled["eval"][0], sum(s for _, s in compiled.values())
+
+
+def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] = None, resume: bool = False,
+          mesh=None, replicas: int = 1, devices: Optional[int] = None, callback: Optional[Callable[[dict], Any]] = None,
+          should_stop: Optional[Callable[[], bool]] = None, show: bool = True) -> Result:
+    """Train len(members) x cfg.num_seeds agents for cfg.total_steps env steps each.
+
+    `members`: per-member values of the agent's traced hyperparameters (default: one member,
+    the config itself). `out`: the run directory (written by process 0; None writes nothing);
+    with `resume` the run continues there from its newest intact checkpoint. `callback(row)`
+    sees every chunk's host metrics; `should_stop()`, asked after every chunk, ends the run
+    there with a checkpoint."""
+    t0 = time.perf_counter()
+    primary = is_primary() and out is not None
+    if out is not None and primary:
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise rundir.RunDirError(f"--out {out} is a file; give a directory")
+        if resume and not os.path.isdir(out):
+            raise rundir.RunDirError(f"cannot resume: run directory {out} does not exist")
+        created = not os.path.exists(out)
+        os.makedirs(out, exist_ok=True)
+    with (rundir.locked(out) if primary else _nothing()):
+        try:
+            return _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0)
+        except BaseException:
+            if primary and not resume and created and not rundir.holds_files(out):
+                os.remove(os.path.join(out, rundir.LOCK_FILE))
+                os.rmdir(out)
+            raise
+
+
+def _nothing():
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
+def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0) -> Result:
+    primary = is_primary()
+    writes = primary and out is not None
+    show = show and primary
+    if out is not None and not resume and rundir.holds_files(out):
+        raise rundir.RunDirError(f"{out} already exists and is not empty; continue it with --resume {out} "
+                                 "or choose another --out")
+    program, members, hparams, seeds = build(cfg, members, mesh, replicas, devices)
+    num_agents, num_members = len(seeds), len(members)
+    like = program.abstract_state(hparams[0])
+    state_bytes = checkpoint.nbytes(like)
+    agree(lambda: check_memory(program, like, state_bytes))
+    total = program.total_steps
+    ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
+    state, history, wall0, saved = None, [], 0.0, None
+    if resume:
+        state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like, like.buffer.capacity))
+        saved, wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
+        if state.buffer is None:
+            state = state.replace(buffer=checkpoint.empty_buffer(like.buffer, program.sharding))
+        state = state.replace(buffer=checkpoint.grow_buffer(state.buffer, like.buffer.capacity, program.sharding))
+        history = [_as_arrays(r) for r in rundir.read_rows(out) if r["env_steps"] <= saved]
+        if writes:
+            for path, error in damaged:
+                print(f"jaxsac: warning: {error}; it is kept as {checkpoint.set_aside(path)} and the run resumes "
+                      f"from env step {saved:,}", file=sys.stderr, flush=True)
+            rundir.keep_rows(out, [r for r in rundir.read_rows(out) if r["env_steps"] <= saved])
+    done = saved or 0
+    if done < total:
+        run_chunk, evaluate, _ = compile_within_memory(program, like, state_bytes, state is not None, show)
+    else:
+        run_chunk, evaluate = program.run_chunk, program.evaluate
+    if writes:
+        rundir.write_record(out, cfg, members, replicas)
+    if state is None:
+        state = program.init(*population_inputs(program, hparams, seeds))
+    if done >= total:
+        return Result(cfg, members, program, state, history, already_done=True)
+    log = rundir.MetricsLog(out, num_members, saved) if writes else None
+    progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
+    finite = jax.jit(_finite_by_part)
+    result = Result(cfg, members, program, state, history)
+    last_eval, last_ckpt = done // cfg.eval_every, done // cfg.checkpoint_every
+
+    def name(a: int) -> str:
+        m, k = divmod(a, cfg.num_seeds)
+        return f"member {m}, seed {cfg.seed + k}" if num_members > 1 else f"seed {cfg.seed + k}"
+
+    def save(state, step):
+        nonlocal saved
+        if ckpt_dir is not None:
+            checkpoint.save(ckpt_dir, state, {"env_steps": step, "wall_time": wall0 + time.perf_counter() - t0},
+                            keep=cfg.keep_checkpoints, with_buffer=cfg.checkpoint_buffer)
+            saved = step
+
+    try:
+        while done < total:
+            tc = time.perf_counter()
+            state, metrics = run_chunk(state)
+            metrics = {k: v[:num_agents, 0] for k, v in to_host(metrics).items()}
+            chunk_s = time.perf_counter() - tc
+            step = int(metrics["env_steps"][0])
+            row = {"env_steps": step, "grad_steps": int(metrics.pop("grad_steps")[0]),
+                   "steps_per_second": (step - done) / max(chunk_s, 1e-9)}
+            row.update({k: v for k, v in metrics.items() if k != "env_steps"})
+            done = step
+            bad = _first_bad(row, to_host(finite(state.agent)), num_agents)
+            if bad is not None:
+                what, a = bad
+                kept = (f"the last good checkpoint (env step {saved:,}) is kept in {ckpt_dir}" if saved is not None
+                        else "no checkpoint had been saved yet")
+                raise RunStopped(f"{what} at env step {step:,} ({name(a)}); the run stopped without saving it and {kept}")
+            if done // cfg.eval_every > last_eval or done >= total:
+                last_eval = done // cfg.eval_every
+                row.update({k: v[:num_agents] for k, v in to_host(evaluate(state)).items()})
+            row["wall_time"] = wall0 + time.perf_counter() - t0
+            for a in range(num_agents):
+                loss = next(((k, v[a]) for k, v in row.items() if k not in LOOP_METRICS and not k.startswith("eval_")
+                             and np.ndim(v) == 1 and abs(v[a]) > DIVERGED), None)
+                if loss is not None and a not in result.diverged:
+                    result.diverged[a] = f"{loss[0]} is {loss[1]:.3g} at env step {step:,}"
+                    if show:
+                        print(f"jaxsac: warning: {name(a)} is diverging: {result.diverged[a]} (no healthy run passes "
+                              f"|x| > {DIVERGED:.0e})", file=sys.stderr, flush=True)
+            history.append(row)
+            if log is not None:
+                log.write({k: v for k, v in row.items() if k != "eval_returns"})
+            progress.update(row)
+            if callback is not None:
+                callback(row)
+            stop = done < total and should_stop is not None and not all_processes(not should_stop())
+            if done // cfg.checkpoint_every > last_ckpt or done >= total or stop:
+                last_ckpt = done // cfg.checkpoint_every
+                save(state, done)
+            if stop:
+                result.stopped = True
+                break
+    finally:
+        progress.close()
+        result.state = state
+        if log is not None:
+            log.close()
+            _write_curves(out)
+    if writes and num_members > 1 and not result.stopped:
+        from jaxsac import sweep
+
+        sweep.write_summary(out, result)
+    return result
+
+
+def _write_curves(out: str) -> None:
+    from jaxsac.plotting import plot_runs
+
+    try:
+        plot_runs([out], os.path.join(out, rundir.CURVES_FILE))
+    except ValueError as error:
+        print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
+
+
+def _first_bad(row: dict, finite: dict, n: int) -> Optional[tuple[str, int]]:
+    """(what, agent) of the first NaN/inf in the chunk's metrics, the physics or the agent's state."""
+    invalid = np.asarray(row.get("invalid_steps", np.zeros(n)))
+    if invalid.any():
+        a = int(np.flatnonzero(invalid)[0])
+        return f"the physics went NaN or inf in {int(invalid[a])} env steps (the env's state is invalid)", a
+    for name, values in row.items():
+        if name in LOOP_METRICS or np.ndim(values) != 1:
+            continue
+        bad = np.flatnonzero(~np.isfinite(np.asarray(values, np.float64)))
+        if bad.size:
+            return f"{name} is {values[bad[0]]}", int(bad[0])
+    for part, ok in finite.items():
+        ok = np.asarray(ok)[:n]
+        if not ok.all():
+            return f"{part}: not finite", int(np.flatnonzero(~ok)[0])
+    return None
+
+
+def _as_arrays(row: dict) -> dict:
+    return {k: (np.asarray([np.nan if x is None else x for x in v], np.float64) if isinstance(v, list) else v)
+            for k, v in row.items()}

@@ -1,0 +1,260 @@
+"""The run directory, the same for one agent or a sweep of many:
+
+    config.json      {"format": 2, "config": {...}, "members": [{...}, ...], "replicas": D}
+    metrics.jsonl    one row a chunk: counters, and every metric as a list over the agents
+                     (agent m * num_seeds + k is member m, seed config.seed + k)
+    tb/              TensorBoard: means over the agents, and over each member's seeds in a sweep
+    checkpoints/     step_<env_steps>/ (`jaxsac.run.checkpoint`)
+    curves.png, eval.json, summary.md, summary.csv, ranking.png (sweeps), .lock
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Optional
+
+import numpy as np
+
+FORMAT = 2
+CONFIG_FILE, METRICS_FILE, TB_DIR, LOCK_FILE = "config.json", "metrics.jsonl", "tb", ".lock"
+CHECKPOINT_DIR, CURVES_FILE, EVAL_FILE = "checkpoints", "curves.png", "eval.json"
+COUNTERS = ("env_steps", "grad_steps", "wall_time", "steps_per_second")
+
+
+class RunDirError(Exception):
+    """A run directory that cannot be used as asked; the message is one line."""
+
+
+def clean(value: Any) -> Any:
+    """JSON-ready: numpy to Python, NaN and infinity to null."""
+    if isinstance(value, dict):
+        return {k: clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [clean(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return int(value) if isinstance(value, np.integer) else value
+
+
+def write_json(path: str, value) -> None:
+    """Atomic: the old file stays whole until the new one is complete."""
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(clean(value), f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.remove(tmp)
+
+
+class RunLocked(RunDirError):
+    pass
+
+
+_HELD: dict[str, int] = {}
+
+
+@contextlib.contextmanager
+def locked(run_dir: str):
+    """Hold the run directory's lock (re-entrant within a process): an advisory flock on
+    RUN_DIR/.lock, which the kernel drops however the holder exits. A second process gets a
+    one-line RunLocked naming the holder's pid."""
+    import fcntl
+
+    key = os.path.realpath(run_dir)
+    if key in _HELD:
+        yield
+        return
+    fd = os.open(os.path.join(run_dir, LOCK_FILE), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise RunLocked(f"another process (pid {holder}) is training in {run_dir}; wait for it to finish or "
+                        "stop it first") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    _HELD[key] = fd
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        os.close(fd)
+
+
+def holds_files(run_dir: str) -> bool:
+    return os.path.isdir(run_dir) and any(name != LOCK_FILE for name in os.listdir(run_dir))
+
+
+def write_record(run_dir: str, cfg, members: list[dict], replicas: int) -> None:
+    write_json(os.path.join(run_dir, CONFIG_FILE), {"format": FORMAT, "config": dataclasses.asdict(cfg),
+                                                    "members": members, "replicas": replicas})
+
+
+def read_record(run_dir: str) -> dict:
+    """config.json of a run directory, checked: {"config": {...}, "members": [...], "replicas": D}."""
+    if not os.path.exists(run_dir):
+        raise RunDirError(f"run directory {run_dir} does not exist")
+    if not os.path.isdir(run_dir):
+        raise RunDirError(f"{run_dir} is a file, not a run directory")
+    path = os.path.join(run_dir, CONFIG_FILE)
+    if not os.path.exists(path):
+        raise RunDirError(f"{run_dir} has no {CONFIG_FILE}; is it a jaxsac run directory?")
+    try:
+        with open(path, encoding="utf-8") as f:
+            record = json.load(f)
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise RunDirError(f"{path} is not readable JSON ({' '.join(str(error).split())})") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        raise RunDirError(f"{run_dir} was written by an older jaxsac (run directory format "
+                          f"{record.get('format', 1) if isinstance(record, dict) else 1}); this version reads format "
+                          f"{FORMAT}: train it again")
+    if not (isinstance(record.get("config"), dict) and isinstance(record.get("members"), list)
+            and all(isinstance(m, dict) for m in record["members"]) and record["members"]
+            and isinstance(record.get("replicas"), int) and record["replicas"] >= 1):
+        raise RunDirError(f"{path} is not a jaxsac run record (config, members, replicas)")
+    return record
+
+
+def read_rows(run_dir: str) -> list[dict]:
+    """metrics.jsonl's rows; a torn last line (a killed run) is skipped, any other bad line is a
+    one-line RunDirError."""
+    path = os.path.join(run_dir, METRICS_FILE)
+    if not os.path.exists(path):
+        return []
+    try:
+        with open(path, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise RunDirError(f"cannot read {path}: {error}") from None
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break
+            raise RunDirError(f"{path}: line {i + 1} is not valid JSON") from None
+        if not (isinstance(row, dict) and isinstance(row.get("env_steps"), int) and not isinstance(row["env_steps"], bool)):
+            raise RunDirError(f"{path}: line {i + 1} is not a metrics row (an object with an integer env_steps)")
+        rows.append(row)
+    return rows
+
+
+def keep_rows(run_dir: str, rows: list[dict]) -> None:
+    """Replace metrics.jsonl by `rows` (the ones up to a resumed checkpoint), atomically."""
+    path = os.path.join(run_dir, METRICS_FILE)
+    with open(path + ".tmp", "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    os.replace(path + ".tmp", path)
+
+
+def _nanmean(values) -> Optional[float]:
+    arr = np.asarray([np.nan if v is None else v for v in np.ravel(values)], np.float64)
+    return float(np.mean(arr[np.isfinite(arr)])) if np.isfinite(arr).any() else None
+
+
+class MetricsLog:
+    """Appends rows to metrics.jsonl (flushed per row, so a killed run keeps what it logged) and
+    to TensorBoard."""
+
+    def __init__(self, run_dir: str, num_members: int, resume_step: Optional[int] = None):
+        from tensorboardX import SummaryWriter
+
+        self._file = open(os.path.join(run_dir, METRICS_FILE), "a")
+        self.num_members = num_members
+        # Events a dead run wrote past the resumed checkpoint are hidden, not duplicated.
+        self._tb = SummaryWriter(os.path.join(run_dir, TB_DIR), purge_step=None if resume_step is None else resume_step + 1)
+
+    def write(self, row: dict) -> None:
+        self._file.write(json.dumps(clean(row)) + "\n")
+        self._file.flush()
+        for name, value in row.items():
+            if name == "env_steps" or name == "eval_returns":
+                continue
+            if name in COUNTERS:
+                self._tb.add_scalar(f"time/{name}", value, row["env_steps"])
+                continue
+            tag = f"eval/{name.removeprefix('eval_')}" if name.startswith("eval_") else f"train/{name}"
+            groups = [("", value)]
+            if self.num_members > 1:
+                groups += [(f"member_{m}/", part) for m, part in enumerate(np.array_split(np.asarray(value, float),
+                                                                                      self.num_members))]
+            for prefix, part in groups:
+                mean = _nanmean(part)
+                if mean is not None:
+                    self._tb.add_scalar(prefix + tag, mean, row["env_steps"])
+        self._tb.flush()
+
+    def close(self) -> None:
+        self._file.close()
+        self._tb.close()
+
+
+def _tty(stream) -> bool:
+    return bool(getattr(stream, "isatty", lambda: False)())
+
+
+@contextlib.contextmanager
+def compiling(what: str, show: bool = True, stream=None):
+    """A spinner on a terminal while the programs compile; elsewhere (logs, nohup, CI) a line
+    when it starts and one with its seconds when it ends."""
+    stream = stream or sys.stderr
+    start = time.perf_counter()
+    if not show:
+        yield
+    elif _tty(stream):
+        from rich.console import Console
+
+        with Console(file=stream).status(what):
+            yield
+    else:
+        print(f"jaxsac: {what} ...", file=stream, flush=True)
+        yield
+        print(f"jaxsac: compiled in {time.perf_counter() - start:.1f} s", file=stream, flush=True)
+
+
+class Progress:
+    """A rich progress bar (env steps, steps/s, ETA, latest eval return) on a terminal; plain
+    lines at every evaluation elsewhere."""
+
+    def __init__(self, total: int, start: int, label: str, show: bool = True, stream=None):
+        self.stream, self.total, self.label = stream or sys.stderr, total, label
+        self._bar = None
+        self.show = show
+        if show and _tty(self.stream):
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress as Bar, TextColumn, TimeRemainingColumn
+
+            self._bar = Bar(TextColumn("[bold]{task.description}"), BarColumn(bar_width=12), MofNCompleteColumn(),
+                            TextColumn("env steps · {task.fields[sps]}/s · eval {task.fields[eval]} · ETA"),
+                            TimeRemainingColumn(compact=True), console=Console(file=self.stream))
+            self._task = self._bar.add_task(label, total=total, completed=start, sps="-", eval="-")
+            self._bar.start()
+
+    def update(self, row: dict) -> None:
+        mean = _nanmean(row["eval_return_mean"]) if "eval_return_mean" in row else None
+        shown = "-" if mean is None else f"{mean:.1f}"
+        if self._bar is not None:
+            fields = {"sps": f"{row['steps_per_second']:,.0f}", **({"eval": shown} if "eval_return_mean" in row else {})}
+            self._bar.update(self._task, completed=row["env_steps"], **fields)
+        elif self.show and "eval_return_mean" in row:
+            eta = (self.total - row["env_steps"]) / max(row["steps_per_second"], 1e-9)
+            print(f"{self.label}: env step {row['env_steps']:,}/{self.total:,}  {row['steps_per_second']:,.0f} steps/s"
+                  f"  eval return {shown}  ETA {eta:.0f} s  ({time.strftime('%H:%M:%S')})", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            self._bar = None
