@@ -323,7 +323,9 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
         lock = contextlib.nullcontext()
     with lock:
         record = rundir.read_record(run_dir)
-        saved = TrainConfig(**{**record["config"], "hidden_sizes": tuple(record["config"]["hidden_sizes"])})
+        from jaxsac.run.driver import load_config
+
+        saved = load_config(record)
         rest = [t for i, t in enumerate(argv) if not (t == "--resume" or t.startswith("--resume=")
                                                        or (i > 0 and argv[i - 1] == "--resume"))]
         args = parse_flags(TrainArgs, rest, default=TrainArgs(**dataclasses.asdict(saved)), prog="jaxsac train")
@@ -415,30 +417,15 @@ def _check_out(out: str, run_dirs: Sequence[str]) -> None:
 
 
 def _restore(run_dir: str, step: Optional[int], episodes: Optional[int] = None):
-    """(program, state without buffers, metadata, record) of a run's checkpoint."""
-    from jaxsac.run import checkpoint, driver, memory, rundir
+    from jaxsac.run import checkpoint, driver
 
-    record = rundir.read_record(run_dir)
-    cfg = TrainConfig(**{**record["config"], "hidden_sizes": tuple(record["config"]["hidden_sizes"])})
-    if episodes is not None:
-        cfg = cfg.replace(eval_episodes=episodes)
     _quiet_imports()
-    program, members, hparams, _ = driver.build(cfg, record["members"], replicas=record["replicas"])
-    driver.check_eval_memory(program, "--episodes" if episodes is not None else "--eval-episodes")
-    steps = checkpoint.list_steps(os.path.join(run_dir, rundir.CHECKPOINT_DIR))
-    if not steps:
-        raise UsageError(f"no checkpoints in {os.path.join(run_dir, rundir.CHECKPOINT_DIR)}")
-    chosen = [p for s, p in steps if s == step] if step is not None else [steps[-1][1]]
-    if not chosen:
-        raise UsageError(f"no checkpoint at env step {step} in {run_dir}; saved steps: {', '.join(str(s) for s, _ in steps)}")
-    like = program.abstract_state(hparams[0])
     try:
-        state, meta = checkpoint.restore(chosen[0], driver._like_at(like, like.buffer.capacity), with_buffer=False)
+        return driver.restore_run(run_dir, step, eval_episodes=episodes)
     except checkpoint.DamagedCheckpoint as error:
-        older = [str(s) for s, p in steps if p != chosen[0]][:len(steps) - 1]
-        hint = f"; older checkpoints: {', '.join(older)} (choose one with --step)" if older and step is None else ""
+        older = [s for s, _ in checkpoint.list_steps(os.path.join(run_dir, "checkpoints"))][:-1]
+        hint = f"; older checkpoints: {', '.join(map(str, older))} (choose one with --step)" if older and step is None else ""
         raise UsageError(f"{error}{hint}") from None
-    return program, state, meta, record, cfg
 
 
 def _eval_command(argv: Sequence[str]) -> int:

@@ -67,15 +67,11 @@ def snapshot(root) -> dict:
 
 
 def restore_tree(run_dir, step=None, with_buffer=True) -> tuple[dict, dict]:
-    """A run's checkpoint as a nested dict of numpy arrays (key data for keys), and its meta."""
-    from jaxsac import checkpoint
-    from jaxsac.cli import load_run_config
-    from jaxsac.train import make_train
+    """A run's checkpoint as a pytree of numpy arrays (key data for keys), and its metadata."""
+    from jaxsac.run import driver, population
 
-    trainer = make_train(load_run_config(str(run_dir)))
-    with checkpoint.Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True) as reader:
-        state, meta = reader.restore(checkpoint.abstract_state(trainer), step, with_buffer=with_buffer)
-    return jax.tree.map(np.asarray, checkpoint.to_tree(state)), meta
+    _, state, meta, _, _ = driver.restore_run(str(run_dir), step, with_buffer=with_buffer)
+    return population.to_host(state), meta
 
 
 def assert_trees_bitwise_equal(a: dict, b: dict) -> int:

@@ -102,6 +102,42 @@ def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: in
     return program, members, hparams, seeds
 
 
+def load_config(record: dict):
+    from jaxsac.config import TrainConfig
+
+    values = dict(record["config"])
+    if isinstance(values.get("hidden_sizes"), list):
+        values["hidden_sizes"] = tuple(values["hidden_sizes"])
+    try:
+        return TrainConfig(**values)
+    except (ConfigError, TypeError) as error:
+        raise rundir.RunDirError(f"the config.json of this run is not valid: {error}") from None
+
+
+def restore_run(run_dir: str, step: Optional[int] = None, with_buffer: bool = False,
+                eval_episodes: Optional[int] = None):
+    """A run directory's checkpoint at `step` (default: the newest): (program, state, metadata,
+    record, config); the state's buffer is None unless `with_buffer`."""
+    record = rundir.read_record(run_dir)
+    cfg = load_config(record)
+    if eval_episodes is not None:
+        cfg = cfg.replace(eval_episodes=eval_episodes)
+    program, _, hparams, _ = build(cfg, record["members"], replicas=record["replicas"])
+    check_eval_memory(program, "--episodes" if eval_episodes is not None else "--eval-episodes")
+    steps = checkpoint.list_steps(os.path.join(run_dir, rundir.CHECKPOINT_DIR))
+    if not steps:
+        raise checkpoint.CheckpointError(f"no checkpoints in {os.path.join(run_dir, rundir.CHECKPOINT_DIR)}")
+    chosen = [p for s, p in steps if s == step] if step is not None else [steps[-1][1]]
+    if not chosen:
+        raise checkpoint.CheckpointError(f"no checkpoint at env step {step} in {run_dir}; saved steps: "
+                                         f"{', '.join(str(s) for s, _ in steps)}")
+    like = program.abstract_state(hparams[0])
+    state, meta = checkpoint.restore(chosen[0], _like_at(like, like.buffer.capacity), with_buffer)
+    if with_buffer and state.buffer is not None:
+        state = state.replace(buffer=checkpoint.grow_buffer(state.buffer, like.buffer.capacity, program.sharding))
+    return program, state, meta, record, cfg
+
+
 def _finite_by_part(agent_state) -> dict:
     """For each top-level part of the agent's state (its parameters, optimizer states, ...):
     [agents] True where every value is finite."""
