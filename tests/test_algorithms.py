@@ -1,15 +1,20 @@
-"""The jitted update: compile once, pure, metrics present, config validation."""
+"""The agents' jitted update: compile once, pure, metrics present, config validation."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsac.algorithms import HParams, make_sac
+from jaxsac import agents
 from jaxsac.config import ConfigError, SACConfig
 from jaxsac.types import Transition
 
 OBS, ACT = 3, 2
+
+
+def make_agent(cfg):
+    agent = agents.make(cfg, OBS, ACT)
+    return agent, jax.jit(agent.update)
 
 
 def batch(seed, n=64):
@@ -26,15 +31,15 @@ def batch(seed, n=64):
 @pytest.mark.parametrize("algo_name", ["v1", "v2"])
 def test_update_does_not_retrace_on_new_data(algo_name):
     traces = []
-    algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=(16, 16)), OBS, ACT)
-    counted = jax.jit(lambda s, b, k: (traces.append(1), algo.update_fn(s, b, k))[1])
-    state = algo.init(jax.random.key(0))
+    cfg = SACConfig(algo=algo_name, hidden_sizes=(16, 16))
+    agent, update = make_agent(cfg)
+    counted = jax.jit(lambda s, b, k: (traces.append(1), agent.update(s, b, k))[1])
+    state = agent.init_from(jax.random.key(0), cfg)
     for i in range(3):
         state, metrics = counted(state, batch(i), jax.random.key(10 + i))
-        state2, _ = algo.update(state, batch(i + 5), jax.random.key(20 + i))
+        state2, _ = update(state, batch(i + 5), jax.random.key(20 + i))
     assert len(traces) == 1
-    assert algo.update._cache_size() == 1
-    assert int(state.step) == 3
+    assert update._cache_size() == 1
     expected = {"q_loss", "policy_loss", "q_mean", "log_prob", "entropy", "alpha"}
     expected |= {"v_loss", "v_mean"} if algo_name == "v1" else {"alpha_loss"}
     assert expected <= set(metrics)
@@ -43,73 +48,55 @@ def test_update_does_not_retrace_on_new_data(algo_name):
 
 @pytest.mark.parametrize("algo_name", ["v1", "v2"])
 def test_update_is_pure(algo_name):
-    algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=(16, 16)), OBS, ACT)
-    state = algo.init(jax.random.key(0))
+    cfg = SACConfig(algo=algo_name, hidden_sizes=(16, 16))
+    agent, update = make_agent(cfg)
+    state = agent.init_from(jax.random.key(0), cfg)
     before = jax.tree.map(np.asarray, state)
-    a, _ = algo.update(state, batch(1), jax.random.key(3))
-    b, _ = algo.update(state, batch(1), jax.random.key(3))
+    a, _ = update(state, batch(1), jax.random.key(3))
+    b, _ = update(state, batch(1), jax.random.key(3))
     jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, state), before)
     jax.tree.map(np.testing.assert_array_equal, a, b)
-    c, _ = algo.update(state, batch(1), jax.random.key(4))
+    c, _ = update(state, batch(1), jax.random.key(4))
     assert not np.allclose(np.asarray(a.policy_params["params"]["mean"]["kernel"]),
                            np.asarray(c.policy_params["params"]["mean"]["kernel"]))
 
 
-@pytest.mark.parametrize("algo_name", ["v1", "v2"])
-def test_flat_optimizer_takes_the_same_steps(algo_name):
-    """Adam over one flat vector per network is the per-array Adam, element for element: the
-    same parameters after several updates (to float32 rounding: XLA fuses the two differently),
-    with one state vector per network instead of a tree."""
-    states = []
-    for flat in (False, True):
-        algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=(16, 16), flat_optimizer=flat), OBS, ACT)
-        state = algo.init(jax.random.key(0))
-        for i in range(5):
-            state, _ = algo.update(state, batch(i), jax.random.key(10 + i))
-        states.append(state)
-    per_array, flat = states
-    for name in ("policy_params", "q_params", "v_params", "target_params", "log_alpha"):
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
-                     getattr(per_array, name), getattr(flat, name))
-    # The flat state holds each network's moments as one vector (optax.flatten's inner state).
-    mu = jax.tree.leaves(flat.q_opt_state)
-    n_q = sum(x.size for x in jax.tree.leaves(flat.q_params))
-    assert any(x.shape == (n_q,) for x in mu)
-    assert len(jax.tree.leaves(flat.q_opt_state)) < len(jax.tree.leaves(per_array.q_opt_state))
-
-
 def test_v1_target_moves_by_polyak_and_v2_target_tracks_q():
     cfg = SACConfig(algo="v1", hidden_sizes=(16, 16), tau=0.1)
-    algo = make_sac(cfg, OBS, ACT)
-    s0 = algo.init(jax.random.key(0))
-    jax.tree.map(np.testing.assert_array_equal, s0.target_params, s0.v_params)
-    s1, _ = algo.update(s0, batch(0), jax.random.key(1))
-    expected = jax.tree.map(lambda t, v: 0.9 * t + 0.1 * v, s0.target_params, s1.v_params)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8), s1.target_params, expected)
-    algo2 = make_sac(cfg.replace(algo="v2"), OBS, ACT)
-    t0 = algo2.init(jax.random.key(0))
-    assert t0.v_params is None
-    t1, _ = algo2.update(t0, batch(0), jax.random.key(1))
-    expected = jax.tree.map(lambda t, q: 0.9 * t + 0.1 * q, t0.target_params, t1.q_params)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8), t1.target_params, expected)
+    agent, update = make_agent(cfg)
+    s0 = agent.init_from(jax.random.key(0), cfg)
+    jax.tree.map(np.testing.assert_array_equal, s0.target_v_params, s0.v_params)
+    s1, _ = update(s0, batch(0), jax.random.key(1))
+    expected = jax.tree.map(lambda t, v: 0.9 * t + 0.1 * v, s0.target_v_params, s1.v_params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8), s1.target_v_params, expected)
+    cfg2 = cfg.replace(algo="v2")
+    agent2, update2 = make_agent(cfg2)
+    t0 = agent2.init_from(jax.random.key(0), cfg2)
+    assert not hasattr(t0, "v_params")  # each variant's state holds only its own fields
+    t1, _ = update2(t0, batch(0), jax.random.key(1))
+    expected = jax.tree.map(lambda t, q: 0.9 * t + 0.1 * q, t0.target_q_params, t1.q_params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8), t1.target_q_params, expected)
 
 
 def test_v2_temperature_follows_the_entropy_target():
     # Entropy far below the target: alpha must grow; far above: alpha must shrink.
     for target, direction in ((50.0, 1.0), (-50.0, -1.0)):
-        algo = make_sac(SACConfig(algo="v2", hidden_sizes=(16, 16), target_entropy=target, alpha_lr=1e-2), OBS, ACT)
-        state = algo.init(jax.random.key(0))
+        cfg = SACConfig(algo="v2", hidden_sizes=(16, 16), target_entropy=target, alpha_lr=1e-2)
+        agent, update = make_agent(cfg)
+        state = agent.init_from(jax.random.key(0), cfg)
         for i in range(5):
-            state, m = algo.update(state, batch(i), jax.random.key(i))
+            state, m = update(state, batch(i), jax.random.key(i))
         assert direction * float(state.log_alpha) > 0.02
 
 
 def test_the_target_entropy_is_given_or_scales_with_the_action_dimensions():
-    assert HParams.from_config(SACConfig(algo="v2"), 6).target_entropy == -6.0  # the v2 paper's -|A|
-    assert HParams.from_config(SACConfig(algo="v2", target_entropy_per_action=-0.5), 6).target_entropy == -3.0
+    def target(cfg):
+        return agents.make(cfg, OBS, 6).hparams(cfg)["target_entropy"]
+
+    assert target(SACConfig(algo="v2")) == -6.0  # the v2 paper's -|A|
+    assert target(SACConfig(algo="v2", target_entropy_per_action=-0.5)) == -3.0
     # An explicit target wins over the per-dimension rule.
-    cfg = SACConfig(algo="v2", target_entropy=1.5, target_entropy_per_action=-0.5)
-    assert HParams.from_config(cfg, 6).target_entropy == 1.5
+    assert target(SACConfig(algo="v2", target_entropy=1.5, target_entropy_per_action=-0.5)) == 1.5
 
 
 @pytest.mark.parametrize(
@@ -147,7 +134,7 @@ def test_config_errors_are_one_line(changes, message):
         ({"target_entropy": "low"}, "target_entropy must be a number or None"),
         ({"target_entropy_per_action": None}, "target_entropy_per_action must be a number, got None"),
         ({"algo": ["v1"]}, "algo must be a string"),
-        ({"flat_optimizer": 1}, "flat_optimizer must be true or false, got 1"),
+        ({"learn_alpha": 1}, "learn_alpha must be true or false, got 1"),
     ],
 )
 def test_config_type_errors_name_the_field(changes, message):

@@ -1,5 +1,7 @@
 """jaxsac's losses and updates equal the PyTorch reference's, from identical weights, batch and noise."""
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +11,8 @@ import torch
 from benchmarks.torch_reference import SACv1, SACv2
 from benchmarks.torch_reference import convert
 from jaxsac import losses
-from jaxsac.algorithms import HParams, make_sac
+from jaxsac import agents
+from jaxsac.agents import sac
 from jaxsac.config import SACConfig
 from jaxsac.types import Transition
 
@@ -79,13 +82,21 @@ def to_float64(tree):
     return jax.tree.map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
+class Algo(NamedTuple):
+    agent: agents.Agent
+    nets: sac.SACNetworks
+
+    def update(self, state, batch, key):
+        return jax.jit(self.agent.update)(state, batch, key)
+
+
 def make_pair(cfg: SACConfig, seed=0, dtype=torch.float32):
-    algo = make_sac(cfg, OBS, ACT)
-    state = algo.init(jax.random.key(seed))
+    algo = Algo(agents.make(cfg, OBS, ACT), sac.networks(cfg, ACT, with_v=cfg.algo == "v1"))
+    state = algo.agent.init_from(jax.random.key(seed), cfg)
     if dtype == torch.float64:
         # Hyperparameters too: float32(0.97) differs from 0.97 by 3e-8.
         state = to_float64(state).replace(
-            hparams=HParams.from_config(cfg, ACT, dtype=jnp.float64),
+            hparams={k: jnp.asarray(v, jnp.float64) for k, v in algo.agent.hparams(cfg).items()},
             log_alpha=jnp.log(jnp.asarray(cfg.alpha, jnp.float64)),
         )
     common = dict(hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, policy_lr=cfg.policy_lr,
@@ -138,7 +149,7 @@ def test_losses_equal_reference_at_identical_weights(cfg):
     with torch.no_grad():
         if cfg.algo == "v1":
             eps = torch.from_numpy(noise_v1(key).copy())
-            q_loss, _ = losses.v1_q_loss(state.q_params, state.target_params, batch, nets=nets,
+            q_loss, _ = losses.v1_q_loss(state.q_params, state.target_v_params, batch, nets=nets,
                                          gamma=cfg.gamma, reward_scale=cfg.reward_scale)
             target = cfg.reward_scale * rew_t + cfg.gamma * (1 - term_t) * agent.v_target(nobs_t)
             ref_q = sum(0.5 * (q(obs_t, act_t) - target).pow(2).mean() for q in (agent.q1, agent.q2))
@@ -152,7 +163,7 @@ def test_losses_equal_reference_at_identical_weights(cfg):
         else:
             eps_next, eps = (torch.from_numpy(e.copy()) for e in noise_v2(key))
             key_next, pi_key = jax.random.split(key)
-            q_loss, _ = losses.v2_q_loss(state.q_params, state.target_params, state.policy_params, batch, key_next,
+            q_loss, _ = losses.v2_q_loss(state.q_params, state.target_q_params, state.policy_params, batch, key_next,
                                          nets=nets, gamma=cfg.gamma, alpha=alpha, reward_scale=cfg.reward_scale)
             na, nlogp = agent.policy.sample(nobs_t, eps_next)
             qn = torch.min(agent.q1_target(nobs_t, na), agent.q2_target(nobs_t, na))

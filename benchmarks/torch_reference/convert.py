@@ -93,28 +93,28 @@ def _stack(trees: list):
 
 
 def sac_to_torch(state, agent) -> None:
-    """Copy a jaxsac SACState's networks (and targets) into a reference SACv1/SACv2 agent."""
+    """Copy a jaxsac SAC agent state's networks (and targets) into a reference SACv1/SACv2 agent."""
     policy_to_torch(state.policy_params, agent.policy)
     q_ensemble_to_torch(state.q_params, [agent.q1, agent.q2])
     if hasattr(agent, "v"):
         value_to_torch(state.v_params, agent.v)
-        value_to_torch(state.target_params, agent.v_target)
+        value_to_torch(state.target_v_params, agent.v_target)
     else:
-        q_ensemble_to_torch(state.target_params, [agent.q1_target, agent.q2_target])
+        q_ensemble_to_torch(state.target_q_params, [agent.q1_target, agent.q2_target])
         with torch.no_grad():
             agent.log_alpha.copy_(torch.tensor(float(np.asarray(state.log_alpha)), dtype=torch.float64))
 
 
 def sac_from_torch(agent) -> dict:
-    """The reference agent's weights as jaxsac param trees (keys as SACState fields)."""
+    """The reference agent's weights as jaxsac param trees (keys as the agent state's fields)."""
     out = {
         "policy_params": policy_from_torch(agent.policy),
         "q_params": q_ensemble_from_torch([agent.q1, agent.q2]),
     }
     if hasattr(agent, "v"):
         out["v_params"] = value_from_torch(agent.v)
-        out["target_params"] = value_from_torch(agent.v_target)
+        out["target_v_params"] = value_from_torch(agent.v_target)
     else:
-        out["target_params"] = q_ensemble_from_torch([agent.q1_target, agent.q2_target])
+        out["target_q_params"] = q_ensemble_from_torch([agent.q1_target, agent.q2_target])
         out["log_alpha"] = agent.log_alpha.detach().cpu().numpy().copy()
     return out

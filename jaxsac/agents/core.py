@@ -10,6 +10,7 @@ import dataclasses
 from typing import Any, Callable, Optional
 
 import jax
+import jax.numpy as jnp
 import optax
 
 from jaxsac.types import Params, PRNGKey, Transition
@@ -38,6 +39,10 @@ class Agent:
     update: Callable[[Any, Transition, PRNGKey], tuple[Any, dict]]
     act: Callable[..., jax.Array]
     policy_params: Callable[[Any], Params]
+
+    def init_from(self, key: PRNGKey, cfg, dtype=jnp.float32):
+        """`init` with the hyperparameters of `cfg`."""
+        return self.init(key, {k: jnp.asarray(v, dtype) for k, v in self.hparams(cfg).items()})
 
 
 # name -> make(cfg, observation_size, action_size, axis_name) -> Agent

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsac import distributions
-from jaxsac.losses import SACNetworks
+from jaxsac.losses import SACNetworks  # noqa: F401  (re-exported)
 from jaxsac.networks import Policy, QEnsemble, VNetwork
 
 # The config fields both variants trace (a sweep may vary them); each variant adds its own.
