@@ -24,7 +24,7 @@ sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 
 from benchmarks.common import environment, markdown_table, timed, write_json  # noqa: E402
 from benchmarks.profile_summary import profile_of  # noqa: E402
-from jaxsac.algorithms import make_sac  # noqa: E402
+from jaxsac import agents  # noqa: E402
 from jaxsac.config import SACConfig  # noqa: E402
 from jaxsac.types import Transition  # noqa: E402
 
@@ -44,14 +44,15 @@ def random_batches(key, seeds: int, batch: int) -> Transition:
 
 
 def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden, unroll: int = 1,
-              profile: str | None = None, hlo: str | None = None, optimizer: str = "per-array") -> dict:
+              profile: str | None = None, hlo: str | None = None) -> dict:
     """One configuration's updates/s. `profile`: also trace one timed scan there and summarize it
     per update; `hlo`: write the program's text there as traced (`.lowered.txt`) and as compiled
     (`.hlo.txt`, the kernels XLA made of it)."""
-    algo = make_sac(SACConfig(algo=algo_name, hidden_sizes=hidden, flat_optimizer=optimizer == "flat"), OBS, ACT)
-    states = jax.vmap(algo.init)(jax.random.split(jax.random.key(0), seeds))
+    cfg = SACConfig(algo=algo_name, hidden_sizes=hidden)
+    agent = agents.make(cfg, OBS, ACT)
+    states = jax.vmap(lambda k: agent.init_from(k, cfg))(jax.random.split(jax.random.key(0), seeds))
     data = random_batches(jax.random.key(1), seeds, batch)
-    update = jax.vmap(algo.update_fn)
+    update = jax.vmap(agent.update)
 
     def run(states, data, key):
         def body(states, i):
@@ -66,7 +67,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     lowered = run.lower(states, data, jax.random.key(2))
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t
-    name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}" + ("_flat" if optimizer == "flat" else "")
+    name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}"
     if hlo:
         os.makedirs(hlo, exist_ok=True)
         for suffix, program in ((".lowered.txt", lowered), (".hlo.txt", compiled)):
@@ -91,7 +92,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     assert np.isfinite(final_loss), "non-finite loss in benchmark"
     return {
         "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds, "unroll": unroll,
-        "optimizer": optimizer, "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
+        "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
         "us_per_update": 1e6 * t_med / updates, "compile_s": compile_s,
         "times_s": times, "profile": summary,
     }
@@ -154,8 +155,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--updates", type=int, default=2000, help="updates per timed scan")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--unroll", nargs="+", type=int, default=[1], help="unroll factors of the update scan")
-    p.add_argument("--optimizer", nargs="+", default=["per-array"], choices=["per-array", "flat"],
-                   help="jaxsac: Adam per parameter array, or over one flat vector per network (flat_optimizer)")
     p.add_argument("--torch-updates", type=int, default=300)
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of each jaxsac configuration "
@@ -181,10 +180,9 @@ def main(argv=None) -> int:
         for batch in args.batches:
             for seeds in args.seeds:
                 for unroll in args.unroll:
-                    for optimizer in args.optimizer:
-                        rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll,
-                                              args.profile, args.hlo, optimizer))
-                        print({k: v for k, v in rows[-1].items() if k not in ("times_s", "profile")}, flush=True)
+                    rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll,
+                                          args.profile, args.hlo))
+                    print({k: v for k, v in rows[-1].items() if k not in ("times_s", "profile")}, flush=True)
             for compiled in {"none": [], "eager": [False], "both": [False, True]}[args.torch]:
                 try:
                     rows.append(bench_torch(algo, batch, args.torch_updates, args.repeats, hidden, compiled))
@@ -197,7 +195,7 @@ def main(argv=None) -> int:
                     and r["batch"] == row["batch"] and "updates_per_s" in r), None)
         if ref and "updates_per_s" in row:
             row["vs_torch_eager"] = row["agent_updates_per_s"] / ref["updates_per_s"]
-    cols = ["impl", "algo", "batch", "seeds", "unroll", "optimizer", "updates_per_s", "agent_updates_per_s", "us_per_update",
+    cols = ["impl", "algo", "batch", "seeds", "unroll", "updates_per_s", "agent_updates_per_s", "us_per_update",
             "vs_torch_eager", "compile_s"]
     table = markdown_table(rows, cols)
     print(table)
