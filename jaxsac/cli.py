@@ -305,9 +305,6 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     if cfg.learning_starts >= cfg.total_steps:
         print(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's {cfg.total_steps:,} "
               "env steps: it takes no gradient step", file=sys.stderr)
-    agents_n = len(members) * cfg.num_seeds
-    print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {cfg.total_steps:,} env steps x {agents_n} "
-          f"agent{'s' * (agents_n > 1)}; run directory {out}", file=sys.stderr, flush=True)
     return _run(cfg, members if (args.grid or args.members) else None, out, False, args)
 
 

@@ -273,6 +273,14 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
                       f"from env step {saved:,}", file=sys.stderr, flush=True)
             rundir.keep_rows(out, [r for r in rundir.read_rows(out) if r["env_steps"] <= saved])
     done = saved or 0
+    if show and done < total:
+        agents_ = f"{num_agents} agent{'s' * (num_agents > 1)}"
+        if resume:
+            note = "" if meta.get("has_buffer") else " (its checkpoint has no replay buffer: it refills from here)"
+            print(f"jaxsac: resuming {out} at env step {done:,} of {total:,} ({agents_}){note}", file=sys.stderr, flush=True)
+        else:
+            print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {total:,} env steps x {agents_}"
+                  + (f"; run directory {out}" if out else ""), file=sys.stderr, flush=True)
     if done < total:
         run_chunk, evaluate, _ = compile_within_memory(program, like, state_bytes, state is not None, show)
     else:
