@@ -4,8 +4,8 @@ Default configuration (the Brax-notebook style halfcheetah run): generalized bac
 steps, 128 envs, 32 gradient updates per iteration (one step of all envs), batch 512, lr 6e-4,
 gamma 0.99, observation normalization, buffer 1,048,576, 8192 warm-up transitions, SAC v2,
 2x256 networks, Brax's temperature and std (target entropy -|A|/2, temperature learning rate
-3e-4, std = softplus(x) + 0.001), 128 deterministic evaluation episodes at the end: jaxsac's
-`brax-halfcheetah` preset.
+3e-4, std = softplus(x) + 0.001): jaxsac's `brax-halfcheetah` preset. Both evaluate on 128
+deterministic episodes every `--eval-every` env steps (100,000) and at the end.
 
     python benchmarks/bench_train.py --impl jaxsac brax --out benchmarks/results/train_h100.json
     python benchmarks/bench_train.py --impl floor          # the env alone at the same num_envs
@@ -15,7 +15,21 @@ gamma 0.99, observation normalization, buffer 1,048,576, 8192 warm-up transition
     python benchmarks/bench_train.py --impl jaxsac --profile /tmp/trace   # trace of one chunk
 
 Wall-clock includes compilation; jaxsac's compile time is measured exactly (ahead-of-time
-`lower().compile()` of each program), Brax's is estimated as its first epoch minus a later one.
+`lower().compile()` of each program), Brax's is estimated as its first epoch minus the median
+of the later ones (`compile_s`, with two epochs or more) and measured from JAX's own compile
+events (`compile_measured_s`: tracing, lowering and XLA compiling, wherever they fall).
+
+Time-to-return: every training row has an `eval_curve`, one point per evaluation, with the env
+steps, the deterministic eval return (jaxsac: per seed and their mean), `wall_s` (seconds
+since the run started, compile included), `eval_s` (that evaluation's own seconds) and
+`train_wall_s` (wall_s minus the seconds of every evaluation so far: the run as if it had not
+evaluated). jaxsac evaluates at the first chunk end past every multiple of `--eval-every`
+and after the last chunk; its evaluation program is compiled with the others, before the
+run. Brax evaluates `num_evals` times (`--brax-evals`; by default total steps / eval-every + 1,
+the first at step 0), and its `eval_s` is Brax's own `eval/epoch_eval_time`, which holds the
+evaluation's compile in its first evaluation; each point also keeps Brax's
+`training/walltime` (its prefill and epochs, their compile included, nothing else).
+`benchmarks/ttr.py` reads these curves.
 """
 
 from __future__ import annotations
@@ -70,11 +84,11 @@ def jaxsac_config(args, seeds: int):
         policy_lr=args.lr, q_lr=args.lr,
         pooled_resets=args.pooled_resets,
         flat_optimizer=args.flat_optimizer,
-        log_every=args.chunk_steps, eval_every=args.total_steps,
+        log_every=args.chunk_steps, eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
     )
     given = dict(alpha_lr=args.alpha_lr, target_entropy=args.target_entropy, log_std_min=args.log_std_min,
-                 log_std_param=args.log_std_param)
+                 log_std_param=args.log_std_param, hidden_sizes=tuple(args.hidden) if args.hidden else None)
     values.update({name: value for name, value in given.items() if value is not None})
     return TrainConfig(**values)
 
@@ -96,8 +110,10 @@ def divergence(curve: list[dict], learning_starts: int) -> dict:
 
 
 def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
-    """One jaxsac run. `on_chunk(row)` gets the row so far after every chunk (`partial`: the
-    compile and chunk times, the curve), so a run stopped part-way still leaves those."""
+    """One jaxsac run, evaluated at the first chunk end past every multiple of `args.eval_every`
+    env steps and after the last chunk. `on_chunk(row)` gets the row so far after every chunk
+    (`partial`: the compile and chunk times, the curves), so a run stopped part-way still
+    leaves those."""
     from jaxsac.train import make_train
 
     cfg = jaxsac_config(args, seeds)
@@ -113,7 +129,9 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     compile_s = time.perf_counter() - tc
     state = init(keys)
     jax.block_until_ready(state)
-    chunk_times, curve = [], []
+    chunk_times, curve, eval_curve = [], [], []
+    evaluated_s = 0.0  # seconds of every evaluation so far
+    last_bucket = 0
     # The traced chunk is the first that starts past warm-up, where every iteration updates.
     profiled = min(trainer.num_chunks - 1, -(-cfg.learning_starts // trainer.steps_per_chunk)) if args.profile else None
     for i in range(trainer.num_chunks):
@@ -130,16 +148,25 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
                       if k in metrics})
         print("chunk", {k: np.round(np.mean(v), 4).item() for k, v in curve[-1].items()},
               f"{chunk_times[-1]:.1f}s", flush=True)
+        done = int(np.asarray(metrics["env_steps"]).reshape(-1)[0])
+        if done // args.eval_every > last_bucket or i == trainer.num_chunks - 1:
+            last_bucket = done // args.eval_every
+            t = time.perf_counter()
+            ev = jax.device_get(evaluate(state))
+            now = time.perf_counter()
+            evaluated_s += now - t
+            returns = np.asarray(ev["eval_return_mean"], np.float64).reshape(-1).tolist()
+            eval_curve.append({"env_steps": done, "eval_returns": returns, "eval_return_mean": float(np.mean(returns)),
+                               "wall_s": now - t0, "eval_s": now - t, "train_wall_s": now - t0 - evaluated_s})
+            print("eval", {k: np.round(v, 1).tolist() for k, v in eval_curve[-1].items()}, flush=True)
         if on_chunk is not None:
             on_chunk({"impl": "jaxsac", "seeds": seeds, "partial": True, "chunks_done": i + 1,
                       "chunks": trainer.num_chunks, "compile_s": compile_s, "program_compile_s": program_compile_s,
-                      "chunk_times_s": chunk_times, "curve": curve, "profiled_chunk": profiled,
-                      **divergence(curve, cfg.learning_starts)})
-    t = time.perf_counter()
-    ev = jax.device_get(evaluate(state))
-    eval_s = time.perf_counter() - t
+                      "chunk_times_s": chunk_times, "curve": curve, "eval_every": args.eval_every,
+                      "eval_curve": eval_curve, "profiled_chunk": profiled, **divergence(curve, cfg.learning_starts),
+                      **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds)})
     total_s = time.perf_counter() - t0
-    returns = np.asarray(ev["eval_return_mean"]).tolist()
+    returns = eval_curve[-1]["eval_returns"]
     buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
     ideal = buffer_ideal_bytes(state)
     return {
@@ -148,10 +175,14 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
         "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
-        "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times), "eval_s": eval_s,
+        # eval_s: every evaluation's seconds together (`evals` of them; the last is the final one).
+        "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times),
+        "eval_s": evaluated_s, "evals": len(eval_curve),
         "without_compile_s": total_s - compile_s,
         "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
+        **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds),
         "eval_return_mean": float(np.mean(returns)), "eval_returns": returns,
+        "eval_every": args.eval_every, "eval_curve": eval_curve,
         "chunk_times_s": chunk_times, "curve": curve, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,
         "buffer_overhead": buffer_bytes / ideal - 1.0,
         # The traced chunk runs slower: leave it out when comparing chunk times.
@@ -159,6 +190,18 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
         "final_q_loss": np.asarray(metrics["q_loss"]).tolist(), **divergence(curve, cfg.learning_starts),
         "profile": profile_of(args.profile, trainer.iterations_per_chunk) if args.profile else None,
     }
+
+
+def training_rate(chunk_times: list[float], steps_per_chunk: int, learning_starts: int, seeds: int) -> dict:
+    """Env steps/s of the chunks that start past warm-up (every iteration in them updates), the
+    steady training rate that Brax's epochs are compared with; per agent and of all agents.
+    None while no such chunk has run."""
+    first = -(-learning_starts // steps_per_chunk)
+    times = chunk_times[first:]
+    if not times:
+        return {"train_env_steps_per_s_per_agent": None, "train_env_steps_per_s": None}
+    per_agent = steps_per_chunk * len(times) / sum(times)
+    return {"train_env_steps_per_s_per_agent": per_agent, "train_env_steps_per_s": per_agent * seeds}
 
 
 def buffer_ideal_bytes(state) -> int:
@@ -169,33 +212,98 @@ def buffer_ideal_bytes(state) -> int:
     return per_row * data.obs.shape[1]
 
 
-def run_brax(args, seed: int) -> dict:
+# JAX's duration events for tracing, lowering to MLIR and XLA's compile (jax._src.dispatch).
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+
+
+class CompileClock:
+    """When JAX traced, lowered and compiled while registered: each compile event is an interval
+    ending when JAX reports it (perf_counter seconds); `within` counts the union of the
+    intervals, so a trace nested in another counts once."""
+
+    def __init__(self):
+        self.intervals: list[tuple[float, float]] = []
+
+    def __call__(self, event: str, duration: float, **kwargs) -> None:
+        if event in COMPILE_EVENTS:
+            now = time.perf_counter()
+            self.intervals.append((now - duration, now))
+
+    def within(self, start: float = -np.inf, end: float = np.inf) -> float:
+        total, reach = 0.0, -np.inf
+        for a, b in sorted((max(a, start), min(b, end)) for a, b in self.intervals):
+            if b <= a:
+                continue
+            if a > reach:
+                total, reach = total + b - a, b
+            elif b > reach:
+                total, reach = total + b - reach, b
+        return total
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self)
+        return self
+
+    def __exit__(self, *exc):
+        unregister = getattr(jax.monitoring, "unregister_event_duration_listener", None)
+        if unregister is not None:
+            unregister(self)
+        return False
+
+
+def brax_num_evals(args) -> list[int]:
+    """Brax's num_evals for each of `args.brax_seeds`: `--brax-evals` (one value for every seed,
+    or one per seed), by default an evaluation every `--eval-every` env steps and at step 0."""
+    evals = args.brax_evals or [args.total_steps // args.eval_every + 1]
+    if len(evals) == 1:
+        evals = evals * len(args.brax_seeds)
+    if len(evals) != len(args.brax_seeds):
+        raise ConfigError(f"--brax-evals takes one value or one per --brax-seeds ({len(args.brax_seeds)}), "
+                          f"got {len(evals)}")
+    if min(evals) < 1:
+        raise ConfigError(f"--brax-evals must be >= 1, got {min(evals)}")
+    return evals
+
+
+def run_brax(args, seed: int, num_evals: int, on_eval=None) -> dict:
+    """One Brax SAC run of `num_evals` evaluations; `on_eval(row)` gets the row so far after
+    each (`partial`), so a run stopped part-way leaves its curve."""
     install_brax_shim()
     from brax.training.agents.sac import train as brax_sac
 
     env = brax_env(args)
-    stamps = []
+    stamps = []  # (perf_counter, env steps, scalar metrics) at each progress call: after each evaluation
+    prefill_steps = -(-args.learning_starts // args.num_envs) * args.num_envs
 
-    def progress(step, metrics):
-        stamps.append((time.perf_counter(), int(step), {k: float(v) for k, v in metrics.items()
-                                                         if np.ndim(v) == 0}))
+    with CompileClock() as clock:
+        t0 = time.perf_counter()
 
-    t0 = time.perf_counter()
-    _, _, metrics = brax_sac.train(
-        environment=env, num_timesteps=args.total_steps, episode_length=1000, num_envs=args.num_envs,
-        learning_rate=args.lr, discounting=0.99, seed=seed, batch_size=args.batch_size,
-        num_evals=args.brax_evals, normalize_observations=True, reward_scaling=1.0, tau=0.005,
-        min_replay_size=args.learning_starts, max_replay_size=args.buffer_size,
-        grad_updates_per_step=args.updates_per_iteration, deterministic_eval=True,
-        num_eval_envs=args.eval_episodes, progress_fn=progress,
-    )
-    total_s = time.perf_counter() - t0
+        def progress(step, metrics):
+            stamps.append((time.perf_counter(), int(step), {k: float(v) for k, v in metrics.items()
+                                                             if np.ndim(v) == 0}))
+            if on_eval is not None:
+                on_eval({"impl": "brax", "seeds": 1, "seed": seed, "partial": True, "num_evals": num_evals,
+                         **brax_timeline(stamps, t0, clock, prefill_steps)})
+
+        _, _, metrics = brax_sac.train(
+            environment=env, num_timesteps=args.total_steps, episode_length=1000, num_envs=args.num_envs,
+            learning_rate=args.lr, discounting=0.99, seed=seed, batch_size=args.batch_size,
+            num_evals=num_evals, normalize_observations=True, reward_scaling=1.0, tau=0.005,
+            min_replay_size=args.learning_starts, max_replay_size=args.buffer_size,
+            grad_updates_per_step=args.updates_per_iteration, deterministic_eval=True,
+            num_eval_envs=args.eval_episodes, progress_fn=progress,
+        )
+        total_s = time.perf_counter() - t0
     walltimes = [m.get("training/walltime") for _, _, m in stamps if "training/walltime" in m]
     epochs = np.diff([0.0] + walltimes).tolist() if walltimes else []
-    compile_est = (epochs[0] - statistics.median(epochs[1:])) if len(epochs) > 2 else None
+    compile_est = (epochs[0] - statistics.median(epochs[1:])) if len(epochs) > 1 else None
+    timeline = brax_timeline(stamps, t0, clock, prefill_steps)
     return {
-        "impl": "brax", "seeds": 1, "seed": seed, "env_steps": stamps[-1][1] if stamps else None,
-        "total_s": total_s, "compile_s": compile_est,
+        "impl": "brax", "seeds": 1, "seed": seed, "num_evals": num_evals,
+        "env_steps": stamps[-1][1] if stamps else None, "total_s": total_s,
+        # The first epoch (with the prefill before it) minus the median later one; None with one epoch.
+        "compile_s": compile_est,
         "without_compile_s": total_s - compile_est if compile_est is not None else None,
         "eval_return_mean": float(metrics["eval/episode_reward"]),
         "epoch_training_s": epochs,
@@ -205,8 +313,41 @@ def run_brax(args, seed: int) -> dict:
         "outside_training_s": total_s - sum(epochs) if epochs else None,
         "curve": [{"env_steps": step, "eval_return": m["eval/episode_reward"]}
                   for _, step, m in stamps if "eval/episode_reward" in m],
+        # Brax's own rate of its last epoch (its compile included when it is the only one).
         "env_steps_per_s": float(metrics.get("training/sps", np.nan)),
+        "compile_measured_s": clock.within(t0, t0 + total_s),
+        **timeline,
     }
+
+
+def brax_timeline(stamps: list, t0: float, clock: CompileClock, prefill_steps: int) -> dict:
+    """Brax's evaluation curve against wall-clock, and its training rate without compile.
+
+    Each evaluation ends at its progress call and lasted Brax's `eval/epoch_eval_time`; the
+    epoch before it ended where the evaluation began and lasted its env steps over Brax's
+    `training/sps` (the epoch alone, not the prefill). The compile that JAX reports inside each
+    window is counted apart."""
+    eval_curve, evaluated_s, epochs = [], 0.0, []
+    previous = None
+    for t, step, m in stamps:
+        eval_s = m.get("eval/epoch_eval_time", 0.0)
+        evaluated_s += eval_s
+        if "training/sps" in m:
+            steps = step - (prefill_steps if previous is None else previous)
+            end = t - eval_s
+            seconds = steps / m["training/sps"]
+            epochs.append((steps, seconds, clock.within(end - seconds, end)))
+            previous = step
+        eval_curve.append({"env_steps": step, "eval_return": m.get("eval/episode_reward"), "wall_s": t - t0,
+                           "eval_s": eval_s, "eval_compile_s": clock.within(t - eval_s, t),
+                           "training_walltime": m.get("training/walltime"), "train_wall_s": t - t0 - evaluated_s})
+    steps = sum(e[0] for e in epochs)
+    pure = sum(e[1] - e[2] for e in epochs)
+    return {"eval_curve": eval_curve, "epoch_compile_measured_s": [e[2] for e in epochs],
+            "eval_s": evaluated_s, "evals": len(eval_curve),
+            # Env steps/s of the epochs with the compile inside them taken out (the prefill's
+            # warm-up steps are not in them), against jaxsac's chunks past warm-up.
+            "train_env_steps_per_s_per_agent": steps / pure if epochs and pure > 0 else None}
 
 
 def brax_env(args):
@@ -273,7 +414,12 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=128)
     p.add_argument("--floor-steps", type=int, default=1000, help="floor: env steps per timed rollout")
     p.add_argument("--chunk-steps", type=int, default=50_000, help="jaxsac env steps per compiled chunk")
-    p.add_argument("--brax-evals", type=int, default=5, help="Brax num_evals (epochs + 1)")
+    p.add_argument("--eval-every", type=int, default=100_000,
+                   help="env steps between evaluations (jaxsac: the first chunk end past each multiple, and the end; "
+                   "Brax: the default num_evals)")
+    p.add_argument("--brax-evals", type=int, nargs="+", default=None,
+                   help="Brax num_evals (epochs + 1; one value, or one per --brax-seeds); default "
+                   "total steps / --eval-every + 1")
     p.add_argument("--num-seeds", type=int, nargs="+", default=[1], help="jaxsac: agents vmapped in one run")
     p.add_argument("--brax-seeds", type=int, nargs="+", default=[0])
     p.add_argument("--seed", type=int, default=0)
@@ -282,6 +428,8 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     # --target-entropy -6 --alpha-lr 6e-4 --log-std-min -20 --log-std-param clip (halfcheetah).
     p.add_argument("--target-entropy", type=float, default=None, help="jaxsac: default -|A|/2")
     p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default 3e-4")
+    p.add_argument("--hidden", type=int, nargs="+", default=None,
+                   help="jaxsac: hidden layer widths, default the preset's (256 256, Brax's); for toy runs")
     p.add_argument("--flat-optimizer", action="store_true", help="jaxsac: Adam over one flat vector per network")
     p.add_argument("--log-std-min", type=float, default=None, help="jaxsac: lower log-std bound, default log 0.001")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,
@@ -305,6 +453,9 @@ def main(argv=None) -> int:
     if args.floor_steps < 1:
         print(f"error: --floor-steps must be at least 1, got {args.floor_steps}", file=sys.stderr)
         return 2
+    if args.eval_every < 1:
+        print(f"error: --eval-every must be at least 1, got {args.eval_every}", file=sys.stderr)
+        return 2
     if args.backend == "none":
         args.backend = None
     if args.matmul_precision is not None:
@@ -314,14 +465,17 @@ def main(argv=None) -> int:
     def save(rows: list[dict], complete: bool) -> str:
         table = markdown_table([r for r in rows if r["impl"] != "floor"],
                                ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
-                                "env_steps_per_s", "eval_return_mean", "diverged_seeds", "buffer_overhead"])
+                                "evals", "eval_s", "train_env_steps_per_s_per_agent", "eval_return_mean",
+                                "diverged_seeds", "buffer_overhead"])
         write_json(args.out, {"benchmark": "train", "environment": env_info, "args": vars(args),
                               "complete": complete, "rows": rows, "table": table})
         return table
 
     try:
-        # The file is rewritten after every finished row and every jaxsac chunk: a run stopped
-        # part-way keeps those, and the chunks its unfinished run got through.
+        if "brax" in args.impl:
+            brax_num_evals(args)  # refused before anything runs
+        # The file is rewritten after every finished row, every jaxsac chunk and every Brax
+        # evaluation: a run stopped part-way keeps those, and what its unfinished run got through.
         rows = run_all(args, on_row=lambda rows: save(rows, complete=False))
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -334,7 +488,7 @@ def run_all(args, on_row=None) -> list[dict]:
     """Every requested implementation at every num_envs (and jaxsac at every seed count).
 
     `on_row(rows)` is called after each finished row with all the rows so far, and after each
-    jaxsac chunk with that run's partial row last."""
+    jaxsac chunk and each Brax evaluation with that run's partial row last."""
     rows = []
     done = on_row or (lambda rows: None)
     profile = args.profile  # one trace is enough: the first jaxsac run's
@@ -350,12 +504,14 @@ def run_all(args, on_row=None) -> list[dict]:
                 partial = lambda part: done([*rows, {"num_envs": num_envs, **part}])  # noqa: E731
                 rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds, on_chunk=partial)})
                 profile = one.profile = None
-                print({k: v for k, v in rows[-1].items() if k not in ("chunk_times_s", "curve", "profile")}, flush=True)
+                hidden = ("chunk_times_s", "curve", "eval_curve", "profile")
+                print({k: v for k, v in rows[-1].items() if k not in hidden}, flush=True)
                 done(rows)
         if "brax" in args.impl:
-            for seed in args.brax_seeds:
-                rows.append({"num_envs": num_envs, **run_brax(one, seed)})
-                print(rows[-1], flush=True)
+            for seed, num_evals in zip(args.brax_seeds, brax_num_evals(args)):
+                partial = lambda part: done([*rows, {"num_envs": num_envs, **part}])  # noqa: E731
+                rows.append({"num_envs": num_envs, **run_brax(one, seed, num_evals, on_eval=partial)})
+                print({k: v for k, v in rows[-1].items() if k not in ("eval_curve",)}, flush=True)
                 done(rows)
     return rows
 

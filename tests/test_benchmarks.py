@@ -9,6 +9,7 @@ import jax
 import pytest
 
 from benchmarks import bench_train, bench_update, plot_results, profile_summary
+from jaxsac.config import ConfigError
 
 
 def test_union_of_intervals_counts_overlaps_once():
@@ -54,16 +55,92 @@ def test_bench_update_profiles_kernels_per_update_and_writes_the_compiled_progra
 
 def test_bench_train_runs_brax_sac_and_times_what_lies_outside_its_epochs(tmp_path):
     out = tmp_path / "brax.json"
+    # --eval-every 1024 of 2048 steps: num_evals 3 (step 0, after each of two epochs).
     assert bench_train.main(["--impl", "brax", "--env", "inverted_pendulum", "--total-steps", "2048",
                              "--num-envs", "8", "--batch-size", "32", "--updates-per-iteration", "1",
                              "--learning-starts", "256", "--buffer-size", "4096", "--eval-episodes", "2",
-                             "--brax-evals", "3", "--out", str(out)]) == 0
+                             "--eval-every", "1024", "--out", str(out)]) == 0
     row = json.loads(out.read_text())["rows"][0]
-    assert row["impl"] == "brax" and row["env_steps"] == 2048
+    assert row["impl"] == "brax" and row["env_steps"] == 2048 and row["num_evals"] == 3
     assert len(row["progress_s"]) == 3 == len(row["curve"])  # one progress call per evaluation
     assert row["progress_s"] == sorted(row["progress_s"]) and row["progress_s"][-1] <= row["total_s"]
     assert 0 < row["outside_training_s"] < row["total_s"]
     assert all(r == r for r in (c["eval_return"] for c in row["curve"]))  # finite, not NaN
+    # The time-to-return curve: Brax's own times at each evaluation, and the same subtraction
+    # of evaluation seconds as jaxsac's.
+    curve = row["eval_curve"]
+    assert [p["env_steps"] for p in curve] == [c["env_steps"] for c in row["curve"]] == [0, 1152, 2048]
+    assert [p["eval_return"] for p in curve] == [c["eval_return"] for c in row["curve"]]
+    assert curve[0]["training_walltime"] is None and 0 < curve[1]["training_walltime"] < curve[2]["training_walltime"]
+    assert [p["wall_s"] for p in curve] == pytest.approx(row["progress_s"])
+    assert all(p["eval_s"] > 0 and 0 <= p["eval_compile_s"] <= p["eval_s"] + 1e-6 for p in curve)
+    evaluated = 0.0
+    for p in curve:
+        evaluated += p["eval_s"]
+        assert p["train_wall_s"] == pytest.approx(p["wall_s"] - evaluated)
+    assert row["evals"] == 3 and row["eval_s"] == pytest.approx(evaluated)
+    # JAX's own compile events: the first epoch compiles, the second finds it compiled.
+    assert 0 < row["compile_measured_s"] <= row["total_s"]
+    first, second = row["epoch_compile_measured_s"]
+    assert first > 0 and second < first
+    assert row["train_env_steps_per_s_per_agent"] > 0 and row["compile_s"] is not None
+
+
+def test_brax_evaluations_default_to_every_eval_every_steps_and_may_differ_per_seed():
+    def evals(*argv):
+        return bench_train.brax_num_evals(bench_train.parser().parse_args(list(argv)))
+
+    assert evals() == [11]  # 1M steps, every 100k, and step 0
+    assert evals("--eval-every", "250000", "--brax-seeds", "0", "1") == [5, 5]
+    assert evals("--eval-every", "2000000") == [1]  # only at the end
+    assert evals("--brax-seeds", "2", "1", "--brax-evals", "1", "11") == [1, 11]
+    for argv, message in [(("--brax-seeds", "0", "1", "2", "--brax-evals", "1", "11"), "one per --brax-seeds"),
+                          (("--brax-evals", "0"), ">= 1")]:
+        with pytest.raises(ConfigError, match=message):
+            evals(*argv)
+
+
+def test_compile_clock_counts_overlapping_compile_events_once():
+    clock = bench_train.CompileClock()
+    clock.intervals = [(0.0, 10.0), (5.0, 15.0), (20.0, 30.0), (21.0, 22.0)]
+    assert clock.within() == 25.0
+    assert clock.within(8.0, 25.0) == pytest.approx(12.0)  # 8-15 and 20-25
+    assert clock.within(15.0, 20.0) == 0.0
+    clock(bench_train.COMPILE_EVENTS[2], 2.0)
+    clock("/jax/some/other/event", 5.0)  # not a compile
+    assert len(clock.intervals) == 5
+
+
+def test_bench_train_records_jaxsac_eval_returns_against_wall_clock(tmp_path):
+    out = tmp_path / "train.json"
+    # 500-step chunks (125 iterations of 4 envs), an evaluation every 1,000 steps: 3 of them.
+    assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "4",
+                             "--num-seeds", "2", "--total-steps", "3000", "--chunk-steps", "500", "--eval-every", "1000",
+                             "--learning-starts", "500", "--batch-size", "32", "--buffer-size", "4000",
+                             "--updates-per-iteration", "1", "--eval-episodes", "2", "--hidden", "16", "16",
+                             "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    curve = row["eval_curve"]
+    assert row["eval_every"] == 1000 and [p["env_steps"] for p in curve] == [1000, 2000, 3000]
+    evaluated = 0.0
+    for p in curve:
+        assert len(p["eval_returns"]) == 2 and p["eval_return_mean"] == pytest.approx(sum(p["eval_returns"]) / 2)
+        assert p["eval_s"] > 0
+        evaluated += p["eval_s"]
+        assert p["train_wall_s"] == pytest.approx(p["wall_s"] - evaluated)
+    assert [p["wall_s"] for p in curve] == sorted(p["wall_s"] for p in curve)
+    assert row["compile_s"] < curve[0]["train_wall_s"] and curve[-1]["wall_s"] <= row["total_s"]
+    assert row["evals"] == 3 and row["eval_s"] == pytest.approx(evaluated)
+    assert curve[-1]["eval_returns"] == row["eval_returns"]  # the last evaluation is the final one
+    # Chunks past warm-up only (the first holds the 500 warm-up steps): per agent and of both.
+    assert row["train_env_steps_per_s_per_agent"] > 0
+    assert row["train_env_steps_per_s"] == pytest.approx(2 * row["train_env_steps_per_s_per_agent"])
+
+
+def test_training_rate_leaves_out_the_chunks_that_hold_warm_up():
+    rate = bench_train.training_rate([9.0, 2.0, 2.0], steps_per_chunk=100, learning_starts=100, seeds=3)
+    assert rate == {"train_env_steps_per_s_per_agent": 50.0, "train_env_steps_per_s": 150.0}  # chunk 0 left out
+    assert bench_train.training_rate([9.0], 100, 150, 1)["train_env_steps_per_s_per_agent"] is None
 
 
 def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
@@ -124,7 +201,7 @@ def test_bench_train_runs_the_brax_preset_with_brax_temperature_unless_told_othe
     args = bench_train.parser().parse_args([])
     cfg = bench_train.jaxsac_config(argparse.Namespace(**{**vars(args), "num_envs": 128}), seeds=1)
     assert cfg == TrainConfig(**{**presets.resolve("brax-halfcheetah"), "episode_length": 1000, "log_every": 50_000,
-                                 "eval_every": 1_000_000, "eval_episodes": 128})
+                                 "eval_every": 100_000, "eval_episodes": 128})
     assert (cfg.target_entropy_for(6), cfg.alpha_lr, cfg.log_std_param) == (-3.0, 3e-4, "softplus")
     args = bench_train.parser().parse_args(["--target-entropy", "-6", "--alpha-lr", "6e-4", "--log-std-min", "-20",
                                              "--log-std-param", "clip", "--lr", "1e-3"])
@@ -289,3 +366,4 @@ def test_plot_results_labels_update_rows_by_optimizer_and_unroll(tmp_path):
     path.write_text(json.dumps({"benchmark": "update", "rows": rows, "environment": {"xla_flags": "--x=1"}}))
     assert plot_results.main([str(path)]) == 0
     assert (tmp_path / "update.png").exists()
+
