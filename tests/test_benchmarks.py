@@ -8,7 +8,7 @@ import re
 import jax
 import pytest
 
-from benchmarks import bench_train, bench_update, plot_results, profile_summary
+from benchmarks import bench_train, bench_update, plot_results, profile_summary, ttr
 from jaxsac.config import ConfigError
 
 
@@ -366,4 +366,78 @@ def test_plot_results_labels_update_rows_by_optimizer_and_unroll(tmp_path):
     path.write_text(json.dumps({"benchmark": "update", "rows": rows, "environment": {"xla_flags": "--x=1"}}))
     assert plot_results.main([str(path)]) == 0
     assert (tmp_path / "update.png").exists()
+
+
+def _point(steps, train_wall_s, **returns):
+    return {"env_steps": steps, "wall_s": train_wall_s + 1.0, "eval_s": 0.5, "train_wall_s": train_wall_s, **returns}
+
+
+def _brax_row(seed, returns, partial=False, sps=1000.0):
+    curve = [_point(100 * (i + 1), 10.0 * (i + 1), eval_return=r) for i, r in enumerate(returns)]
+    return {"impl": "brax", "seed": seed, "num_evals": len(returns), "eval_curve": curve, "partial": partial,
+            "train_env_steps_per_s_per_agent": sps}
+
+
+def _ttr_file(tmp_path, name, rows, card="H100", env="halfcheetah", date="2026-12-18T10:00:00+00:00"):
+    path = tmp_path / name
+    path.write_text(json.dumps({"benchmark": "train", "args": {"env": env}, "rows": rows,
+                                "environment": {"card": card, "date": date, "command": "bench_train.py"}}))
+    return str(path)
+
+
+def test_ttr_takes_r_from_brax_finals_and_the_first_evaluation_at_or_above_it(tmp_path):
+    # Brax finals 100, 200, 300: R = 200.
+    jax_curve = [_point(100, 5.0, eval_returns=[150.0, 100.0, 50.0]),  # mean 100
+                 _point(200, 9.0, eval_returns=[250.0, 199.0, 150.0]),  # mean 199.67: below R, no interpolation
+                 _point(300, 12.0, eval_returns=[260.0, 240.0, 160.0])]  # mean 220: the first at or above R
+    jax_row = {"impl": "jaxsac", "seeds": 3, "eval_curve": jax_curve, "train_env_steps_per_s_per_agent": 500.0}
+    a = _ttr_file(tmp_path, "a.json", [jax_row, _brax_row(0, [50.0, 150.0, 100.0], sps=1000.0)])
+    b = _ttr_file(tmp_path, "b.json", [_brax_row(2, [250.0, 300.0]), _brax_row(1, [50.0, 199.9, 200.0]),
+                                       _brax_row(3, [900.0], partial=True)], date="2026-12-18T10:20:00+00:00")
+    out = tmp_path / "ttr.json"
+    assert ttr.main([a, b, "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["R"] == 200.0 and sorted(result["r_seeds"]) == [0, 1, 2]  # the partial seed 3 is not in R
+    assert (result["card"], result["date"]) == ("H100", "2026-12-18")
+    by_seed = {b["seed"]: b["tt_return"] for b in result["brax"]}
+    assert by_seed[0] is None  # 150 at most: never
+    assert (by_seed[1]["env_steps"], by_seed[1]["train_wall_s"]) == (300, 30.0)  # 200.0 == R counts, 199.9 does not
+    assert (by_seed[2]["env_steps"], by_seed[2]["train_wall_s"]) == (100, 10.0)
+    assert by_seed[3]["train_wall_s"] == 10.0  # listed, but neither in R nor in Brax's mean
+    assert result["tt_return_brax_halfcheetah_s"] == 20.0 and result["brax_seeds_reaching_r"] == "2 of 3"
+    (jax,) = result["jaxsac"]
+    assert (jax["tt_return"]["env_steps"], jax["tt_return"]["train_wall_s"]) == (300, 12.0)
+    per_seed = [t and t["env_steps"] for t in jax["tt_return_per_seed"]]
+    assert per_seed == [200, 300, None]
+    assert result["tt_return_halfcheetah_s"] == 12.0
+    assert result["tt_return_speedup_vs_brax"] == pytest.approx(20.0 / 12.0)
+    # jaxsac's rate per agent over Brax's, from the one file (call) that holds both.
+    assert [r["file"] for r in result["sps"]] == [a] and result["train_halfcheetah_sps_ratio_vs_brax"] == 0.5
+
+
+def test_ttr_gives_none_where_jaxsac_never_reaches_r(tmp_path):
+    jax_row = {"impl": "jaxsac", "seeds": 3, "eval_curve": [_point(100, 5.0, eval_returns=[10.0, 20.0, 30.0])]}
+    path = _ttr_file(tmp_path, "a.json", [jax_row, _brax_row(0, [100.0])])
+    result = ttr.summarize([path])
+    assert result["R"] == 100.0 and result["jaxsac"][0]["tt_return"] is None
+    assert result["jaxsac"][0]["tt_return_per_seed"] == [None, None, None]
+    assert result["tt_return_halfcheetah_s"] is None and result["tt_return_speedup_vs_brax"] is None
+    assert result["tt_return_brax_halfcheetah_s"] == 10.0
+    assert result["train_halfcheetah_sps_ratio_vs_brax"] is None  # this jaxsac row has no rate
+
+
+def test_ttr_refuses_files_that_do_not_combine_in_one_line(tmp_path, capsys):
+    brax = _ttr_file(tmp_path, "a.json", [_brax_row(0, [100.0])])
+    old = _ttr_file(tmp_path, "old.json", [{"impl": "brax", "seed": 1, "curve": []}])
+    for files, message in [
+        ([brax, _ttr_file(tmp_path, "h200.json", [_brax_row(1, [1.0])], card="H200")], "ran on card H200, not H100"),
+        ([brax, _ttr_file(tmp_path, "hopper.json", [_brax_row(1, [1.0])], env="hopper")], "ran on env hopper"),
+        ([brax, brax], "Brax seed 0 was run twice"),
+        ([_ttr_file(tmp_path, "p.json", [_brax_row(0, [1.0], partial=True)])], "no finished Brax run"),
+        ([old], "without an eval_curve"),
+        ([str(tmp_path / "missing.json")], "cannot read"),
+    ]:
+        assert ttr.main(files) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("ttr: error:") and message in err and "\n" not in err
 
