@@ -33,6 +33,14 @@ cut part-way, as a row marked `partial`). The stages:
 - seed_sweep: jaxsac with 1, 8 and 32 agents, then 64 in a process of its own, 100k-step runs
   (on an H200 the four took about 6 minutes in all; the full run with 64 agents would take
   about 20).
+- ttr_a, ttr_b: time to return, the full run, every run evaluated on 128 episodes: ttr_a is
+  jaxsac's `brax-halfcheetah` run with 3 agents vmapped, evaluated every 100k env steps, and
+  Brax's seed 0, evaluated once at the end; ttr_b is Brax's seeds 2 (once at the end) and 1
+  (every 100k steps, 11 evaluations). Each stage is meant to fit one process of under 10
+  minutes (about 530 and 550 s on an H100): three Brax runs at 11 evaluations (about 320 s
+  each) and jaxsac's (about 300 s) need 1,260 s, so two of the three Brax seeds evaluate only
+  at the end, which is what R, their mean final return, needs. `benchmarks/ttr.py` reads both
+  files.
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "32", "--total-steps", "300000"
               "--eval-episodes", "16", "--parallel-compile"]
 # The v2 paper's temperature and std for halfcheetah (|A| = 6), against the defaults (Brax's).
 PAPER_TEMPERATURE = ["--target-entropy", "-6", "--alpha-lr", "6e-4", "--log-std-min", "-20", "--log-std-param", "clip"]
+TTR = ["--eval-every", "100000", "--eval-episodes", "128", "--parallel-compile"]
 
 
 class Run(NamedTuple):
@@ -110,6 +119,10 @@ def stages() -> dict[str, list[Run]]:
                           "--parallel-compile"])],
         "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train", [*SHORT, "--num-seeds", "1", "8", "32"]),
                        Run("train_halfcheetah_seed_sweep_64", "bench_train", [*SHORT, "--num-seeds", "64"])],
+        "ttr_a": [Run("ttr_halfcheetah_a", "bench_train",
+                      ["--impl", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "--brax-evals", "1", *TTR])],
+        "ttr_b": [Run("ttr_halfcheetah_b", "bench_train",
+                      ["--impl", "brax", "--brax-seeds", "2", "1", "--brax-evals", "1", "11", *TTR])],
     }
 
 
