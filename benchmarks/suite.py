@@ -61,7 +61,9 @@ SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000"
 UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
              "--torch", "none"]
 DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "32", "--total-steps", "300000", "--chunk-steps", "50000",
-              "--eval-episodes", "16", "--parallel-compile"]
+              "--eval-episodes", "16", "--eval-every", "300000", "--parallel-compile"]
+# The stages written before time-to-return evaluate once, at the end, as their results did.
+ONCE = ["--eval-every", "1000000"]
 # The v2 paper's temperature and std for halfcheetah (|A| = 6), against the defaults (Brax's).
 PAPER_TEMPERATURE = ["--target-entropy", "-6", "--alpha-lr", "6e-4", "--log-std-min", "-20", "--log-std-param", "clip"]
 TTR = ["--eval-every", "100000", "--eval-episodes", "128", "--parallel-compile"]
@@ -93,7 +95,7 @@ def stages() -> dict[str, list[Run]]:
             Run("ab_flat_optimizer", "bench_train", [*SHORT, "--flat-optimizer"]),
         ],
         "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
-                      ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile"]) for n in (1, 32)],
+                      ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile", *ONCE]) for n in (1, 32)],
         "divergence": [
             Run("divergence_default_32seeds", "bench_train", [*DIVERGENCE, *PAPER_TEMPERATURE]),
             Run("divergence_braxtemp_clip_32seeds", "bench_train", [*DIVERGENCE, "--log-std-param", "clip"]),
@@ -113,10 +115,10 @@ def stages() -> dict[str, list[Run]]:
                       ["--impl", "floor", "--num-envs", "128", "4096", "--floor-steps", "200"])],
         "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
-                      "--brax-evals", "1", "--parallel-compile"])],
+                      "--brax-evals", "1", "--parallel-compile", *ONCE])],
         "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
                          ["--impl", "floor", "jaxsac", "--num-envs", "4096", "2048", "512", "128", "--floor-steps", "200",
-                          "--parallel-compile"])],
+                          "--parallel-compile", *ONCE])],
         "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train", [*SHORT, "--num-seeds", "1", "8", "32"]),
                        Run("train_halfcheetah_seed_sweep_64", "bench_train", [*SHORT, "--num-seeds", "64"])],
         "ttr_a": [Run("ttr_halfcheetah_a", "bench_train",
