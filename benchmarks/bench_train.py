@@ -80,10 +80,8 @@ def jaxsac_config(args, seeds: int):
         backend=args.backend, episode_length=1000, num_seeds=seeds, seed=args.seed,
         total_steps=args.total_steps, num_envs=args.num_envs, batch_size=args.batch_size,
         buffer_size=args.buffer_size, learning_starts=args.learning_starts,
-        updates_per_iteration=args.updates_per_iteration, update_unroll=args.update_unroll,
+        updates_per_iteration=args.updates_per_iteration,
         policy_lr=args.lr, q_lr=args.lr,
-        pooled_resets=args.pooled_resets,
-        flat_optimizer=args.flat_optimizer,
         log_every=args.chunk_steps, eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
     )
@@ -114,21 +112,26 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     env steps and after the last chunk. `on_chunk(row)` gets the row so far after every chunk
     (`partial`: the compile and chunk times, the curves), so a run stopped part-way still
     leaves those."""
-    from jaxsac.train import make_train
+    from jaxsac.run import driver
+    from jaxsac.run.population import population_inputs
 
     cfg = jaxsac_config(args, seeds)
     t0 = time.perf_counter()
-    trainer = make_train(cfg)
-    keys = trainer.seed_keys()
+    program, _, hparams, seed_list = driver.build(cfg)
     tc = time.perf_counter()
-    compiled = trainer.precompile(parallel=args.parallel_compile)
-    init, run_chunk, evaluate = (compiled[name][0] for name in ("init", "chunk", "eval"))
-    refresh = compiled["refresh"][0] if "refresh" in compiled else None
+    # The chunk and evaluation as a run compiles them (side by side in threads on a GPU), then init.
+    compiled = program.compile(program.abstract_state(hparams[0]))
+    run_chunk, evaluate = compiled["chunk"][0], compiled["eval"][0]
+    inputs = population_inputs(program, hparams, seed_list)
+    t = time.perf_counter()
+    init = jax.jit(program.init).lower(*inputs).compile()
+    compiled["init"] = (init, time.perf_counter() - t)
     # Each program's own compile time (overlapping ones when compiled in threads).
     program_compile_s = {name: seconds for name, (_, seconds) in compiled.items()}
     compile_s = time.perf_counter() - tc
-    state = init(keys)
+    state = init(*inputs)
     jax.block_until_ready(state)
+    trainer = program.loop
     chunk_times, curve, eval_curve = [], [], []
     evaluated_s = 0.0  # seconds of every evaluation so far
     last_bucket = 0
@@ -137,14 +140,13 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     for i in range(trainer.num_chunks):
         t = time.perf_counter()
         with jax.profiler.trace(args.profile) if i == profiled else contextlib.nullcontext():
-            if refresh is not None:
-                state = refresh(state)  # the next initial states, drawn between chunks
             state, metrics = run_chunk(state)
             jax.block_until_ready(metrics)
         chunk_times.append(time.perf_counter() - t)
+        metrics = {k: np.asarray(v)[:seeds, 0] for k, v in jax.device_get(metrics).items()}  # replica 0 of each agent
         # A few scalars per chunk, so a run that does not learn shows where it went wrong.
         curve.append({k: np.asarray(metrics[k]).tolist() for k in
-                      ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy", "repeated_starts")
+                      ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy")
                       if k in metrics})
         print("chunk", {k: np.round(np.mean(v), 4).item() for k, v in curve[-1].items()},
               f"{chunk_times[-1]:.1f}s", flush=True)
@@ -155,7 +157,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
             ev = jax.device_get(evaluate(state))
             now = time.perf_counter()
             evaluated_s += now - t
-            returns = np.asarray(ev["eval_return_mean"], np.float64).reshape(-1).tolist()
+            returns = np.asarray(ev["eval_return_mean"], np.float64)[:seeds].tolist()
             eval_curve.append({"env_steps": done, "eval_returns": returns, "eval_return_mean": float(np.mean(returns)),
                                "wall_s": now - t0, "eval_s": now - t, "train_wall_s": now - t0 - evaluated_s})
             print("eval", {k: np.round(v, 1).tolist() for k, v in eval_curve[-1].items()}, flush=True)
@@ -170,8 +172,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
     ideal = buffer_ideal_bytes(state)
     return {
-        "impl": "jaxsac", "seeds": seeds, "parallel_compile": args.parallel_compile, "pooled_resets": args.pooled_resets,
-        "flat_optimizer": args.flat_optimizer,
+        "impl": "jaxsac", "seeds": seeds,
         "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
@@ -208,8 +209,8 @@ def buffer_ideal_bytes(state) -> int:
     """Raw bytes of the stored fields of one agent's buffer (float32 obs, action, reward,
     next_obs, terminated per slot), the floor any buffer layout must hold."""
     data = state.buffer.data
-    per_row = sum(int(np.prod(x.shape[2:])) * x.dtype.itemsize for x in jax.tree.leaves(data))
-    return per_row * data.obs.shape[1]
+    per_row = sum(int(np.prod(x.shape[3:])) * x.dtype.itemsize for x in jax.tree.leaves(data))
+    return per_row * data.obs.shape[2]
 
 
 # JAX's duration events for tracing, lowering to MLIR and XLA's compile (jax._src.dispatch).
@@ -407,7 +408,6 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
                    help="envs per agent; several values make a scaling sweep at fixed total steps")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--updates-per-iteration", type=int, default=32)
-    p.add_argument("--update-unroll", type=int, default=1, help="jaxsac: unroll of the loop over an iteration's updates")
     p.add_argument("--lr", type=float, default=6e-4)
     p.add_argument("--buffer-size", type=int, default=1_048_576)
     p.add_argument("--learning-starts", type=int, default=8192)
@@ -430,14 +430,10 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--alpha-lr", type=float, default=None, help="jaxsac: default 3e-4")
     p.add_argument("--hidden", type=int, nargs="+", default=None,
                    help="jaxsac: hidden layer widths, default the preset's (256 256, Brax's); for toy runs")
-    p.add_argument("--flat-optimizer", action="store_true", help="jaxsac: Adam over one flat vector per network")
     p.add_argument("--log-std-min", type=float, default=None, help="jaxsac: lower log-std bound, default log 0.001")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,
                    help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form, "
                    "the default)")
-    p.add_argument("--parallel-compile", action="store_true", help="jaxsac: compile the programs in threads")
-    p.add_argument("--pooled-resets", action="store_true",
-                   help="jaxsac: restart finished envs from states drawn between chunks (no reset in the chunk)")
     # On NVIDIA GPUs XLA may run float32 matmuls in TF32 by default; the CPU runs them in full
     # float32. "highest" forces full float32 for both implementations of the run.
     p.add_argument("--matmul-precision", default=None, choices=["default", "high", "highest"],

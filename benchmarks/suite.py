@@ -12,8 +12,7 @@ cut part-way, as a row marked `partial`). The stages:
 - profile: a jax.profiler trace of one training chunk, summarized (where the iteration goes).
 - ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,
   CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
-  autotuning off, unroll 8, pooled resets, the programs compiled one after another instead of
-  in threads, Adam over one flat vector per network.
+  autotuning off.
 - seeds: the full run with 1 and with 32 agents vmapped, one process each.
 - divergence: 300k steps of the run with 32 agents vmapped, at the v2 paper's temperature
   settings (target entropy -|A|, temperature learning rate 6e-4, log-std clamped to [-20, 2];
@@ -23,8 +22,7 @@ cut part-way, as a row marked `partial`). The stages:
   diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
-- update_ab: updates/s with Adam per parameter array and over one flat vector per network, and
-  with XLA's Triton matrix products off (cuBLAS), at 1 and 32 agents.
+- update_ab: updates/s with XLA's Triton matrix products off (cuBLAS), at 1 and 32 agents.
 - floor: the env alone at 128 and 4,096 envs (one and 32 agents' worth), 200-step rollouts.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
   evaluating once at the end (Brax's default five evaluations are work jaxsac's run skips).
@@ -57,16 +55,16 @@ ROOT = __file__.rsplit("/benchmarks/", 1)[0]
 COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 CONCURRENT = COMMAND_BUFFERS + " --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000", "--eval-episodes", "16",
-         "--parallel-compile"]
+         ]
 UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
              "--torch", "none"]
 DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "32", "--total-steps", "300000", "--chunk-steps", "50000",
-              "--eval-episodes", "16", "--eval-every", "300000", "--parallel-compile"]
+              "--eval-episodes", "16", "--eval-every", "300000"]
 # The stages written before time-to-return evaluate once, at the end, as their results did.
 ONCE = ["--eval-every", "1000000"]
 # The v2 paper's temperature and std for halfcheetah (|A| = 6), against the defaults (Brax's).
 PAPER_TEMPERATURE = ["--target-entropy", "-6", "--alpha-lr", "6e-4", "--log-std-min", "-20", "--log-std-param", "clip"]
-TTR = ["--eval-every", "100000", "--eval-episodes", "128", "--parallel-compile"]
+TTR = ["--eval-every", "100000", "--eval-episodes", "128"]
 
 
 class Run(NamedTuple):
@@ -81,21 +79,15 @@ def stages() -> dict[str, list[Run]]:
     return {
         "profile": [Run("profile_halfcheetah", "bench_train",
                         ["--impl", "jaxsac", "--total-steps", "25600", "--chunk-steps", "6400", "--eval-episodes", "16",
-                         "--parallel-compile", "--profile", trace])],
+                         "--profile", trace])],
         "ab": [
             Run("ab_default", "bench_train", SHORT),
             Run("ab_command_buffers", "bench_train", SHORT, COMMAND_BUFFERS),
             Run("ab_concurrent", "bench_train", SHORT, CONCURRENT),
             Run("ab_autotune0", "bench_train", SHORT, "--xla_gpu_autotune_level=0"),
-            Run("ab_unroll8", "bench_train", [*SHORT, "--update-unroll", "8"]),
-            # Finished envs restart from states drawn between chunks: no reset in the chunk.
-            Run("ab_pooled_resets", "bench_train", [*SHORT, "--pooled-resets"]),
-            # The three programs compiled one after another, as `jaxsac train` does by default.
-            Run("ab_sequential_compile", "bench_train", [a for a in SHORT if a != "--parallel-compile"]),
-            Run("ab_flat_optimizer", "bench_train", [*SHORT, "--flat-optimizer"]),
         ],
         "seeds": [Run(f"train_halfcheetah_{n}seed{'s' if n > 1 else ''}", "bench_train",
-                      ["--impl", "jaxsac", "--num-seeds", str(n), "--parallel-compile", *ONCE]) for n in (1, 32)],
+                      ["--impl", "jaxsac", "--num-seeds", str(n), *ONCE]) for n in (1, 32)],
         "divergence": [
             Run("divergence_default_32seeds", "bench_train", [*DIVERGENCE, *PAPER_TEMPERATURE]),
             Run("divergence_braxtemp_clip_32seeds", "bench_train", [*DIVERGENCE, "--log-std-param", "clip"]),
@@ -108,17 +100,16 @@ def stages() -> dict[str, list[Run]]:
                                ["--algos", "v1", "--batches", "256", "--seeds", "1", "32", "--updates", "500",
                                 "--torch", "none", "--profile", trace + "-update", "--hlo", trace + "-update"])],
         "update_ab": [
-            Run("update_flat_optimizer", "bench_update", [*UPDATE_AB, "--optimizer", "per-array", "flat"]),
             Run("update_cublas", "bench_update", UPDATE_AB, "--xla_gpu_enable_triton_gemm=false"),
         ],
         "floor": [Run("floor_128_4096", "bench_train",
                       ["--impl", "floor", "--num-envs", "128", "4096", "--floor-steps", "200"])],
         "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
-                      "--brax-evals", "1", "--parallel-compile", *ONCE])],
+                      "--brax-evals", "1", *ONCE])],
         "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
                          ["--impl", "floor", "jaxsac", "--num-envs", "4096", "2048", "512", "128", "--floor-steps", "200",
-                          "--parallel-compile", *ONCE])],
+                          *ONCE])],
         "seed_sweep": [Run("train_halfcheetah_seed_sweep", "bench_train", [*SHORT, "--num-seeds", "1", "8", "32"]),
                        Run("train_halfcheetah_seed_sweep_64", "bench_train", [*SHORT, "--num-seeds", "64"])],
         "ttr_a": [Run("ttr_halfcheetah_a", "bench_train",

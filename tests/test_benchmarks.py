@@ -148,7 +148,7 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "4",
                              "--total-steps", "3000", "--chunk-steps", "1000", "--learning-starts", "1000",
                              "--batch-size", "32", "--buffer-size", "4000", "--updates-per-iteration", "2",
-                             "--update-unroll", "2", "--eval-episodes", "2", "--profile", str(tmp_path / "trace"),
+                             "--eval-episodes", "2", "--profile", str(tmp_path / "trace"),
                              "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["args"]["profile"] == str(tmp_path / "trace")  # the file records how it was run
@@ -210,19 +210,6 @@ def test_bench_train_runs_the_brax_preset_with_brax_temperature_unless_told_othe
     assert (cfg.policy_lr, cfg.q_lr, cfg.num_seeds) == (1e-3, 1e-3, 2)
 
 
-def test_bench_train_with_pooled_resets_compiles_and_runs_the_refresh_program(tmp_path):
-    out = tmp_path / "train.json"
-    assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "2",
-                             "--total-steps", "200", "--chunk-steps", "100", "--learning-starts", "50",
-                             "--batch-size", "16", "--buffer-size", "200", "--updates-per-iteration", "1",
-                             "--eval-episodes", "2", "--pooled-resets", "--parallel-compile", "--out", str(out)]) == 0
-    (row,) = json.loads(out.read_text())["rows"]
-    assert row["pooled_resets"] is True
-    assert set(row["program_compile_s"]) == {"init", "chunk", "eval", "refresh"}
-    # bench_train's episodes last 1,000 steps: none ends in these 100 per env, nothing repeats.
-    assert [c["repeated_starts"] for c in row["curve"]] == [[0.0], [0.0]]  # per seed
-
-
 def test_bad_benchmark_input_is_one_line(capsys):
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none",
                              "--num-envs", "0"]) == 2
@@ -253,7 +240,7 @@ def test_suite_stages_are_valid_benchmark_commands(capsys):
     assert len({run.name for run in runs}) == len(runs)  # no two runs write the same file
     assert suite.main(["all", "--dry-run", "--tag", "h100"]) == 0
     printed = capsys.readouterr().out
-    assert printed.count("== ") == len(runs) and "XLA_FLAGS=" in printed and "--update-unroll 8" in printed
+    assert printed.count("== ") == len(runs) and "XLA_FLAGS=" in printed and "autotune_level=0" in printed
 
 
 @pytest.mark.parametrize("argv", [["nope"], [], ["ab", "--timeout", "0"], ["ab", "--tag", "a/b"]])
@@ -270,40 +257,6 @@ def test_suite_stops_a_run_past_its_timeout_and_says_so(capsys):
 
     assert suite.main(["profile", "--timeout", "2", "--tag", "test-timeout"]) == 1
     assert "failed: profile_halfcheetah (timeout)" in capsys.readouterr().err
-
-
-def test_bench_compile_times_each_program_with_the_real_and_a_stub_reset(tmp_path):
-    from benchmarks import bench_compile
-
-    out = tmp_path / "compile.json"
-    assert bench_compile.main(["--env", "pendulum", "--backend", "none", "--total-steps", "2000", "--num-envs", "4",
-                               "--batch-size", "32", "--updates-per-iteration", "2", "--buffer-size", "2000",
-                               "--learning-starts", "100", "--eval-episodes", "2", "--chunk-steps", "200",
-                               "--repeats", "1", "--out", str(out)]) == 0
-    rows = json.loads(out.read_text())["rows"]
-    assert [r["reset"] for r in rows] == ["real", "stub", "pooled"]
-    for r in rows:
-        assert r["init_s"] > 0 and r["chunk_s"] > 0 and r["eval_s"] > 0
-        assert abs(r["sum_s"] - (r["init_s"] + r["chunk_s"] + r["eval_s"] + r.get("refresh_s", 0.0))) < 1e-9
-    assert "refresh_s" in rows[2] and "refresh_s" not in rows[0]  # only the pooled run has a refresh program
-
-
-def test_bench_compile_stub_reset_keeps_the_real_shapes():
-    from benchmarks import bench_compile
-    from jaxsac import envs
-
-    raw = envs.make("pendulum", episode_length=200).raw
-    key = jax.random.key(0)
-    real = jax.eval_shape(raw.reset, key)
-    stub = bench_compile.stub_reset(raw)(key)
-    assert jax.tree.map(lambda s: (s.shape, s.dtype), real) == jax.tree.map(lambda x: (x.shape, x.dtype), stub)
-
-
-def test_bench_compile_refuses_bad_input_in_one_line(capsys):
-    from benchmarks import bench_compile
-
-    assert bench_compile.main(["--repeats", "0"]) == 2
-    assert capsys.readouterr().err.strip() == "error: --repeats must be >= 1, got 0"
 
 
 def _jaxsac_row(num_envs, seeds, **extra):
