@@ -87,7 +87,7 @@ class TrainArgs(TrainConfig):
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)}
         if self.lr is not None:
             if not self.lr > 0:
-                raise ConfigError(f"lr must be > 0, got {self.lr}")
+                raise ConfigError(f"--lr must be > 0, got {self.lr}")
             values.update({n: self.lr for n in ("policy_lr", "q_lr", "v_lr", "alpha_lr") if not _given(argv, n)})
         return TrainConfig(**values)
 
@@ -261,13 +261,13 @@ def _setup_devices(args: TrainArgs) -> None:
 
     if args.cpu_devices is not None:
         if args.cpu_devices < 1:
-            raise ConfigError(f"cpu_devices must be >= 1, got {args.cpu_devices}")
+            raise ConfigError(f"--cpu-devices must be >= 1, got {args.cpu_devices}")
         jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     from jaxsac.run import population
 
     population.initialize(args.coordinator, args.num_processes, args.process_id)
     if args.replicas < 1:
-        raise ConfigError(f"replicas must be >= 1, got {args.replicas}")
+        raise ConfigError(f"--replicas must be >= 1, got {args.replicas}")
 
 
 def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
@@ -300,8 +300,9 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     out = args.out or _default_out(cfg)
     for name in ("policy_lr", "q_lr", "v_lr", "alpha_lr", "target_entropy", "target_entropy_per_action", "alpha"):
         if _given(argv, name) and name not in sweepable:
-            print(f"jaxsac: warning: --{name.replace('_', '-')} is ignored: algo {cfg.algo}"
-                  f"{' without a learned temperature' if cfg.algo == 'v2' else ''} does not use it", file=sys.stderr)
+            why = " without a learned temperature" if cfg.algo == "v2" and name != "v_lr" else ""
+            print(f"jaxsac: warning: --{name.replace('_', '-')} is ignored: algo {cfg.algo}{why} does not use it",
+                  file=sys.stderr)
     if cfg.learning_starts >= cfg.total_steps:
         print(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's {cfg.total_steps:,} "
               "env steps: it takes no gradient step", file=sys.stderr)
@@ -314,7 +315,7 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
     run_dir = pre.resume
     if pre.preset is not None or pre.config is not None:
         raise UsageError("--resume continues with the run's own config.json; drop --preset/--config")
-    if os.path.isdir(run_dir):
+    if os.path.isfile(os.path.join(run_dir, rundir.CONFIG_FILE)):  # a run: no lock file left in other directories
         lock = rundir.locked(run_dir)  # before anything of the run is read
     else:
         lock = contextlib.nullcontext()
@@ -440,7 +441,8 @@ def _eval_command(argv: Sequence[str]) -> int:
     evaluate = program.evaluate.lower(state).compile()
     extra = memory.beyond_arguments(evaluate)
     if extra is not None:
-        memory.require(extra, f"evaluating {args.episodes:,} episodes at once x {program.size} agents needs {{needed}} "
+        agents_ = f"{program.size} agent{'s' * (program.size > 1)}"
+        memory.require(extra, f"evaluating {args.episodes:,} episodes at once x {agents_} needs {{needed}} "
                        "beside the run's parameters", "lower --episodes")
     n = len(record["members"]) * cfg.num_seeds
     result = {k: np.asarray(v, np.float64)[:n] for k, v in jax.device_get(evaluate(state)).items()}

@@ -5,23 +5,35 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
+import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 
 import jax
-import numpy as np
 
 # Tiny networks and short chunks: a run compiles in a few seconds on a laptop CPU.
 TINY = ["--hidden-sizes", "16", "16", "--log-every", "100", "--eval-every", "300", "--eval-episodes", "2",
         "--learning-starts", "100", "--batch-size", "32", "--episode-length", "50"]
+# A tiny run whose buffer (100 slots) is full after one chunk: extending it on resume, or
+# changing its traced hyperparameters (learning rates, reward scale), compiles nothing new.
+SMALL = [*TINY, "--buffer-size", "100", "--checkpoint-every", "200"]
+# The checkout under test: `python -m jaxsac.cli` in a subprocess must import it, not an
+# installed jaxsac.
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def cli_env(cache_dir) -> dict:
-    """Environment of a `jaxsac` subprocess: a persistent compilation cache shared by the
-    subprocesses of a test session, so that runs of one config compile once."""
+def cli_env(cache_dir=None) -> dict:
+    """Environment of a `jaxsac` subprocess: this checkout's jaxsac, and a persistent
+    compilation cache (default: the one of the in-process tests) so that runs of one config
+    compile once."""
+    if cache_dir is None:
+        cache_dir = jax.config.jax_compilation_cache_dir
     env = dict(os.environ)
     env.update(
+        PYTHONPATH=os.pathsep.join([ROOT, *filter(None, [os.environ.get("PYTHONPATH")])]),
         JAX_COMPILATION_CACHE_DIR=str(cache_dir),
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
@@ -52,6 +64,86 @@ def jaxsac_cmd(*args) -> list[str]:
 
 def run_cli(args, env, cwd, timeout=240) -> subprocess.CompletedProcess:
     return subprocess.run(jaxsac_cmd(*args), env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+
+
+def fails(capsys, argv, message, progress: bool = False) -> str:
+    """`jaxsac ARGV` in this process refuses with exit status 2 and one line `jaxsac: error: ...`
+    on stderr matching `message`; nothing on stdout. With `progress`, the lines of a compile
+    that had to run to find the refusal may come first. Returns the error line."""
+    from jaxsac.cli import main
+
+    capsys.readouterr()
+    assert main([str(a) for a in argv]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert "Traceback" not in captured.err and not captured.out, captured
+    if progress:
+        assert all(re.match(r"jaxsac: (training |resuming |compiling .* \.\.\.$|compiled in [\d.]+ s$)", line)
+                   for line in lines[:-1]), captured.err
+        lines = lines[-1:]
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("jaxsac: error: "), lines[0]
+    assert re.search(message, lines[0]), lines[0]
+    return lines[0]
+
+
+def small_run(run_dir, *flags, steps: int = 300):
+    """A finished SMALL run made in this process (checkpoints at env steps 200 and 300)."""
+    from jaxsac.cli import main
+
+    assert main(["train", *SMALL, "--total-steps", str(steps), *map(str, flags), "--out", str(run_dir)]) == 0
+    return run_dir
+
+
+def trained_copy(tmp_path_factory, name: str = "trained"):
+    """A copy of the session's one finished SMALL run (made once for all pytest-xdist workers),
+    its lock last held by this process, as if it had trained it."""
+    from jaxsac.run import rundir
+
+    with shared_dir(tmp_path_factory, "jaxsac-small-run") as root:
+        source = root / "run"
+        if not os.path.isfile(os.path.join(step_dir(source, 300), "checksums.json")):
+            shutil.rmtree(source, ignore_errors=True)
+            small_run(source)
+    run = shutil.copytree(source, tmp_path_factory.mktemp(name) / "run")
+    with rundir.locked(str(run)):
+        pass
+    return run
+
+
+def step_dir(run_dir, step) -> str:
+    return os.path.join(str(run_dir), "checkpoints", f"step_{step}")
+
+
+def data_file(step_path, item: str = "state") -> str:
+    """The largest file of a checkpoint's `item` (state or buffer): array data."""
+    files = [os.path.join(d, n) for d, _, names in os.walk(os.path.join(str(step_path), item)) for n in names]
+    return max(files, key=os.path.getsize)
+
+
+def flip_byte(path, offset=None) -> None:
+    """Invert one byte of a file (default: its middle one)."""
+    with open(path, "r+b") as f:
+        data = bytearray(f.read())
+        i = len(data) // 2 if offset is None else offset
+        data[i] ^= 0xFF
+        f.seek(0)
+        f.write(data)
+
+
+def resign(step_path) -> None:
+    """Rewrite a checkpoint's checksums.json to match its files as they are now: damage the
+    checksums cannot see, to try what reads past them."""
+    step_path = str(step_path)
+    digests = {}
+    for d, _, names in os.walk(step_path):
+        for name in names:
+            rel = os.path.relpath(os.path.join(d, name), step_path)
+            if rel != "checksums.json":
+                with open(os.path.join(d, name), "rb") as f:
+                    digests[rel] = hashlib.sha256(f.read()).hexdigest()
+    with open(os.path.join(step_path, "checksums.json"), "w") as f:
+        json.dump(digests, f)
 
 
 def snapshot(root) -> dict:

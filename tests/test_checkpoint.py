@@ -2,28 +2,22 @@
 
 from __future__ import annotations
 
-import asyncio
-import gc
 import json
-import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
-import types
 
 import jax
 import numpy as np
 import pytest
 
-from _runs import (TINY, assert_trees_bitwise_equal, cli_env, jaxsac_cmd, restore_tree, run_cli, shared_dir,
-                   snapshot)
-from jaxsac import checkpoint
-from jaxsac.cli import load_run_config, main
-from jaxsac.runlog import read_metrics
-from jaxsac.train import make_train
+from _runs import (SMALL, TINY, assert_trees_bitwise_equal, cli_env, jaxsac_cmd, resign, restore_tree, run_cli, shared_dir,
+                   snapshot, step_dir, trained_copy)
+from jaxsac.cli import main
+from jaxsac.run import checkpoint, driver, population, rundir
 
 # 4 updates per env step make the chunks after the first checkpoint long enough to be killed in.
 EXACT = TINY + ["--updates-per-iteration", "4", "--checkpoint-every", "600"]
@@ -31,9 +25,8 @@ TOTAL = 3000
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    with shared_dir(tmp_path_factory, "jaxsac-checkpoint-tests") as root:
-        return cli_env(root / "jax-cache")
+def env():
+    return cli_env()
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +36,7 @@ def whole(tmp_path_factory, env):
     which they then load from the compilation cache."""
     with shared_dir(tmp_path_factory, "jaxsac-checkpoint-tests") as root:
         run = root / "whole"
-        if not (run / "checkpoints" / str(TOTAL)).is_dir():
+        if not (run / "checkpoints" / f"step_{TOTAL}" / checkpoint.CHECKSUMS).is_file():
             shutil.rmtree(run, ignore_errors=True)
             done = run_cli(["train", *EXACT, "--total-steps", TOTAL, "--out", run], env, root)
             assert done.returncode == 0, done.stderr
@@ -60,25 +53,31 @@ def _wait_for(predicate, proc, timeout=180.0):
 
 def _rows(run_dir):
     strip = ("wall_time", "steps_per_second")
-    return [{k: v for k, v in r.items() if k not in strip} for r in read_metrics(str(run_dir))]
+    return [{k: v for k, v in r.items() if k not in strip} for r in rundir.read_rows(str(run_dir))]
 
 
+def _complete(run_dir) -> list[int]:
+    """Steps of the checkpoints written to the end (their checksums are written last)."""
+    return [s for s, path in checkpoint.list_steps(str(run_dir / "checkpoints"))
+            if os.path.isfile(os.path.join(path, checkpoint.CHECKSUMS))]
+
+
+@pytest.mark.slow
 def test_resume_after_sigkill_mid_chunk_is_bitwise_exact(tmp_path, env, whole):
     killed = tmp_path / "killed"
     proc = subprocess.Popen(jaxsac_cmd("train", *EXACT, "--total-steps", TOTAL, "--out", killed), env=env,
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # Orbax renames a checkpoint into place only once it is complete.
-    _wait_for(lambda: (killed / "checkpoints" / "600").is_dir(), proc)
+    # Orbax renames a checkpoint into place once it is complete; its checksums come last.
+    _wait_for(lambda: os.path.isfile(os.path.join(step_dir(killed, 600), checkpoint.CHECKSUMS)), proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     proc.stdout.close(), proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL
-    saved = sorted(int(s) for s in os.listdir(killed / "checkpoints") if s.isdigit())
+    saved = _complete(killed)
     assert saved and saved[-1] < TOTAL, saved  # killed before the end
 
     resumed = run_cli(["train", "--resume", killed], env, tmp_path)
     assert resumed.returncode == 0, resumed.stderr
-    assert f"resuming {killed} at env step {saved[-1]:,} of {TOTAL:,}" in resumed.stderr
 
     a, meta_a = restore_tree(whole)
     b, meta_b = restore_tree(killed)
@@ -88,21 +87,23 @@ def test_resume_after_sigkill_mid_chunk_is_bitwise_exact(tmp_path, env, whole):
     # The metrics the killed run logged past its checkpoint were replaced by the replayed ones.
     assert _rows(killed) == _rows(whole)
     assert [r["env_steps"] for r in _rows(killed)] == list(range(100, TOTAL + 1, 100))
+    assert f"resuming {killed} at env step {saved[-1]:,} of {TOTAL:,}" in resumed.stderr
 
 
+@pytest.mark.slow
 def test_extending_a_finished_run_equals_running_it_longer(tmp_path, env, whole):
     short = tmp_path / "short"
     # The short run's buffer has 1500 slots; resuming it to TOTAL steps grows it to TOTAL.
-    # Both halves compile their programs side by side first: the result is the same.
-    done = run_cli(["train", *EXACT, "--total-steps", TOTAL // 2, "--parallel-compile", "--out", short], env, tmp_path)
+    done = run_cli(["train", *EXACT, "--total-steps", TOTAL // 2, "--out", short], env, tmp_path)
     assert done.returncode == 0, done.stderr
-    extended = run_cli(["train", "--resume", short, "--total-steps", TOTAL, "--parallel-compile"], env, tmp_path)
+    extended = run_cli(["train", "--resume", short, "--total-steps", TOTAL], env, tmp_path)
     assert extended.returncode == 0, extended.stderr
-    assert json.loads((short / "config.json").read_text())["total_steps"] == TOTAL
+    assert json.loads((short / "config.json").read_text())["config"]["total_steps"] == TOTAL
     assert_trees_bitwise_equal(restore_tree(whole)[0], restore_tree(short)[0])
     assert _rows(short) == _rows(whole)
 
 
+@pytest.mark.slow
 def test_ctrl_c_finishes_the_chunk_saves_and_exits_zero(tmp_path, env):
     run = tmp_path / "run"
     args = ["train", *EXACT, "--total-steps", 10**6, "--buffer-size", TOTAL, "--out", run]
@@ -113,70 +114,109 @@ def test_ctrl_c_finishes_the_chunk_saves_and_exits_zero(tmp_path, env):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
+    assert "interrupted: finishing the current chunk and saving a checkpoint" in err
     assert f"checkpoint saved. Resume with: jaxsac train --resume {run}" in err
-    last = read_metrics(str(run))[-1]["env_steps"]
+    last = rundir.read_rows(str(run))[-1]["env_steps"]
     assert 100 <= last < 10**6
     tree, meta = restore_tree(run)
-    assert meta["env_steps"] == last and int(tree["env_steps"][0]) == last
-    assert all(np.isfinite(x).all() for x in jax.tree.leaves(tree["agent"]["policy_params"]))
+    assert meta["env_steps"] == last and int(tree.env_steps[0, 0]) == last
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(tree.agent.policy_params))
 
 
 def test_a_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys, monkeypatch):
     run = tmp_path / "run"
     saved = {}
-    original_save = checkpoint.Checkpointer.save
+    original_save = checkpoint.save
 
-    def recording_save(self, state, meta=None):
-        step = original_save(self, state, meta)
-        saved[step] = snapshot(run / "checkpoints")
-        return step
+    def recording_save(directory, state, metadata, **kwargs):
+        path = original_save(directory, state, metadata, **kwargs)
+        saved[int(metadata["env_steps"])] = snapshot(run / "checkpoints")
+        return path
 
-    monkeypatch.setattr(checkpoint.Checkpointer, "save", recording_save)
+    monkeypatch.setattr(checkpoint, "save", recording_save)
     # A learning rate of 1e38 overflows the first update, at env step 200; until then no
     # update runs and everything is finite.
     flags = [*TINY, "--learning-starts", "200", "--checkpoint-every", "100", "--lr", "1e38"]
     assert main(["train", *flags, "--total-steps", "600", "--out", str(run)]) == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("jaxsac: error: ") and "Traceback" not in err
-    assert "policy_loss is nan at env step 200 (seed 0)" in err
-    assert f"the last good checkpoint (env step 100) is kept in {run / 'checkpoints'}" in err
+    assert ("policy_loss is nan at env step 200 (seed 0); the run stopped without saving it and the last good "
+            f"checkpoint (env step 100) is kept in {run / 'checkpoints'}") in err, err
     assert list(saved) == [100]  # the bad state was not saved ...
     assert snapshot(run / "checkpoints") == saved[100]  # ... and the good one is as it was written
-    assert [r["env_steps"] for r in read_metrics(str(run))] == [100]
+    assert [r["env_steps"] for r in rundir.read_rows(str(run))] == [100]
     tree, meta = restore_tree(run)
     assert meta["env_steps"] == 100
-    assert all(np.isfinite(x).all() for x in jax.tree.leaves(tree["agent"]))
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(tree.agent))
     assert (run / "curves.png").exists()
 
 
-def test_checkpointer_keeps_the_last_k_and_can_leave_the_buffer_out(tmp_path, whole):
-    cfg = load_run_config(str(whole))
-    trainer = make_train(cfg)
-    template = checkpoint.abstract_state(trainer)
-    with checkpoint.Checkpointer(str(whole / "checkpoints"), read_only=True) as reader:
-        state, _ = reader.restore(template)
-    with checkpoint.Checkpointer(str(tmp_path / "full"), keep=2) as full, \
-            checkpoint.Checkpointer(str(tmp_path / "small"), keep=2, save_buffer=False) as small:
-        for _ in range(3):
-            state = state.replace(env_steps=state.env_steps + 100)
-            full.save(state, {"wall_time": 1.5})
-            small.save(state)
-        expected = jax.tree.map(np.asarray, checkpoint.to_tree(state))
-        assert full.steps() == small.steps() == [TOTAL + 200, TOTAL + 300]
-        restored, meta = full.restore(template)
-        assert meta["wall_time"] == 1.5 and meta["has_buffer"] and meta["env_steps"] == TOTAL + 300
-        assert_trees_bitwise_equal(jax.tree.map(np.asarray, checkpoint.to_tree(restored)), expected)
-        assert restored.key.dtype == state.key.dtype  # typed keys come back typed
-        assert int(restored.buffer.size[0]) == TOTAL
-        lean, meta = small.restore(template)
-        assert not meta["has_buffer"] and int(lean.buffer.size[0]) == 0
-        assert not np.asarray(lean.buffer.data.obs).any()
-        expected.pop("buffer")
-        lean_tree = jax.tree.map(np.asarray, checkpoint.to_tree(lean))
-        lean_tree.pop("buffer")
-        assert_trees_bitwise_equal(lean_tree, expected)
-        with pytest.raises(checkpoint.CheckpointError, match=r"no checkpoint at env step 100 .*saved steps: "):
-            full.restore(template, 100)
+def test_an_interrupt_in_this_process_ends_the_run_after_its_chunk_with_a_checkpoint(tmp_path, capsys, monkeypatch):
+    # The fast version of the test above: the first Ctrl-C arrives while the first chunk is logged.
+    run = tmp_path / "run"
+    write = rundir.MetricsLog.write
+
+    def interrupted(self, row):
+        write(self, row)
+        if row["env_steps"] == 100:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(rundir.MetricsLog, "write", interrupted)
+    assert main(["train", *SMALL, "--total-steps", str(10**6), "--out", str(run)]) == 0
+    err = capsys.readouterr().err
+    assert "jaxsac: interrupted: finishing the current chunk and saving a checkpoint (interrupt again to quit " \
+           "without saving)" in err
+    assert f"jaxsac: stopped at env step 100; checkpoint saved. Resume with: jaxsac train --resume {run}" in err
+    assert [r["env_steps"] for r in rundir.read_rows(str(run))] == [100]
+    assert [s for s, _ in checkpoint.list_steps(str(run / "checkpoints"))] == [100]
+    assert restore_tree(run)[1]["env_steps"] == 100
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    return trained_copy(tmp_path_factory, "small")
+
+
+def test_save_keeps_the_last_k_and_can_leave_the_buffer_out(small, tmp_path):
+    program, state, meta, record, cfg = driver.restore_run(str(small), with_buffer=True)
+    hparams = driver.build(cfg, record["members"])[2]
+    abstract = program.abstract_state(hparams[0])
+
+    def like(meta):
+        return abstract.replace(buffer=checkpoint.with_capacity(abstract.buffer, meta["buffer_capacity"]))
+
+    start = int(meta["env_steps"])
+    for _ in range(3):
+        state = state.replace(env_steps=state.env_steps + 100)
+        step = int(state.env_steps[0, 0])
+        checkpoint.save(str(tmp_path / "full"), state, {"env_steps": step, "wall_time": 1.5}, keep=2)
+        checkpoint.save(str(tmp_path / "small"), state, {"env_steps": step}, keep=2, with_buffer=False)
+    expected = population.to_host(state)
+    for name in ("full", "small"):
+        assert [s for s, _ in checkpoint.list_steps(str(tmp_path / name))] == [start + 200, start + 300]
+    newest = os.path.join(str(tmp_path / "full"), f"step_{start + 300}")
+    # The checksums cover every file of the checkpoint.
+    with open(os.path.join(newest, checkpoint.CHECKSUMS)) as f:
+        listed = set(json.load(f))
+    files = {os.path.relpath(os.path.join(d, n), newest) for d, _, names in os.walk(newest) for n in names}
+    assert listed == files - {checkpoint.CHECKSUMS} and len(listed) > 10
+    checkpoint.verify(newest)
+
+    restored, meta = checkpoint.restore(newest, like)
+    assert meta["wall_time"] == 1.5 and meta["has_buffer"] and meta["env_steps"] == start + 300
+    assert assert_trees_bitwise_equal(population.to_host(restored), expected) > 50
+    assert restored.key.dtype == state.key.dtype  # typed keys come back typed
+    assert int(restored.buffer.size[0, 0]) == 100
+    restored, _, skipped = checkpoint.restore_newest(str(tmp_path / "full"), like)
+    assert skipped == [] and int(restored.env_steps[0, 0]) == start + 300
+    # Without its buffer: the rest bitwise, the buffer None (the run refills it).
+    lean, meta = checkpoint.restore(os.path.join(str(tmp_path / "small"), f"step_{start + 300}"), like)
+    assert not meta["has_buffer"] and lean.buffer is None
+    assert_trees_bitwise_equal(population.to_host(lean.replace(buffer=None)),
+                               population.to_host(state.replace(buffer=None)))
+    assert checkpoint.restore(newest, like, with_buffer=False)[0].buffer is None
+    with pytest.raises(checkpoint.CheckpointError, match=r"no checkpoint at env step 100 in .*; saved steps: 200, 300"):
+        driver.restore_run(str(small), 100)
     size = {name: sum(f.stat().st_size for f in (tmp_path / name).rglob("*") if f.is_file()) for name in ("full", "small")}
     assert size["small"] < size["full"]
 
@@ -189,69 +229,54 @@ def test_grow_buffer_keeps_a_wrapped_ring_in_order():
     buf = ReplayBuffer.create(4, example)
     for t in range(6):  # slots now hold steps 4, 5, 2, 3 with the oldest at position 2
         buf = buf.add(jax.tree.map(lambda x: np.full((1, *x.shape), t, np.float32), example))
-    grown = checkpoint.grow_buffer(jax.tree.map(lambda x: x[None], buf), 7)
+    # [agents, replicas] first, as in a population's state.
+    grown = checkpoint.grow_buffer(jax.tree.map(lambda x: x[None, None], buf), 7)
     assert grown.capacity == 7
-    np.testing.assert_array_equal(grown.data.reward[0], [2, 3, 4, 5, 0, 0, 0])
-    assert int(grown.size[0]) == 4 and int(grown.position[0]) == 4
+    np.testing.assert_array_equal(grown.data.reward[0, 0], [2, 3, 4, 5, 0, 0, 0])
+    np.testing.assert_array_equal(grown.data.obs[0, 0, :, 0], [2, 3, 4, 5, 0, 0, 0])
+    assert int(grown.size[0, 0]) == 4 and int(grown.position[0, 0]) == 4
+    # A ring that has not wrapped keeps its slots.
+    young = ReplayBuffer.create(4, example).add(jax.tree.map(lambda x: np.full((3, *x.shape), 9, np.float32), example))
+    grown = checkpoint.grow_buffer(jax.tree.map(lambda x: x[None, None], young), 6)
+    np.testing.assert_array_equal(grown.data.reward[0, 0], [9, 9, 9, 0, 0, 0])
+    assert int(grown.size[0, 0]) == 3 and int(grown.position[0, 0]) == 3
 
 
-def test_a_restore_silences_only_the_stray_reads_report(monkeypatch):
-    seen = []
-    monkeypatch.setattr(sys, "unraisablehook", seen.append)
-
-    def damaged():
-        raise ValueError("OUT_OF_RANGE:\n bad  chunk")
-
-    with pytest.raises(checkpoint.DamagedCheckpoint) as error:
-        checkpoint.orbax_restore("checkpoint x/300 cannot be restored", damaged)
-    assert str(error.value) == "checkpoint x/300 cannot be restored (ValueError: OUT_OF_RANGE: bad chunk)"
-    hook = sys.unraisablehook
-    assert checkpoint.orbax_restore("again", lambda step, args: (step, args), 300, args="a") == (300, "a")
-    assert sys.unraisablehook is hook  # installed once, not stacked per restore
-
-    def report(exc, obj=None):
-        sys.unraisablehook(types.SimpleNamespace(exc_type=type(exc), exc_value=exc, exc_traceback=None,
-                                                 err_msg=None, object=obj))
-
-    report(RuntimeError("Event loop is closed"))
-    report(RuntimeError("Event loop is closed"), obj="<coroutine _read_array_index_and_device_put>")
-    # The stray read's own error, as the coroutine that was reading reports it.
-    report(Exception("Encountered error while reading array index: (slice(0, 1, 1),). See full "
-                     "TensorStore details: <bound method spec of TensorStore({})>"), obj="<coroutine>")
-    report(RuntimeError("something else"))
-    report(ValueError("Event loop is closed"), obj="a finalizer")
-    assert [(str(u.exc_value), u.object) for u in seen] == [("something else", None),
-                                                           ("Event loop is closed", "a finalizer")]
+def _zero_state_blobs(step) -> None:
+    for blob in (step / "state").rglob("d/*"):
+        if blob.is_file():
+            blob.write_bytes(b"\0" * 7)
 
 
-def test_a_restore_silences_only_unretrieved_errors_of_orbax_reads(monkeypatch, caplog):
-    # The other way a stray read of a failed restore reports itself: it failed before orbax gave
-    # up, and asyncio logs the unretrieved exception when its task or future is garbage-collected.
-    monkeypatch.setattr(logging.getLogger("asyncio"), "filters", [])
-    checkpoint.orbax_restore("checkpoint x/300", lambda: None)
-    checkpoint.orbax_restore("checkpoint x/300", lambda: None)
-    assert len(logging.getLogger("asyncio").filters) == 1  # installed once
-    read_error = "OUT_OF_RANGE: bad chunk [tensorstore_spec='{}']"
+@pytest.mark.parametrize("past_checksums", [pytest.param(False, marks=pytest.mark.slow), True],
+                         ids=["seen-by-checksums", "past-checksums"])
+def test_restoring_damaged_data_prints_only_jaxsacs_own_line(small, tmp_path, past_checksums):
+    # Damage the checksums see is refused before orbax reads a byte. Damage they cannot see
+    # (checksums written over bad data) fails inside orbax, whose failed restore leaves reads of
+    # the other arrays in flight: their late completions must not print over jaxsac's line.
+    run = shutil.copytree(small, tmp_path / "run")
+    for step in (200, 300):
+        _zero_state_blobs(run / "checkpoints" / f"step_{step}")
+        if past_checksums:
+            resign(step_dir(run, step))
+    proc = run_cli(["eval", run], cli_env(), tmp_path)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert len(proc.stderr.splitlines()) == 1, proc.stderr
+    what = r" cannot be restored \(ValueError: .*\)" if past_checksums else r": file state/\S+ does not match its checksum"
+    assert re.fullmatch(rf"jaxsac: error: checkpoint .*step_300{what}; older checkpoints: 200 "
+                       r"\(choose one with --step\)\n", proc.stderr), proc.stderr
 
-    async def stray_read():
-        raise ValueError(read_error)
 
-    async def ours():
-        raise ValueError("our own task")
-
-    loop = asyncio.new_event_loop()
-    for make in (stray_read, ours):
-        task = loop.create_task(make())
-        loop.run_until_complete(asyncio.sleep(0.01))  # the task ends in its exception, unretrieved
-        del task
-        gc.collect()
-    for error in (ValueError(read_error), ValueError("our own future")):
-        future = loop.create_future()
-        future.set_exception(error)
-        del future, error
-        gc.collect()
-    loop.close()
-    reports = [r.getMessage() for r in caplog.records if r.name == "asyncio"]
-    assert len(reports) == 2, reports
-    assert reports[0].startswith("Task exception was never retrieved") and "ours()" in reports[0]
-    assert reports[1].startswith("Future exception was never retrieved") and "our own future" in reports[1]
+@pytest.mark.slow
+def test_resume_past_a_damaged_checkpoint_prints_only_its_warning(small, tmp_path):
+    # The resume reads the damaged checkpoint (past its checksums), sets it aside, and resumes
+    # from the older one: its output is jaxsac's own lines, the warning first.
+    run = shutil.copytree(small, tmp_path / "run")
+    _zero_state_blobs(run / "checkpoints" / "step_300")
+    resign(step_dir(run, 300))
+    proc = run_cli(["train", "--resume", run], cli_env(), tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[0].startswith("jaxsac: warning: checkpoint ") and "cannot be restored" in lines[0], proc.stderr
+    assert all(line.startswith(("jaxsac: ", "SAC v1: ")) for line in lines), proc.stderr
+    assert sorted(os.listdir(run / "checkpoints")) == ["damaged-step_300", "step_200", "step_300"]

@@ -16,6 +16,8 @@ import logging
 import os
 import re
 import shutil
+import sys
+import traceback
 from typing import Any, Callable, Optional
 
 import jax
@@ -135,9 +137,40 @@ def verify(path: str) -> None:
             raise DamagedCheckpoint(f"checkpoint {path}: file {name} {what}")
 
 
+class _StrayReads(logging.Filter):
+    """asyncio's report of an orbax read that failed after the restore had given up."""
+
+    def filter(self, record):
+        text = record.getMessage()
+        if not text.startswith(("Task exception was never retrieved", "Future exception was never retrieved")):
+            return True
+        frames = traceback.extract_tb(record.exc_info[2]) if record.exc_info and record.exc_info[2] else []
+        return not ("orbax" in text or any("orbax" in f.filename for f in frames))
+
+
+def _drop_stray_reads() -> None:
+    """A restore that fails on one array leaves orbax's reads of the others in flight. When they
+    end, after the restore (and `_quiet`) returned, their tasks are reported unretrieved, or
+    their callbacks find the event loop closed: a traceback each. Not the user's concern:
+    dropped, by a log filter and an unraisable hook installed once."""
+    previous = sys.unraisablehook
+    if getattr(previous, "jaxsac", False):
+        return
+
+    def hook(unraisable):
+        error = unraisable.exc_value
+        if not (isinstance(error, RuntimeError) and str(error) == "Event loop is closed"):
+            previous(unraisable)
+
+    hook.jaxsac = True
+    sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(_StrayReads())
+
+
 @contextlib.contextmanager
 def _quiet():
     """Orbax logs its own read errors (absl, asyncio); ours is one line."""
+    _drop_stray_reads()
     loggers = [logging.getLogger(n) for n in ("absl", "asyncio")]
     levels = [lg.level for lg in loggers]
     for lg in loggers:

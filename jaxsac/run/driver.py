@@ -200,8 +200,9 @@ def compile_within_memory(program: Program, like, state_bytes: int, restored: bo
         largest = memory.largest_need({k: p for k, (p, _) in compiled.items()}, {k: per_device for k in compiled})
         if largest is not None:
             name, need = largest
-            what = (f"evaluating {cfg.eval_episodes:,} episodes at once x {program.size} agents" if name == "eval"
-                    else f"a chunk of {program.size} agent{'s' * (program.size > 1)}")
+            agents_ = f"{program.size} agent{'s' * (program.size > 1)}"
+            what = (f"evaluating {cfg.eval_episodes:,} episodes at once x {agents_}" if name == "eval"
+                    else f"a chunk of {agents_}")
             hint = "lower --eval-episodes" if name == "eval" else "lower --num-envs, --batch-size, --buffer-size or --num-seeds"
             memory.require(need, what + " needs {needed} with the run's state", hint,
                            memory.available(held=per_device if restored else 0, devices=program.mesh.local_devices))

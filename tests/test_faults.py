@@ -1,0 +1,204 @@
+"""Faults injected into runs: two resumes of one run, flipped bytes and empty files in
+checkpoints, a run that diverges but stays finite, an output path that cannot be a run
+directory. Each is caught, said in one line, and leaves the run's files as they were."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import re
+import shutil
+import signal
+import subprocess
+import time
+
+import pytest
+
+from _runs import (SMALL, assert_trees_bitwise_equal, cli_env, data_file, fails, flip_byte, jaxsac_cmd, resign,
+                   restore_tree, run_cli, snapshot, step_dir, trained_copy)
+from jaxsac import cli
+from jaxsac.cli import main
+from jaxsac.run import checkpoint, rundir
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    return trained_copy(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return cli_env()
+
+
+def _wait_for(predicate, proc, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert proc.poll() is None, f"jaxsac exited early with {proc.returncode}: {proc.stderr.read()}"
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def _holds_lock(run, pid: int) -> bool:
+    try:
+        return (run / rundir.LOCK_FILE).read_text().strip() == str(pid)
+    except OSError:
+        return False
+
+
+def test_a_second_resume_of_a_held_run_is_refused_and_changes_no_byte(trained, tmp_path, env, capsys):
+    run = shutil.copytree(trained, tmp_path / "run")
+    # A resume with a long way to go: it takes the run's lock before it reads anything.
+    first = subprocess.Popen(jaxsac_cmd("train", "--resume", run, "--total-steps", 10**6), env=env, cwd=tmp_path,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: _holds_lock(run, first.pid), first)
+        # Frozen while it holds the lock, it writes nothing: what changes now is the second's doing.
+        first.send_signal(signal.SIGSTOP)
+        before = snapshot(run)
+        second = run_cli(["train", "--resume", run], env, tmp_path)
+        after = snapshot(run)
+    finally:
+        first.kill()
+        first.wait(timeout=30)
+        first.stderr.close()
+    assert second.returncode == 2 and second.stdout == ""
+    assert second.stderr == (f"jaxsac: error: another process (pid {first.pid}) is training in {run}; wait for it to "
+                             "finish or stop it first\n")
+    assert after == before
+    # Once the holder has exited, however it exited (killed here), the run is free again.
+    assert main(["train", "--resume", str(run), "--total-steps", "400"]) == 0
+    assert f"jaxsac: resuming {run} at env step 300 of 400" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("item", ["state", "buffer"])
+def test_a_flipped_byte_is_caught_set_aside_and_the_run_resumes_from_the_older_checkpoint(trained, tmp_path, capsys,
+                                                                                         item):
+    run = shutil.copytree(trained, tmp_path / "run")
+    newest = step_dir(run, 300)
+    target = data_file(newest, item)
+    flip_byte(target)
+    name = os.path.relpath(target, newest)
+    damaged = snapshot(newest)
+
+    # eval refuses it, naming the file and its checksum, and changes nothing.
+    before = snapshot(run)
+    fails(capsys, ["eval", run], rf"^jaxsac: error: checkpoint {re.escape(newest)}: file {re.escape(name)} does not "
+          r"match its checksum; older checkpoints: 200 \(choose one with --step\)$")
+    assert snapshot(run) == before
+
+    # A resume sets it aside, says so in one warning, and continues from step 200.
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run)]) == 0
+    err = capsys.readouterr().err
+    aside = run / "checkpoints" / "damaged-step_300"
+    assert [line for line in err.splitlines() if "warning" in line] == [
+        f"jaxsac: warning: checkpoint {newest}: file {name} does not match its checksum; it is kept as {aside} and "
+        "the run resumes from env step 200"], err
+    assert f"jaxsac: resuming {run} at env step 200 of 300" in err
+    assert snapshot(aside) == damaged
+    checkpoint.verify(newest)  # written anew, intact
+    assert [r["env_steps"] for r in rundir.read_rows(str(run))] == [100, 200, 300]
+    # ... and exactly as the undamaged run had it.
+    assert_trees_bitwise_equal(restore_tree(run)[0], restore_tree(trained)[0])
+
+
+@pytest.fixture(scope="module")
+def diverged(tmp_path_factory):
+    """A run whose rewards, scaled by 1e8, make the critic's loss pass 1e17 from its first
+    update on, while every value stays finite; its stdout and stderr (no terminal)."""
+    run = tmp_path_factory.mktemp("diverged") / "run"
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        status = main(["train", *SMALL, "--total-steps", "300", "--reward-scale", "1e8", "--out", str(run)])
+    return run, status, out.getvalue(), err.getvalue()
+
+
+def test_a_run_that_diverges_but_stays_finite_warns_and_its_last_line_says_so(diverged):
+    run, status, out, err = diverged
+    assert status == 0, err
+    warning = re.compile(r"jaxsac: warning: seed 0 is diverging: (\w+) is (\S+) at env step 100 \(no healthy run "
+                         r"passes \|x\| > 1e\+10\)")
+    found = [m for m in map(warning.fullmatch, err.splitlines()) if m]
+    assert len(found) == 1, err  # said once, when it starts
+    metric, value = found[0].group(1), float(found[0].group(2))
+    assert 1e10 < value < 3.4e38
+    last = out.strip().splitlines()[-1]
+    assert re.fullmatch(rf"jaxsac: done: 300 env steps; eval return -?[\d.]+; warning: 1 agent diverged \({metric} is "
+                        rf"\S+ at env step 100\); run directory {re.escape(str(run))}", last), out
+    # It diverged, and stayed finite: every chunk logged, every checkpoint saved.
+    rows = rundir.read_rows(str(run))
+    assert [r["env_steps"] for r in rows] == [100, 200, 300]
+    assert all(v is not None and abs(v) > 1e10 for r in rows for v in r[metric])
+    assert [s for s, _ in checkpoint.list_steps(str(run / "checkpoints"))] == [200, 300]
+
+
+def test_the_compile_starts_and_ends_with_a_line_where_stderr_is_no_terminal(diverged):
+    err = diverged[3]
+    lines = err.splitlines()
+    start = lines.index("jaxsac: compiling SAC v1 on Pendulum-v1 (1 agent) ...")
+    assert re.fullmatch(r"jaxsac: compiled in \d+\.\d s", lines[start + 1]), err
+    assert lines[start - 1].startswith("jaxsac: training SAC v1 on Pendulum-v1 for 300 env steps")
+    assert all(not line.startswith("SAC v1: ") for line in lines[:start]), err  # before any progress
+
+
+def _without_lock(files: dict) -> dict:
+    return {k: v for k, v in files.items() if k != os.path.join(".", rundir.LOCK_FILE)}
+
+
+def _empty_files(path, keep_checksums: bool = False, resigned: bool = False) -> None:
+    for d, _, names in os.walk(path):
+        for name in names:
+            if not (keep_checksums and name == checkpoint.CHECKSUMS):
+                open(os.path.join(d, name), "w").close()
+    if resigned:
+        resign(path)
+
+
+@pytest.mark.parametrize("how", ["empty", pytest.param("empty data", marks=pytest.mark.slow)])
+def test_zero_length_checkpoint_files_give_one_line_and_nothing_of_orbax(trained, tmp_path, env, capsys, how):
+    run = shutil.copytree(trained, tmp_path / "run")
+    newest, older = step_dir(run, 300), step_dir(run, 200)
+    if how == "empty":
+        # The newest all empty, its checksums too; the older with checksums that match its empty
+        # files, so that orbax itself reads them (and logs what it cannot parse).
+        _empty_files(newest)
+        _empty_files(older, resigned=True)
+        first = r" has no readable checksums.json \(it was not completely written\)"
+        second = r" cannot be read \(JSONDecodeError: .*\)"
+    else:  # empty data files under intact checksums
+        _empty_files(newest, keep_checksums=True)
+        _empty_files(older, keep_checksums=True)
+        first = second = r": file \S+ does not match its checksum"
+    # The resume takes the run's lock first, which leaves its pid in .lock; nothing else may change.
+    before = _without_lock(snapshot(run))
+    commands = {"resume": ["train", "--resume", run], "eval": ["eval", run, "--step", "200"]}
+    procs = {k: subprocess.Popen(jaxsac_cmd(*argv), env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True) for k, argv in commands.items()}
+    results = {k: (p.communicate(timeout=240), p.returncode) for k, p in procs.items()}
+    expected = {"resume": rf"jaxsac: error: cannot resume: checkpoint {re.escape(newest)}{first} \(and 1 older\)",
+                "eval": rf"jaxsac: error: checkpoint {re.escape(older)}{second}"}
+    for k, ((out, err), status) in results.items():
+        assert status == 2 and out == "", (k, out, err)
+        assert len(err.splitlines()) == 1 and "absl" not in err, (k, err)
+        assert re.fullmatch(expected[k], err.strip()), (k, err)
+    # The newest, where eval goes by default: it never reaches orbax.
+    fails(capsys, ["eval", run], rf"^jaxsac: error: checkpoint {re.escape(newest)}{first}; older checkpoints: 200 "
+          r"\(choose one with --step\)$")
+    assert _without_lock(snapshot(run)) == before
+
+
+def test_an_out_that_is_a_file_or_under_one_fails_at_once(tmp_path, capsys):
+    afile = tmp_path / "afile.txt"
+    afile.write_text("notes\n")
+    cli._quiet_imports()  # what a first command pays once (brax's import), not the check's time
+    for out, message in ((afile, rf"--out {re.escape(str(afile))} is a file; give a directory$"),
+                         (afile / "run", rf"Not a directory \({re.escape(str(afile / 'run'))}\)$")):
+        start = time.perf_counter()
+        fails(capsys, ["train", *SMALL, "--out", out], message)  # the one line: no compile started
+        assert time.perf_counter() - start < 5.0  # a compile takes longer
+    fails(capsys, ["eval", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
+    fails(capsys, ["render", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
+    fails(capsys, ["train", "--resume", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
+    assert afile.read_text() == "notes\n" and os.listdir(tmp_path) == ["afile.txt"]
