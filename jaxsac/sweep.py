@@ -15,6 +15,8 @@ import numpy as np
 from jaxsac.config import ConfigError
 
 LR_FIELDS = ("policy_lr", "q_lr", "v_lr", "alpha_lr")
+# Fields that some agent traces, so that a sweep refused them only because this one does not.
+TRACED_BY_SOME = (*LR_FIELDS, "target_entropy", "target_entropy_per_action")
 SUMMARY_MD, SUMMARY_CSV, RANKING_PNG = "summary.md", "summary.csv", "ranking.png"
 
 
@@ -32,6 +34,8 @@ def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members:
     if grid is not None and members is not None:
         raise ConfigError("give either --grid or --members, not both")
     if grid is not None:
+        if not isinstance(grid, dict) or not grid:
+            raise ConfigError(f"grid must be a non-empty mapping of name: [values], got {grid!r}")
         for name, values in grid.items():
             if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
                 raise ConfigError(f"grid values of {name} must be a non-empty list, got {values!r}")
@@ -47,9 +51,14 @@ def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members:
             raise ConfigError(f"member {i} must be an object of name: value, got {member!r}")
         for name, value in member.items():
             if name not in allowed:
-                kind = "is static (shapes, counts, the algorithm and the env are compiled in)" if hasattr(base, name) \
-                    else "is not a hyperparameter"
-                raise ConfigError(f"cannot sweep {name}: it {kind}; algo {base.algo} can sweep {', '.join(allowed)}")
+                if name in TRACED_BY_SOME:  # another variant (or this one, configured otherwise) traces it
+                    fixed = base.algo == "v2" and not base.learn_alpha and name != "v_lr"
+                    kind = f"algo {base.algo}{' without a learned temperature' if fixed else ''} does not use it"
+                elif hasattr(base, name):
+                    kind = "it is static (shapes, counts, the algorithm and the env are compiled in)"
+                else:
+                    kind = "it is not a hyperparameter"
+                raise ConfigError(f"cannot sweep {name}: {kind}; algo {base.algo} can sweep {', '.join(allowed)}")
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"member {i}: {name} must be a finite number, got {value!r}")
         clean = {k: float(v) for k, v in member.items()}

@@ -84,7 +84,10 @@ def member_config(cfg, member: dict, seed_index: int = 0):
 
 def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: int = 1, devices: Optional[int] = None):
     """(program, per-agent hparams, seeds) of a population of members x cfg.num_seeds agents."""
-    members = [dict(m) for m in (members or [{}])]
+    from jaxsac import agents, sweep
+
+    # The members are checked first (one-line ConfigErrors), before anything is built for them.
+    members = sweep.expand(cfg, agents.make(cfg, 1, 1).sweepable, members=None if members is None else list(members))
     mesh = mesh if mesh is not None else make_mesh(devices, replicas)
     n = len(members) * cfg.num_seeds
     size = -(-n // mesh.shape[AGENTS]) * mesh.shape[AGENTS]  # padded with copies of agent 0
@@ -92,9 +95,6 @@ def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: in
         program = make_program(cfg, size, mesh, replicas)
     except ValueError as error:  # an unknown env or backend, bad sizes
         raise ConfigError(" ".join(str(error).split())) from None
-    from jaxsac import sweep
-
-    members = sweep.expand(cfg, program.loop.agent.sweepable, members=members)
     agent = program.loop.agent
     hparams = [agent.hparams(cfg.replace(**sweep.member_fields(m, agent.sweepable)))
                for m in members for _ in range(cfg.num_seeds)]
