@@ -25,6 +25,7 @@ def test_long_gaps_are_counted_between_the_union_pieces():
     assert profile_summary._gaps_ns([], 10) == (0, 0)
 
 
+@pytest.mark.slow
 def test_bench_update_rows_and_torch_ratio(tmp_path):
     out = tmp_path / "update.json"
     assert bench_update.main(["--algos", "v2", "--batches", "32", "--seeds", "1", "2", "--hidden", "16", "16",
@@ -53,6 +54,7 @@ def test_bench_update_profiles_kernels_per_update_and_writes_the_compiled_progra
     assert traced.count("stablehlo.dot_general") >= text.count(" dot(") > 0
 
 
+@pytest.mark.slow
 def test_bench_train_runs_brax_sac_and_times_what_lies_outside_its_epochs(tmp_path):
     out = tmp_path / "brax.json"
     # --eval-every 1024 of 2048 steps: num_evals 3 (step 0, after each of two epochs).
@@ -143,6 +145,7 @@ def test_training_rate_leaves_out_the_chunks_that_hold_warm_up():
     assert bench_train.training_rate([9.0], 100, 150, 1)["train_env_steps_per_s_per_agent"] is None
 
 
+@pytest.mark.slow
 def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     out = tmp_path / "train.json"
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "4",

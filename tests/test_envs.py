@@ -337,6 +337,7 @@ def brax_generalized():
     return env, jax.device_get(run(keys, offsets, actions))
 
 
+@pytest.mark.slow
 def test_brax_metadata(brax_generalized):
     env, _ = brax_generalized
     assert (env.name, env.backend, env.episode_length) == (BRAX_ENV, "generalized", BRAX_LIMIT)
@@ -349,6 +350,7 @@ def test_brax_metadata(brax_generalized):
     assert (default.episode_length, default.backend) == (1000, "generalized")
 
 
+@pytest.mark.slow
 def test_brax_truncation_keeps_true_last_obs(brax_generalized):
     _, (r, obs, step_count) = brax_generalized
     last = BRAX_LIMIT - 1
@@ -367,6 +369,7 @@ def test_brax_truncation_keeps_true_last_obs(brax_generalized):
     assert not np.allclose(r.next_obs[last + 1, 0], r.next_obs[last + 1, 3], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_brax_termination(brax_generalized):
     _, (r, obs, step_count) = brax_generalized
     term = r.terminated[:, 1]
@@ -387,6 +390,7 @@ def test_brax_termination(brax_generalized):
     assert r.terminated[first, 2] == 1 and r.truncated[first, 2] == 0 and r.done[first, 2] == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", envs.BACKENDS)
 def test_brax_backends_step_under_jit_vmap(backend):
     env, run = _brax_rollout(backend)
@@ -484,6 +488,7 @@ def test_step_batch_equals_vmapped_step():
     assert float(jnp.sum(a[1][0].done)) == 4 * 4  # resets happened inside the compared window
 
 
+@pytest.mark.slow
 def test_advance_batch_equals_step_batch_until_each_episode_ends():
     # The pole falls at different steps in different envs: up to and including each env's
     # first end the two agree; advance_batch then keeps stepping instead of resetting.
