@@ -23,8 +23,6 @@ from jaxsac import presets
 from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.envs.pendulum import NAMES as PENDULUM_NAMES
 
-# What a resumed run may change: nothing that alters the steps already taken.
-RESUMABLE = ("total_steps", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
 USAGE = """\
 usage: jaxsac {train,sweep,eval,plot,render} ...
 
@@ -310,7 +308,7 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
 
 
 def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
-    from jaxsac.run import rundir
+    from jaxsac.run import driver, rundir
 
     run_dir = pre.resume
     if pre.preset is not None or pre.config is not None:
@@ -337,11 +335,11 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
             raise UsageError(_as_flags(str(error), rest)) from None
         for f in dataclasses.fields(TrainConfig):
             given, old = getattr(cfg, f.name), getattr(saved, f.name)
-            if given != old and f.name not in RESUMABLE:
+            if given != old and f.name not in driver.RESUMABLE:
                 flag = "--lr" if f.name.endswith("_lr") and args.lr is not None and not _given(rest, f.name) \
                     else "--" + f.name.replace("_", "-")
                 raise UsageError(f"{flag} {given} conflicts with the saved config of {run_dir} ({old}); a resumed run "
-                                 f"may only change {', '.join('--' + n.replace('_', '-') for n in RESUMABLE)}")
+                                 f"may only change {', '.join('--' + n.replace('_', '-') for n in driver.RESUMABLE)}")
         if cfg.total_steps < saved.total_steps:
             raise UsageError(f"--total-steps can only grow on resume (saved {saved.total_steps}, given {cfg.total_steps})")
         _setup_devices(args)

@@ -24,6 +24,8 @@ from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_pri
 # A loss or value estimate past this size marks a diverged agent: with rewards of order 10 per
 # step and gamma 0.99, healthy Q values stay under about 1e4 (losses about 1e8).
 DIVERGED = 1e10
+# What a resumed run may change: nothing that alters the steps already taken.
+RESUMABLE = ("total_steps", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
 # Metrics of the loop (not of the agent's update), some NaN by design.
 LOOP_METRICS = ("env_steps", "grad_steps", "episodes", "episode_return", "episode_length", "invalid_steps")
 
@@ -262,6 +264,14 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
     ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
     state, history, wall0, saved = None, [], 0.0, None
     if resume:
+        record = rundir.read_record(out)
+        saved_cfg = load_config(record)
+        changed = [f.name for f in dataclasses.fields(cfg) if f.name not in RESUMABLE
+                   and getattr(cfg, f.name) != getattr(saved_cfg, f.name)]
+        if changed or members != record["members"] or cfg.total_steps < saved_cfg.total_steps:
+            what = changed[0] if changed else "the members" if members != record["members"] else "total_steps (smaller)"
+            raise ConfigError(f"cannot resume {out}: {what} differs from its saved config; a resume may only change "
+                              f"{', '.join(RESUMABLE)} (total_steps only upwards)")
         state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like, like.buffer.capacity))
         saved, wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
         if state.buffer is None:
