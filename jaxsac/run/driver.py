@@ -270,7 +270,7 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
                    and getattr(cfg, f.name) != getattr(saved_cfg, f.name)]
         if changed or members != record["members"] or cfg.total_steps < saved_cfg.total_steps:
             what = changed[0] if changed else "the members" if members != record["members"] else "total_steps (smaller)"
-            raise ConfigError(f"cannot resume {out}: {what} differs from its saved config; a resume may only change "
+            raise ConfigError(f"cannot resume {out}: its saved config differs in {what}; a resume may only change "
                               f"{', '.join(RESUMABLE)} (total_steps only upwards)")
         state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like, like.buffer.capacity))
         saved, wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
