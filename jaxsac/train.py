@@ -241,6 +241,7 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
             "episodes": jnp.sum(step.done),
             "return_sum": jnp.sum(step.done * step.episode_return),
             "length_sum": jnp.sum(step.done * step.episode_length),
+            "invalid": jnp.sum(step.invalid),
         }
         if pool is not None:
             out["repeated_starts"] = repeated
@@ -260,6 +261,8 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
             # NaN when no episode ended in this chunk: there is no return to report.
             episode_return=jnp.where(episodes > 0, jnp.sum(out["return_sum"]) / jnp.maximum(episodes, 1.0), jnp.nan),
             episode_length=jnp.where(episodes > 0, jnp.sum(out["length_sum"]) / jnp.maximum(episodes, 1.0), jnp.nan),
+            # Transitions of this chunk whose physics broke (StepResult.invalid): a run must stop on any.
+            invalid_transitions=jnp.sum(out["invalid"]),
         )
         if cfg.pooled_resets:
             metrics["repeated_starts"] = jnp.sum(out["repeated_starts"])

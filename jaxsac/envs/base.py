@@ -6,6 +6,7 @@ import abc
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
@@ -30,6 +31,12 @@ class StepResult(NamedTuple):
 
     `episode_return` and `episode_length` describe the episode ending at this step and are
     meaningful only where `done` is 1.
+
+    `invalid` (float32 0/1) marks a transition that must not be learned from: its `next_obs`
+    or `reward` is not finite (NaN or inf), or the simulator itself reports broken physics
+    (MuJoCo Playground's `done`, which in its DM Control Suite envs means NaN in qpos/qvel).
+    It is neither a termination nor a truncation: the env is not reset (its state stays
+    broken), and a training loop should stop the run rather than store or learn from it.
     """
 
     next_obs: jax.Array
@@ -39,6 +46,7 @@ class StepResult(NamedTuple):
     done: jax.Array
     episode_return: jax.Array
     episode_length: jax.Array
+    invalid: jax.Array
 
 
 class RawEnv(abc.ABC):
@@ -63,3 +71,10 @@ class RawEnv(abc.ABC):
     @abc.abstractmethod
     def step(self, inner: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array, jax.Array]:
         """Returns `(inner_state, obs, reward, terminated)` for an action in env units."""
+
+    def step_checked(self, inner: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array, jax.Array, jax.Array]:
+        """`step` plus `invalid` (float32 0/1): 1 where the simulator itself flags the
+        transition as broken physics. The default flags nothing; `AutoResetEnv` adds its own
+        check (observation or reward not finite) for every env either way."""
+        inner, obs, reward, terminated = self.step(inner, action)
+        return inner, obs, reward, terminated, jnp.zeros((), jnp.float32)

@@ -23,6 +23,10 @@ class AutoResetEnv:
     vmapped over a batch of states. When an episode ends (terminated or truncated), the
     env is reset from a fresh key split off `state.key`, `state.obs` becomes the reset
     observation and `StepResult.next_obs` keeps the true last observation.
+
+    Every step also reports `StepResult.invalid`: 1 where the next observation or the reward
+    is not finite or the raw env flags broken physics (`RawEnv.step_checked`). An invalid
+    step ends nothing by itself; the run that sees one should stop.
     """
 
     def __init__(self, raw: RawEnv, episode_length: int):
@@ -30,6 +34,8 @@ class AutoResetEnv:
         self.raw = raw
         self.name = raw.name
         self.backend = raw.backend
+        # MuJoCo Playground's physics implementation (jax or warp); None for other envs.
+        self.impl = getattr(raw, "impl", None)
         self.observation_size = int(raw.observation_size)
         self.action_size = int(raw.action_size)
         self.episode_length = int(episode_length)
@@ -43,7 +49,8 @@ class AutoResetEnv:
 
     def __repr__(self) -> str:
         backend = f", backend={self.backend!r}" if self.backend else ""
-        return f"AutoResetEnv({self.name!r}{backend}, episode_length={self.episode_length})"
+        impl = f", impl={self.impl!r}" if self.impl else ""
+        return f"AutoResetEnv({self.name!r}{backend}{impl}, episode_length={self.episode_length})"
 
     def scale_action(self, action: jax.Array) -> jax.Array:
         """Maps an action in [-1, 1] (clipped to it) onto [action_low, action_high]."""
@@ -63,10 +70,13 @@ class AutoResetEnv:
 
     def _advance(self, state: EnvState, action: jax.Array):
         """The step without its reset: the stepped state, the transition and the reset key."""
-        inner, next_obs, reward, terminated = self.raw.step(state.inner, self.scale_action(action))
+        inner, next_obs, reward, terminated, flagged = self._raw_step(state.inner, self.scale_action(action))
         next_obs = jnp.asarray(next_obs, self.dtype)
         reward = jnp.asarray(reward, self.dtype)
         terminated = (jnp.asarray(terminated) > 0).astype(jnp.float32)
+        # NaN physics (or an overflow) must not pass for a transition: see StepResult.invalid.
+        finite = jnp.all(jnp.isfinite(next_obs)) & jnp.isfinite(reward)
+        invalid = ((jnp.asarray(flagged) > 0) | ~finite).astype(jnp.float32)
         step_count = state.step_count + 1
         episode_return = state.episode_return + reward
         at_limit = step_count >= self.episode_length
@@ -84,8 +94,17 @@ class AutoResetEnv:
             done=done,
             episode_return=episode_return,
             episode_length=step_count,
+            invalid=invalid,
         )
         return stepped, result, reset_key
+
+    def _raw_step(self, inner, action):
+        """The raw env's step with its own invalid flag (0 for envs that flag nothing)."""
+        step_checked = getattr(self.raw, "step_checked", None)
+        if step_checked is not None:
+            return step_checked(inner, action)
+        inner, obs, reward, terminated = self.raw.step(inner, action)
+        return inner, obs, reward, terminated, jnp.zeros((), jnp.float32)
 
     def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:
         reset_inner, reset_obs = self.raw.reset(reset_key)
