@@ -6,6 +6,7 @@ import dataclasses
 import math
 from typing import Literal, Optional
 
+from jaxsac.envs.playground import IMPLS
 from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS
 
 ALGOS = ("v1", "v2")
@@ -163,11 +164,16 @@ class TrainConfig(SACConfig):
     """A whole training run: the SAC hyperparameters plus the env and the loop."""
 
     env: str = "Pendulum-v1"
-    """Environment: Pendulum-v1 or any Brax env name (ant, halfcheetah, hopper, ...)."""
+    """Environment: Pendulum-v1, any Brax env name (ant, halfcheetah, hopper, ...) or a MuJoCo
+    Playground DM Control Suite env (CheetahRun, WalkerRun, HopperHop, ...)."""
     backend: Optional[str] = None
     """Brax physics backend: generalized, positional, spring or mjx (Brax envs only)."""
+    impl: Optional[str] = None
+    """MuJoCo Playground physics: jax (MJX-JAX) or warp (MuJoCo Warp); default warp on a CUDA
+    GPU with warp-lang installed, jax otherwise (Playground envs only)."""
     episode_length: Optional[int] = None
-    """Time limit in env steps (default 200 for Pendulum, 1000 for Brax); truncation bootstraps."""
+    """Time limit in env steps (default 200 for Pendulum, 1000 for Brax, 1000 control steps / action
+    repeat for Playground); truncation bootstraps."""
     seed: int = 0
     """Random seed; with num_seeds = n the run trains seeds seed, seed+1, ..., seed+n-1."""
     num_seeds: int = 1
@@ -220,6 +226,8 @@ def validate_train(cfg: TrainConfig) -> None:
             raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
     if cfg.backend is not None and not isinstance(cfg.backend, str):
         raise ConfigError(f"backend must be a string, got {cfg.backend!r}")
+    if cfg.impl is not None and cfg.impl not in IMPLS:
+        raise ConfigError(f"unknown impl {cfg.impl!r}; choose one of {', '.join(IMPLS)}")
     if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
     if cfg.episode_length is not None and (isinstance(cfg.episode_length, bool) or not isinstance(cfg.episode_length, int)):

@@ -134,7 +134,7 @@ def make_train(cfg: TrainConfig, env=None, grad_axis: Optional[str] = None) -> T
     `grad_axis` (see `make_sac`) averages gradients over a mapped device axis: `run_chunk` is then
     one data-parallel replica and must run inside that axis (`jaxsac.parallel` does this)."""
     if env is None:
-        env = envs.make(cfg.env, backend=cfg.backend, episode_length=cfg.episode_length)
+        env = envs.make(cfg.env, backend=cfg.backend, impl=cfg.impl, episode_length=cfg.episode_length)
     algo = make_sac(cfg, env.observation_size, env.action_size, grad_axis=grad_axis)
     # Shapes are traced outside any mapped axis, where a collective would have no axis to bind.
     shape_algo = algo if grad_axis is None else make_sac(cfg, env.observation_size, env.action_size)

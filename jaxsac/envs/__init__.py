@@ -1,4 +1,5 @@
-"""Environments with one API: pure-JAX Pendulum-v1 and every Brax env on every backend.
+"""Environments with one API: pure-JAX Pendulum-v1, every Brax env on every backend, and MuJoCo
+Playground's DM Control Suite envs on MJX-JAX or MuJoCo Warp.
 
 `make(name)` returns an `AutoResetEnv` whose `reset(key)` / `step(state, action)` act on ONE
 env (vmap them for a batch), take actions in [-1, 1], apply the time limit and autoreset.
@@ -6,50 +7,79 @@ env (vmap them for a batch), take actions in [-1, 1], apply the time limit and a
 
 from __future__ import annotations
 
-from jaxsac.envs import brax_env, pendulum
+from jaxsac.envs import brax_env, pendulum, playground
 from jaxsac.envs.base import EnvState, RawEnv, StepResult
 from jaxsac.envs.brax_env import BACKENDS, DEFAULT_BACKEND, BraxEnv
 from jaxsac.envs.pendulum import Pendulum
+from jaxsac.envs.playground import IMPLS, PlaygroundEnv
 from jaxsac.envs.wrappers import AutoResetEnv, check_episode_length
 
 __all__ = [
     "BACKENDS",
     "DEFAULT_BACKEND",
+    "IMPLS",
     "AutoResetEnv",
     "BraxEnv",
     "EnvState",
     "Pendulum",
+    "PlaygroundEnv",
     "RawEnv",
     "StepResult",
     "make",
     "names",
+    "refused",
 ]
 
 
+def _brax_names():
+    # The first import of brax imports MJX, which prints a notice when warp is missing.
+    with playground.quiet():
+        return brax_env.registry()
+
+
 def names() -> list[str]:
-    """Every name `make` accepts, sorted."""
-    return sorted({*pendulum.NAMES, *brax_env.registry()})
+    """Every name `make` accepts, sorted (Playground's only when it is installed)."""
+    return sorted({*pendulum.NAMES, *_brax_names(), *playground.names()})
+
+
+def refused() -> dict[str, str]:
+    """Env names `make` knows but refuses, each with its one-line reason."""
+    return playground.refused()
 
 
 def make(
     name: str,
     *,
     backend: str | None = None,
+    impl: str | None = None,
     episode_length: int | None = None,
     **options,
 ) -> AutoResetEnv:
-    """Builds env `name`; `options` go to the underlying env (brax constructor kwargs).
+    """Builds env `name`; `options` go to the underlying env (brax constructor kwargs, or
+    `PlaygroundEnv`'s action_repeat, obs_keys and config_overrides).
 
-    `backend` picks the Brax physics pipeline (default "generalized"); Pendulum has none.
-    `episode_length` is the time limit (default 200 for Pendulum, 1000 for Brax).
+    `backend` picks the Brax physics pipeline (default "generalized"); Pendulum and Playground
+    envs have none. `impl` picks a Playground env's physics, "jax" (MJX-JAX) or "warp" (MuJoCo
+    Warp); default warp on a CUDA GPU with warp-lang installed, jax otherwise; other envs have
+    none. `episode_length` is the time limit (default 200 for Pendulum, 1000 for Brax, the env
+    config's for Playground: 1000 control steps / action_repeat).
     """
     if episode_length is not None:
         check_episode_length(episode_length)
+    if impl is not None and not playground.is_playground(name):
+        raise ValueError(f"impl is for MuJoCo Playground envs; {name!r} is not one (got impl {impl!r})")
     if name in pendulum.NAMES:
         if backend is not None:
             raise ValueError(f"env {name!r} has no physics backend; pass backend=None, got {backend!r}")
         raw: RawEnv = Pendulum(name, **options)
-    elif name in brax_env.registry():
+    elif playground.is_playground(name):
+        if backend is not None:
+            raise ValueError(
+                f"backend is for Brax envs; {name!r} is a MuJoCo Playground env, whose physics is "
+                f"chosen by impl ({', '.join(IMPLS)}), got backend {backend!r}"
+            )
+        raw = PlaygroundEnv(name, impl, **options)
+    elif name in _brax_names():
         backend = DEFAULT_BACKEND if backend is None else backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")

@@ -1,0 +1,326 @@
+"""MuJoCo Playground's MJX environments (`pip install 'jaxsac[playground]'`) as `RawEnv`s.
+
+Names are Playground's own: every DM Control Suite env of playground 0.2.0 (`DMC_ENVS`:
+CartpoleBalance, CheetahRun, WalkerRun, HopperHop, HumanoidRun, ...). Its locomotion and
+manipulation envs (`MENAGERIE_ENVS`) are refused: every one of them builds its robot from MuJoCo
+Menagerie's assets, which the wheel does not ship (Playground clones them with git on first
+load), so they do not load offline.
+
+Through `AutoResetEnv` these envs keep the contract of the Brax envs:
+
+- Actions in [-1, 1]. Playground's envs take that range as is (its DM Control Suite models'
+  actuators have ctrlrange [-1, 1], which the physics clamps to, and its own trainers feed
+  tanh-squashed actions), so the bounds are [-1, 1] and the scaling is the identity; actions
+  outside are clipped.
+- The time limit is a truncation. The DM Control Suite envs never terminate: their `done` is 1
+  only where qpos or qvel turned NaN. jaxsac reports that as `StepResult.invalid`, never as a
+  termination; an episode ends at `episode_length` steps with `terminated` 0 and `truncated` 1,
+  and bootstraps from its real last observation.
+- `action_repeat` (default: the env config's `action_repeat`, 1 for every DM Control Suite env)
+  repeats each action that many control steps and sums their rewards, as Brax's training
+  wrapper does for Playground's own trainers. `episode_length` counts jaxsac steps; its default
+  is the env config's `episode_length` (1000 control steps) divided by `action_repeat`, rounded
+  up, so an episode lasts the same simulated time.
+- Observations are float32 vectors. A dict observation is flattened into one vector: its keys
+  in sorted order (or the order of `obs_keys`), each value raveled in C order.
+- Physics: `impl` is Playground's `impl`, "jax" (MJX-JAX, any device) or "warp" (MuJoCo Warp,
+  which needs warp-lang). Default: "warp" on a CUDA GPU when warp-lang is installed, "jax"
+  otherwise.
+
+Importing Playground is slow (seconds) and chatty (it prints when warp is missing); it happens
+on the first `PlaygroundEnv`, with its output and warnings swallowed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import math
+import sys
+import warnings
+from typing import Any, Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsac.envs.base import RawEnv
+
+PLAYGROUND_VERSION = "0.2.0"
+IMPLS = ("jax", "warp")
+
+# `mujoco_playground.registry.dm_control_suite.ALL_ENVS` of playground 0.2.0, kept here so that
+# listing names does not import Playground (tests check it against the installed registry).
+DMC_ENVS = (
+    "AcrobotSwingup", "AcrobotSwingupSparse", "BallInCup", "CartpoleBalance", "CartpoleBalanceSparse",
+    "CartpoleSwingup", "CartpoleSwingupSparse", "CheetahRun", "FingerSpin", "FingerTurnEasy",
+    "FingerTurnHard", "FishSwim", "HopperHop", "HopperStand", "HumanoidStand", "HumanoidWalk",
+    "HumanoidRun", "PendulumSwingup", "PointMass", "ReacherEasy", "ReacherHard", "SwimmerSwimmer6",
+    "WalkerRun", "WalkerStand", "WalkerWalk",
+)
+
+# Playground 0.2.0's locomotion and manipulation envs: all built from MuJoCo Menagerie's robots.
+MENAGERIE_ENVS = (
+    "ApolloJoystickFlatTerrain", "BarkourJoystick", "BerkeleyHumanoidJoystickFlatTerrain",
+    "BerkeleyHumanoidJoystickRoughTerrain", "G1JoystickFlatTerrain", "G1JoystickRoughTerrain",
+    "Go1JoystickFlatTerrain", "Go1JoystickRoughTerrain", "Go1Getup", "Go1Handstand", "Go1Footstand",
+    "H1InplaceGaitTracking", "H1JoystickGaitTracking", "Op3Joystick", "SpotFlatTerrainJoystick",
+    "SpotGetup", "SpotJoystickGaitTracking", "T1JoystickFlatTerrain", "T1JoystickRoughTerrain",
+    "AlohaHandOver", "AlohaSinglePegInsertion", "PandaPickCube", "PandaPickCubeOrientation",
+    "PandaPickCubeCartesian", "PandaOpenCabinet", "PandaRobotiqPushCube", "LeapCubeReorient",
+    "LeapCubeRotateZAxis", "AeroCubeRotateZAxis",
+)
+
+_MENAGERIE_REASON = (
+    "needs MuJoCo Menagerie's robot assets, which the playground 0.2.0 wheel does not ship "
+    "(Playground clones them with git on first load); jaxsac runs Playground's DM Control Suite envs"
+)
+
+INSTALL_HINT = f"pip install 'jaxsac[playground]' (playground=={PLAYGROUND_VERSION})"
+
+
+def is_playground(name: str) -> bool:
+    """Whether `name` is one of Playground 0.2.0's env names (loadable or refused)."""
+    return name in DMC_ENVS or name in MENAGERIE_ENVS
+
+
+def _found(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def installed() -> bool:
+    """Whether the `mujoco_playground` package is importable (checked without importing it)."""
+    return _found("mujoco_playground")
+
+
+def names() -> tuple[str, ...]:
+    """The Playground envs `PlaygroundEnv` loads: none when Playground is not installed."""
+    return DMC_ENVS if installed() else ()
+
+
+def refused() -> dict[str, str]:
+    """Playground's env names that jaxsac refuses, each with its one-line reason."""
+    return {name: _MENAGERIE_REASON for name in MENAGERIE_ENVS}
+
+
+def refusal(name: str) -> Optional[str]:
+    """Why Playground env `name` cannot be made here, in one line, or None if it can."""
+    if name in MENAGERIE_ENVS:
+        return f"MuJoCo Playground env {name!r} {_MENAGERIE_REASON}"
+    if not installed():
+        return f"env {name!r} is a MuJoCo Playground env; install Playground with {INSTALL_HINT}"
+    return None
+
+
+def warp_installed() -> bool:
+    """Whether warp-lang is importable (checked without importing it)."""
+    return _found("warp")
+
+
+def cuda_gpu() -> bool:
+    """Whether JAX has a CUDA GPU (MuJoCo Warp's GPU backend)."""
+    try:
+        return len(jax.devices("cuda")) > 0
+    except RuntimeError:
+        return False
+
+
+def default_impl() -> str:
+    """"warp" on a CUDA GPU with warp-lang installed, "jax" otherwise."""
+    return "warp" if cuda_gpu() and warp_installed() else "jax"
+
+
+def resolve_impl(impl: Optional[str]) -> str:
+    """`impl` checked ("jax" or "warp"), or the default for this machine when None. Raises
+    ValueError (one line) for an unknown impl or for warp without warp-lang."""
+    if impl is None:
+        return default_impl()
+    if impl not in IMPLS:
+        raise ValueError(f"unknown impl {impl!r}; valid impls: {', '.join(IMPLS)}")
+    if impl == "warp" and not _warp_importable():
+        raise ValueError(
+            "impl 'warp' needs warp-lang, which is not installed or does not import here; install it "
+            "with pip install 'jaxsac[warp]', or choose impl 'jax'"
+        )
+    return impl
+
+
+def _warp_importable() -> bool:
+    if not warp_installed():
+        return False
+    try:
+        with quiet():
+            import warp  # noqa: F401
+    except (ImportError, RuntimeError, OSError):
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def quiet():
+    """Swallow what Playground, MJX and Warp print or warn while they import and build models."""
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+
+
+def registry():
+    """`mujoco_playground.registry`, imported quietly on first use (Warp told to stay quiet too)."""
+    with quiet():
+        from mujoco_playground import registry as playground_registry
+
+        warp = sys.modules.get("warp")
+        if warp is not None and hasattr(warp, "config"):
+            warp.config.quiet = True  # no "Warp initialized" banner, no per-kernel load lines
+    return playground_registry
+
+
+def _is_none(x) -> bool:
+    return x is None
+
+
+def _key_data(key: jax.Array) -> jax.Array:
+    """Playground's envs split and draw from raw uint32 keys; jaxsac's may be typed keys."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(key)
+    return key
+
+
+def flatten_obs(obs: Any, keys: Optional[Sequence[str]] = None) -> jax.Array:
+    """One float32 vector: an array raveled, or a dict's values at `keys` (default: every key,
+    sorted) raveled in C order and concatenated in that order."""
+    if isinstance(obs, Mapping):
+        keys = sorted(obs) if keys is None else list(keys)
+        return jnp.concatenate([jnp.ravel(jnp.asarray(obs[k], jnp.float32)) for k in keys])
+    return jnp.ravel(jnp.asarray(obs, jnp.float32))
+
+
+class PlaygroundEnv(RawEnv):
+    """A MuJoCo Playground env; inner state is Playground's own `State`.
+
+    `impl`: "jax" or "warp" (None: `default_impl()`). `action_repeat`: control steps per jaxsac
+    step (None: the env config's). `obs_keys`: for a dict observation, which keys to flatten and
+    in which order (None: all, sorted). `config_overrides`: more of Playground's config overrides
+    (`impl` is set from `impl`). `env`: an already built Playground env (an `MjxEnv`) to wrap
+    instead of loading `name`; its config is read from it where it has one.
+    `done_is_invalid`: whether the env's `done` flags broken physics (reported as
+    `StepResult.invalid`) rather than a termination; default True for the DM Control Suite envs,
+    whose `done` means exactly that, False otherwise.
+    """
+
+    backend = None
+
+    def __init__(
+        self,
+        name: str,
+        impl: Optional[str] = None,
+        *,
+        action_repeat: Optional[int] = None,
+        obs_keys: Optional[Sequence[str]] = None,
+        config_overrides: Optional[dict] = None,
+        env: Any = None,
+        done_is_invalid: Optional[bool] = None,
+    ):
+        if env is None:
+            reason = refusal(name) if is_playground(name) else f"unknown MuJoCo Playground env {name!r}"
+            if reason is not None:
+                raise ValueError(reason)
+        self.name = name
+        self.impl = resolve_impl(impl)
+        if env is None:
+            overrides = dict(config_overrides or {})
+            given = overrides.get("impl", self.impl)
+            if given != self.impl:
+                raise ValueError(f"config_overrides sets impl {given!r}; pass impl={given!r} instead")
+            overrides["impl"] = self.impl
+            with quiet():
+                env = registry().load(name, config_overrides=overrides)
+        self.env = env
+        config = getattr(getattr(env, "unwrapped", env), "_config", None)
+        if config is None:
+            config = registry().get_default_config(name)
+        if action_repeat is None:
+            action_repeat = int(config.get("action_repeat", 1))
+        valid = isinstance(action_repeat, (int, np.integer)) and not isinstance(action_repeat, bool)
+        if not valid or action_repeat < 1:
+            raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
+        self.action_repeat = int(action_repeat)
+        self.default_episode_length = max(1, math.ceil(int(config.get("episode_length", 1000)) / self.action_repeat))
+        # The DM Control Suite's `done` flags NaN physics only; elsewhere it is a termination.
+        self.done_is_invalid = bool(name in DMC_ENVS if done_is_invalid is None else done_is_invalid)
+        self.obs_keys = None if obs_keys is None else tuple(obs_keys)
+        with quiet():
+            abstract = jax.eval_shape(env.reset, jax.random.key_data(jax.random.key(0)))
+        obs = abstract.obs
+        # MJX's state holds zero-size arrays (e.g. the contacts of a model without any), which
+        # checkpoints cannot store: the inner state keeps None in their place (see `_pack`).
+        self._full_treedef = jax.tree.structure(abstract, is_leaf=_is_none)
+        self._empty = {
+            i: (leaf.shape, leaf.dtype)
+            for i, leaf in enumerate(jax.tree.leaves(abstract, is_leaf=_is_none))
+            if leaf is not None and math.prod(leaf.shape) == 0
+        }
+        if isinstance(obs, Mapping):
+            keys = sorted(obs) if self.obs_keys is None else list(self.obs_keys)
+            missing = [k for k in keys if k not in obs]
+            if missing:
+                raise ValueError(f"obs_keys {missing} are not among {name}'s observation keys {sorted(obs)}")
+            self.obs_keys = tuple(keys)
+            self.observation_size = int(sum(math.prod(obs[k].shape) for k in keys))
+        else:
+            self.observation_size = int(math.prod(obs.shape))
+        self.action_size = int(env.action_size)
+        self.action_low = np.full((self.action_size,), -1.0, np.float32)
+        self.action_high = np.full((self.action_size,), 1.0, np.float32)
+        self.control_dt = float(env.dt) * self.action_repeat
+
+    def _obs(self, state) -> jax.Array:
+        return flatten_obs(state.obs, self.obs_keys)
+
+    def _pack(self, state):
+        """Playground's state with its zero-size arrays replaced by None (they hold no data)."""
+        if not self._empty:
+            return state
+        leaves = jax.tree.leaves(state, is_leaf=_is_none)
+        leaves = [None if i in self._empty else leaf for i, leaf in enumerate(leaves)]
+        return jax.tree.unflatten(self._full_treedef, leaves)
+
+    def _unpack(self, inner):
+        """Inverse of `_pack`."""
+        if not self._empty:
+            return inner
+        leaves = jax.tree.leaves(inner, is_leaf=_is_none)
+        for i, (shape, dtype) in self._empty.items():
+            leaves[i] = jnp.zeros(shape, dtype)
+        return jax.tree.unflatten(self._full_treedef, leaves)
+
+    def reset(self, key):
+        state = self.env.reset(_key_data(key))
+        return self._pack(state), self._obs(state)
+
+    def step(self, inner, action):
+        inner, obs, reward, terminated, _ = self.step_checked(inner, action)
+        return inner, obs, reward, terminated
+
+    def step_checked(self, inner, action):
+        inner = self._unpack(inner)
+        if self.action_repeat == 1:
+            state = self.env.step(inner, action)
+            reward, done = state.reward, state.done
+        else:
+            def repeat(carry, _):
+                state, reward, done = carry
+                state = self.env.step(state, action)
+                return (state, reward + state.reward, jnp.maximum(done, state.done)), None
+
+            zero = jnp.zeros((), jnp.float32)
+            (state, reward, done), _ = jax.lax.scan(repeat, (inner, zero, zero), None, length=self.action_repeat)
+        done = (jnp.asarray(done) > 0).astype(jnp.float32)
+        zero = jnp.zeros((), jnp.float32)
+        terminated, invalid = (zero, done) if self.done_is_invalid else (done, zero)
+        return self._pack(state), self._obs(state), jnp.asarray(reward, jnp.float32), terminated, invalid
