@@ -129,7 +129,7 @@ def make_networks(cfg: SACConfig, action_size: int) -> SACNetworks:
         log_std_max=cfg.log_std_max,
         log_std_param=cfg.log_std_param,
     )
-    q = QEnsemble(hidden_sizes=hidden, activation=cfg.activation, num_critics=cfg.num_critics)
+    q = QEnsemble(hidden, cfg.activation, cfg.num_critics, layer_norm=cfg.q_layer_norm)
     v = VNetwork(hidden_sizes=hidden, activation=cfg.activation) if cfg.algo == "v1" else None
     return SACNetworks(policy=policy, q=q, v=v)
 

@@ -37,6 +37,9 @@ class SACConfig:
     """Hidden activation: relu, tanh, elu, gelu, silu or leaky_relu."""
     num_critics: int = 2
     """Soft Q networks in the ensemble (2 = twin Q; targets take their minimum)."""
+    q_layer_norm: bool = False
+    """LayerNorm after each hidden layer's activation in the Q networks, as Brax's
+    q_network_layer_norm (MuJoCo Playground's tuned SAC config turns it on)."""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy."""
     q_lr: float = 3e-4
@@ -132,7 +135,7 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(f"hidden_sizes must be a sequence of integers, got {cfg.hidden_sizes!r}")
     if isinstance(cfg.num_critics, bool) or not isinstance(cfg.num_critics, int):
         raise ConfigError(f"num_critics must be an integer, got {cfg.num_critics!r}")
-    for name in ("learn_alpha", "flat_optimizer"):
+    for name in ("learn_alpha", "flat_optimizer", "q_layer_norm"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     if cfg.algo not in ALGOS:

@@ -58,16 +58,22 @@ class TorchDense(nn.Module):
 
 
 class MLPTorso(nn.Module):
-    """The hidden layers: Dense + activation for every entry of `hidden_sizes`."""
+    """The hidden layers: Dense + activation for every entry of `hidden_sizes`, each followed
+    by a LayerNorm (learned scale and bias) when `layer_norm` is set. That order, Dense ->
+    activation -> LayerNorm, is Brax's `MLP(layer_norm=True)`, which its SAC's
+    `q_network_layer_norm` builds; the output layer after the torso is never normalised."""
 
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = get_activation(self.activation)
         for i, width in enumerate(self.hidden_sizes):
             x = act(TorchDense(width, name=f"hidden_{i}")(x))
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"layer_norm_{i}")(x)
         return x
 
 
@@ -107,11 +113,12 @@ class _QNetwork(nn.Module):
     hidden_sizes: Sequence[int]
     activation: str
     init_w: float
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        h = MLPTorso(self.hidden_sizes, self.activation, name="torso")(x)
+        h = MLPTorso(self.hidden_sizes, self.activation, self.layer_norm, name="torso")(x)
         return _head(1, self.init_w, "out")(h)[..., 0]
 
 
@@ -120,12 +127,15 @@ class QEnsemble(nn.Module):
 
     Every parameter leaf has a leading axis of size `num_critics`; each member gets its own
     initialisation key, so the critics start different. Output: [num_critics, *batch].
+    `layer_norm`: a LayerNorm after each hidden activation (see `MLPTorso`); off, the
+    parameters are exactly those of a network without the option.
     """
 
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
     num_critics: int = 2
     init_w: float = 3e-3
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -137,7 +147,7 @@ class QEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, self.activation, self.init_w, name="critics")(obs, action)
+        return ensemble(self.hidden_sizes, self.activation, self.init_w, self.layer_norm, name="critics")(obs, action)
 
 
 class VNetwork(nn.Module):
