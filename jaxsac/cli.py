@@ -70,7 +70,7 @@ class Aborted(Exception):
 @dataclasses.dataclass(frozen=True)
 class _RunOptions:
     preset: Optional[str] = None
-    """Hyperparameters by name: pendulum-v1 (the default for Pendulum), pendulum-v2, v1-paper, v2-paper, brax-halfcheetah; flags override it."""
+    """Hyperparameters by name: pendulum-v1 (the default for Pendulum), pendulum-v2, v1-paper, v2-paper, brax-halfcheetah, playground-dmc; flags override it."""
     config: Optional[str] = None
     """Start from a saved config.json (e.g. to rerun a run); flags override it."""
     out: Optional[str] = None
