@@ -162,11 +162,20 @@ def _warp_importable() -> bool:
 
 @contextlib.contextmanager
 def quiet():
-    """Swallow what Playground, MJX and Warp print or warn while they import and build models."""
+    """Swallow what Playground, MJX and Warp print or warn while they import and build models,
+    and MuJoCo's own warnings (its compiler's deprecation notices on Playground's models, which
+    it would otherwise print and append to a MUJOCO_LOG.TXT in the working directory)."""
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            yield
+            import mujoco
+
+            previous = mujoco.get_mju_user_warning()
+            mujoco.set_mju_user_warning(lambda message: None)
+            try:
+                yield
+            finally:
+                mujoco.set_mju_user_warning(previous)
 
 
 def registry():
