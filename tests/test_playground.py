@@ -402,3 +402,38 @@ def test_train_checkpoints_and_resumes_exactly(tmp_path, capfd):
         same = np.all(next_obs[:-1] == obs[1:], axis=-1)
         ends = np.flatnonzero(~same)
         assert ends.tolist() == [49, 99, 149], e  # episode length 50 (the fourth ends the run)
+
+
+# ------------------------------------------------------------------------- MuJoCo Warp, on the CPU
+
+
+@pytest.mark.skipif(not playground.warp_installed(), reason="warp-lang is not installed")
+def test_warp_steps_a_population_as_it_steps_the_same_envs_one_batch():
+    """MuJoCo Warp runs on the CPU too: a population's step (a vmap over agents of each agent's
+    batched step, resets included) equals one flat batch of the same envs, to the bit, and the
+    physics agrees with MJX-JAX's."""
+    env = envs.make(ENV, impl="warp", episode_length=LIMIT)
+    assert env.impl == "warp" and env.raw.resets_in_cond is False
+    agents, per_agent = 2, 2
+    keys = jax.random.split(jax.random.key(3), agents * per_agent)
+    actions = jnp.linspace(-1.0, 1.0, agents * per_agent).reshape(-1, 1)
+
+    def rollout(step, states, actions):
+        def body(s, _):
+            s, r = step(s, actions)
+            return s, (r.next_obs, r.truncated)
+
+        return jax.lax.scan(body, states, None, length=T)[1]
+
+    flat0 = jax.jit(jax.vmap(env.reset))(keys)
+    flat = jax.device_get(jax.jit(lambda s, a: rollout(env.step_batch, s, a))(flat0, actions))
+    nest = lambda x: x.reshape(agents, per_agent, *x.shape[1:])  # noqa: E731
+    pop = jax.device_get(jax.jit(lambda s, a: rollout(jax.vmap(env.step_batch), s, a))(
+        jax.tree.map(nest, flat0), nest(actions)))
+    assert flat[1].sum() == 2 * agents * per_agent  # two time limits each within T steps
+    np.testing.assert_array_equal(pop[0].reshape(flat[0].shape), flat[0])
+    # The same start states stepped by MJX-JAX.
+    jax_env = envs.make(ENV, impl="jax", episode_length=LIMIT)
+    start = jax.vmap(jax_env.reset)(keys)
+    reference = jax.device_get(jax.jit(lambda s, a: rollout(jax_env.step_batch, s, a))(start, actions))
+    np.testing.assert_allclose(flat[0], reference[0], atol=1e-4)

@@ -63,6 +63,10 @@ class RawEnv(abc.ABC):
     action_low: np.ndarray
     action_high: np.ndarray
     default_episode_length: int
+    # False for an env whose reset cannot run inside a lax.cond that a vmap (over seeds) batches
+    # (MuJoCo Warp's physics is a custom_vmap, which JAX refuses there): `step_batch` then
+    # computes the reset on every step instead of only on the steps where an episode ended.
+    resets_in_cond: bool = True
 
     @abc.abstractmethod
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:

@@ -34,9 +34,11 @@ on the first `PlaygroundEnv`, with its output and warnings swallowed.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib.util
 import io
 import math
+import os
 import sys
 import warnings
 from typing import Any, Mapping, Optional, Sequence
@@ -185,8 +187,25 @@ def registry():
 
         warp = sys.modules.get("warp")
         if warp is not None and hasattr(warp, "config"):
-            warp.config.quiet = True  # no "Warp initialized" banner, no per-kernel load lines
+            warp.config.quiet = True  # no "Warp initialized" banner
+            warp.config.log_level = getattr(warp, "LOG_WARNING", 30)  # no line per kernel module loaded
     return playground_registry
+
+
+def _init_warp() -> None:
+    """Initialise Warp with its native output swallowed too (on a machine without a CUDA driver
+    it writes a warning to the process's stderr from C)."""
+    import warp
+
+    sys.stdout.flush(), sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with open(os.devnull, "w") as devnull, quiet():
+            os.dup2(devnull.fileno(), 1), os.dup2(devnull.fileno(), 2)
+            warp.init()
+    finally:
+        os.dup2(saved[0], 1), os.dup2(saved[1], 2)
+        os.close(saved[0]), os.close(saved[1])
 
 
 def _is_none(x) -> bool:
@@ -241,6 +260,11 @@ class PlaygroundEnv(RawEnv):
                 raise ValueError(reason)
         self.name = name
         self.impl = resolve_impl(impl)
+        # MuJoCo Warp's physics is a custom_vmap, which JAX cannot batch inside a lax.cond.
+        self.resets_in_cond = self.impl != "warp"
+        if self.impl == "warp":
+            registry()  # Warp's logging turned down before it starts
+            _init_warp()
         if env is None:
             overrides = dict(config_overrides or {})
             given = overrides.get("impl", self.impl)
@@ -266,6 +290,14 @@ class PlaygroundEnv(RawEnv):
         with quiet():
             abstract = jax.eval_shape(env.reset, jax.random.key_data(jax.random.key(0)))
         obs = abstract.obs
+        # MuJoCo Warp's data (`state.data._impl`, a DataWarp) has fields shared by all the envs
+        # of a vmap (the contact pool and its counters, not batched) and is rebuilt from a
+        # template around each step (see `_pack`).
+        self._warp_template = None
+        impl_data = getattr(getattr(abstract, "data", None), "_impl", None)
+        if type(impl_data).__name__ == "DataWarp":
+            self._warp_template = impl_data
+            abstract = self._from_warp(abstract)
         # MJX's state holds zero-size arrays (e.g. the contacts of a model without any), which
         # checkpoints cannot store: the inner state keeps None in their place (see `_pack`).
         self._full_treedef = jax.tree.structure(abstract, is_leaf=_is_none)
@@ -291,8 +323,37 @@ class PlaygroundEnv(RawEnv):
     def _obs(self, state) -> jax.Array:
         return flatten_obs(state.obs, self.obs_keys)
 
+    def _from_warp(self, state):
+        """`state` with its DataWarp replaced by a dict of the fields that belong to one env.
+
+        The others are scratch space of the whole batch, rewritten by every step before it reads
+        them (the contact pool, sized naconmax for all the envs of a vmap together, and its
+        counts): jaxsac's per-env state cannot hold them (resets select per env; a state is
+        indexed and stacked per env and per seed), so `_to_warp` gives each step fresh zeros."""
+        from mujoco.mjx.warp.types import DATA_NON_VMAP
+
+        warp = state.data._impl
+        fields = {f.name: getattr(warp, f.name) for f in dataclasses.fields(warp) if f.name not in DATA_NON_VMAP}
+        arrays = {k: v for k, v in fields.items() if isinstance(v, (jax.Array, jax.ShapeDtypeStruct))}
+        return state.replace(data=state.data.replace(_impl=arrays))
+
+    def _to_warp(self, state):
+        """Inverse of `_from_warp`: the template's DataWarp with this env's fields put back."""
+        template = self._warp_template
+        fresh = {}
+        for f in dataclasses.fields(template):
+            like = getattr(template, f.name)
+            if f.name in state.data._impl:
+                fresh[f.name] = state.data._impl[f.name]
+            elif isinstance(like, jax.ShapeDtypeStruct):
+                fresh[f.name] = jnp.zeros(like.shape, like.dtype)
+        return state.replace(data=state.data.replace(_impl=dataclasses.replace(template, **fresh)))
+
     def _pack(self, state):
-        """Playground's state with its zero-size arrays replaced by None (they hold no data)."""
+        """Playground's state as jaxsac keeps it: zero-size arrays (they hold no data) replaced by
+        None, and MuJoCo Warp's data by its per-env fields (`_from_warp`)."""
+        if self._warp_template is not None:
+            state = self._from_warp(state)
         if not self._empty:
             return state
         leaves = jax.tree.leaves(state, is_leaf=_is_none)
@@ -301,12 +362,12 @@ class PlaygroundEnv(RawEnv):
 
     def _unpack(self, inner):
         """Inverse of `_pack`."""
-        if not self._empty:
-            return inner
-        leaves = jax.tree.leaves(inner, is_leaf=_is_none)
-        for i, (shape, dtype) in self._empty.items():
-            leaves[i] = jnp.zeros(shape, dtype)
-        return jax.tree.unflatten(self._full_treedef, leaves)
+        if self._empty:
+            leaves = jax.tree.leaves(inner, is_leaf=_is_none)
+            for i, (shape, dtype) in self._empty.items():
+                leaves[i] = jnp.zeros(shape, dtype)
+            inner = jax.tree.unflatten(self._full_treedef, leaves)
+        return inner if self._warp_template is None else self._to_warp(inner)
 
     def reset(self, key):
         state = self.env.reset(_key_data(key))

@@ -156,8 +156,12 @@ class AutoResetEnv:
 
     def _step_batch_then(self, states: EnvState, actions: jax.Array, restart) -> tuple[EnvState, StepResult]:
         """The batched step, then `restart(stepped, done, reset_keys)` on the iterations where
-        some env finished (a `lax.cond`)."""
+        some env finished (a `lax.cond`), or on every iteration for a raw env whose reset cannot
+        be traced inside a cond (`RawEnv.resets_in_cond`)."""
         stepped, result, reset_keys = jax.vmap(self._advance)(states, actions)
+        if not getattr(self.raw, "resets_in_cond", True):
+            # Same results: the restart keeps every env whose episode did not end.
+            return restart(stepped, result.done, reset_keys), result
         states = jax.lax.cond(
             jnp.any(result.done > 0),
             lambda: restart(stepped, result.done, reset_keys),
