@@ -59,6 +59,9 @@ def test_every_dm_control_suite_env_loads(name):
     assert env.observation_size > 0 and env.action_size > 0
     np.testing.assert_array_equal(env.action_low, -1.0)
     np.testing.assert_array_equal(env.action_high, 1.0)
+    # [-1, 1] is the models' own range: every actuator is limited to it, which the physics clamps to.
+    model = env.raw.env.mj_model
+    assert model.actuator_ctrllimited.all() and (model.actuator_ctrlrange == [-1.0, 1.0]).all()
     state = jax.eval_shape(env.reset, jax.random.key(0))
     assert state.obs.shape == (env.observation_size,) and state.obs.dtype == jnp.float32
 

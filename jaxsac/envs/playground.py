@@ -24,11 +24,18 @@ Through `AutoResetEnv` these envs keep the contract of the Brax envs:
 - Observations are float32 vectors. A dict observation is flattened into one vector: its keys
   in sorted order (or the order of `obs_keys`), each value raveled in C order.
 - Physics: `impl` is Playground's `impl`, "jax" (MJX-JAX, any device) or "warp" (MuJoCo Warp,
-  which needs warp-lang). Default: "warp" on a CUDA GPU when warp-lang is installed, "jax"
-  otherwise.
+  which needs warp-lang; it runs on a CUDA GPU or, slowly, on the CPU). Default: "warp" on a
+  CUDA GPU when warp-lang is installed, "jax" otherwise.
 
-Importing Playground is slow (seconds) and chatty (it prints when warp is missing); it happens
-on the first `PlaygroundEnv`, with its output and warnings swallowed.
+MuJoCo Warp keeps one contact pool for all the envs of a program (Playground's `naconmax`, e.g.
+100,000 for CheetahRun, counts contacts over the whole batch): a large population of agents x
+envs may need more, through `config_overrides={"naconmax": ...}`. The pool is scratch space that
+every step rewrites, so jaxsac's env state leaves it out. Warp's physics cannot run inside a
+lax.cond that a vmap batches, so a warp env resets on every step (`RawEnv.resets_in_cond`);
+`pooled_resets` takes the reset out of the training program altogether.
+
+Importing Playground is slow (seconds) and chatty (it prints when warp is missing, MuJoCo warns
+about Playground's models); it happens on the first `PlaygroundEnv`, with all of that swallowed.
 """
 
 from __future__ import annotations
