@@ -6,6 +6,7 @@ import dataclasses
 import math
 from typing import Literal, Optional
 
+from jaxsac.envs.playground import IMPLS
 from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS
 
 FLOAT32_MAX = 3.4028234663852886e38
@@ -35,6 +36,9 @@ class SACConfig:
     """Hidden activation: relu, tanh, elu, gelu, silu or leaky_relu."""
     num_critics: int = 2
     """Soft Q networks in the ensemble (2 = twin Q; targets take their minimum)."""
+    q_layer_norm: bool = False
+    """LayerNorm after each hidden layer's activation in the Q networks, as Brax's
+    q_network_layer_norm (MuJoCo Playground's tuned SAC config turns it on)."""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy."""
     q_lr: float = 3e-4
@@ -109,8 +113,9 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(f"hidden_sizes must be a sequence of integers, got {cfg.hidden_sizes!r}")
     if isinstance(cfg.num_critics, bool) or not isinstance(cfg.num_critics, int):
         raise ConfigError(f"num_critics must be an integer, got {cfg.num_critics!r}")
-    if not isinstance(cfg.learn_alpha, bool):
-        raise ConfigError(f"learn_alpha must be true or false, got {cfg.learn_alpha!r}")
+    for name in ("learn_alpha", "q_layer_norm"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
     from jaxsac import agents  # the registry: a variant registered by the user is valid too
 
     if cfg.algo not in agents.names():
@@ -142,11 +147,16 @@ class TrainConfig(SACConfig):
     """A whole training run: the SAC hyperparameters plus the env and the loop."""
 
     env: str = "Pendulum-v1"
-    """Environment: Pendulum-v1 or any Brax env name (ant, halfcheetah, hopper, ...)."""
+    """Environment: Pendulum-v1, any Brax env name (ant, halfcheetah, hopper, ...) or a MuJoCo
+    Playground DM Control Suite env (CheetahRun, WalkerRun, HopperHop, ...)."""
     backend: Optional[str] = None
     """Brax physics backend: generalized, positional, spring or mjx (Brax envs only)."""
+    impl: Optional[str] = None
+    """MuJoCo Playground physics: jax (MJX-JAX) or warp (MuJoCo Warp); default warp on a CUDA
+    GPU with warp-lang installed, jax otherwise (Playground envs only)."""
     episode_length: Optional[int] = None
-    """Time limit in env steps (default 200 for Pendulum, 1000 for Brax); truncation bootstraps."""
+    """Time limit in env steps (default 200 for Pendulum, 1000 for Brax, 1000 control steps / action
+    repeat for Playground); truncation bootstraps."""
     seed: int = 0
     """Random seed; with num_seeds = n the run trains seeds seed, seed+1, ..., seed+n-1."""
     num_seeds: int = 1
@@ -189,6 +199,8 @@ def validate_train(cfg: TrainConfig) -> None:
             raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
     if cfg.backend is not None and not isinstance(cfg.backend, str):
         raise ConfigError(f"backend must be a string, got {cfg.backend!r}")
+    if cfg.impl is not None and cfg.impl not in IMPLS:
+        raise ConfigError(f"unknown impl {cfg.impl!r}; choose one of {', '.join(IMPLS)}")
     if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
     if cfg.episode_length is not None and (isinstance(cfg.episode_length, bool) or not isinstance(cfg.episode_length, int)):

@@ -125,11 +125,11 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None) -> Loop:
         agent_state, metrics = jax.lax.cond(learning, update_all, no_update, ts.agent, buffer, stats, key_update)
         ts = ts.replace(agent=agent_state, buffer=buffer, env_state=env_state, obs_stats=stats, key=key,
                         env_steps=env_steps, grad_steps=ts.grad_steps + learning.astype(jnp.int32) * updates)
-        # Physics that went NaN or inf: the driver stops the run before anything is saved.
-        finite = jnp.all(jnp.isfinite(step.next_obs), axis=-1) & jnp.isfinite(step.reward)
+        # Physics that went NaN or inf (`StepResult.invalid`): the driver stops the run at the end
+        # of the chunk, before anything of it is saved.
         return ts, {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
                     "return_sum": jnp.sum(step.done * step.episode_return),
-                    "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(~finite)}
+                    "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(step.invalid)}
 
     def run_chunk(ts: LoopState) -> tuple[LoopState, dict]:
         ts, out = jax.lax.scan(iteration, ts, None, length=iterations_per_chunk)

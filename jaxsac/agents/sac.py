@@ -17,7 +17,7 @@ def networks(cfg, action_size: int, with_v: bool) -> SACNetworks:
     hidden = tuple(int(h) for h in cfg.hidden_sizes)
     policy = Policy(action_size=action_size, hidden_sizes=hidden, activation=cfg.activation,
                     log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max, log_std_param=cfg.log_std_param)
-    q = QEnsemble(hidden_sizes=hidden, activation=cfg.activation, num_critics=cfg.num_critics)
+    q = QEnsemble(hidden, cfg.activation, cfg.num_critics, layer_norm=cfg.q_layer_norm)
     v = VNetwork(hidden_sizes=hidden, activation=cfg.activation) if with_v else None
     return SACNetworks(policy=policy, q=q, v=v)
 

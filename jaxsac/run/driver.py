@@ -256,6 +256,8 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         raise rundir.RunDirError(f"{out} already exists and is not empty; continue it with --resume {out} "
                                  "or choose another --out")
     program, members, hparams, seeds = build(cfg, members, mesh, replicas, devices)
+    if cfg.impl is None and getattr(program.loop.env, "impl", None):  # record the physics it chose
+        cfg = cfg.replace(impl=program.loop.env.impl)
     num_agents, num_members = len(seeds), len(members)
     like = program.abstract_state(hparams[0])
     state_bytes = checkpoint.nbytes(like)

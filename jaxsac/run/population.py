@@ -218,7 +218,7 @@ def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int 
     if size % mesh.shape[AGENTS]:
         raise ConfigError(f"{size} agents do not divide over {mesh.shape[AGENTS]} devices")
     if env is None:
-        env = envs.make(cfg.env, backend=cfg.backend, episode_length=cfg.episode_length)
+        env = envs.make(cfg.env, backend=cfg.backend, impl=cfg.impl, episode_length=cfg.episode_length)
     local = replica_config(cfg, replicas)
     axis = DATA if replicas > 1 else None
     loop = make_loop(local, env, agents.make(cfg, env.observation_size, env.action_size, axis), axis)
