@@ -82,6 +82,7 @@ def registered():
     agents.register("toy", make_toy)
 
 
+@pytest.mark.slow
 def test_a_variant_registered_in_a_test_trains_checkpoints_and_resumes_exactly(tmp_path):
     cfg = TrainConfig(algo="toy", total_steps=400, log_every=100, eval_every=200, eval_episodes=2, learning_starts=100,
                       batch_size=32, episode_length=50, checkpoint_every=200)

@@ -51,6 +51,7 @@ def test_the_name_lists_are_playground_0_2_0s(registry):
     assert set(envs.refused()) == set(playground.MENAGERIE_ENVS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", playground.DMC_ENVS)
 def test_every_dm_control_suite_env_loads(name):
     env = envs.make(name)
@@ -368,6 +369,7 @@ def test_the_playground_dmc_preset_is_playgrounds_tuned_sac(registry):
 # ------------------------------------------------------------------------------- the command line
 
 
+@pytest.mark.slow
 def test_train_checkpoints_and_resumes_exactly(tmp_path, capfd):
     flags = [*TINY, "--env", ENV, "--num-envs", "2", "--total-steps", "400", "--checkpoint-every", "200"]
     whole = tmp_path / "whole"
@@ -411,6 +413,7 @@ def test_train_checkpoints_and_resumes_exactly(tmp_path, capfd):
 # ------------------------------------------------------------------------- MuJoCo Warp, on the CPU
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not playground.warp_installed(), reason="warp-lang is not installed")
 def test_warp_steps_a_population_as_it_steps_the_same_envs_one_batch():
     """MuJoCo Warp runs on the CPU too: a population's step (a vmap over agents of each agent's
