@@ -108,9 +108,6 @@ class AutoResetEnv:
 
     def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:
         reset_inner, reset_obs = self.raw.reset(reset_key)
-        return self._restart_where_done(stepped, done, reset_inner, reset_obs)
-
-    def _restart_where_done(self, stepped: EnvState, done: jax.Array, reset_inner, reset_obs) -> EnvState:
         is_done = done > 0
 
         def select(fresh, old):
@@ -133,15 +130,6 @@ class AutoResetEnv:
         stepped, result, _ = jax.vmap(self._advance)(states, actions)
         return stepped, result
 
-    def step_batch_from(self, states: EnvState, actions: jax.Array, starts: EnvState) -> tuple[EnvState, StepResult]:
-        """`step_batch`, but an env whose episode ended restarts from its entry of `starts` (a
-        batch of states made by `reset`) instead of a reset computed here: the program holds
-        no reset, which is a large share of its compile time for Brax's physics. Whoever
-        calls it supplies fresh `starts` as often as episodes should start from new states."""
-        return self._step_batch_then(
-            states, actions, lambda stepped, done, _: jax.vmap(self._restart_where_done)(
-                stepped, done, starts.inner, starts.obs))
-
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         stepped, result, reset_key = self._advance(state, action)
         # Resetting unconditionally and selecting keeps the step branch-free, which vmap needs.
@@ -151,20 +139,10 @@ class AutoResetEnv:
         """`jax.vmap(step)` over a batch of envs, but the resets are computed only on the
         iterations where some env finished (a `lax.cond`): a reset costs about as much as a
         physics step, and most steps end no episode. Same results as `vmap(step)`; under a
-        further vmap (over seeds) the cond becomes a select and both paths run."""
-        return self._step_batch_then(states, actions, jax.vmap(self._reset_where_done))
-
-    def _step_batch_then(self, states: EnvState, actions: jax.Array, restart) -> tuple[EnvState, StepResult]:
-        """The batched step, then `restart(stepped, done, reset_keys)` on the iterations where
-        some env finished (a `lax.cond`), or on every iteration for a raw env whose reset cannot
-        be traced inside a cond (`RawEnv.resets_in_cond`)."""
+        further vmap (over seeds) the cond becomes a select and both paths run. A raw env whose
+        reset cannot be traced inside a cond (`RawEnv.resets_in_cond`) resets on every step."""
         stepped, result, reset_keys = jax.vmap(self._advance)(states, actions)
+        restart = lambda: jax.vmap(self._reset_where_done)(stepped, result.done, reset_keys)  # noqa: E731
         if not getattr(self.raw, "resets_in_cond", True):
-            # Same results: the restart keeps every env whose episode did not end.
-            return restart(stepped, result.done, reset_keys), result
-        states = jax.lax.cond(
-            jnp.any(result.done > 0),
-            lambda: restart(stepped, result.done, reset_keys),
-            lambda: stepped,
-        )
-        return states, result
+            return restart(), result  # the same results: envs whose episode did not end are kept
+        return jax.lax.cond(jnp.any(result.done > 0), restart, lambda: stepped), result

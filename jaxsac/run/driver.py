@@ -6,6 +6,7 @@ metrics and shows progress; Ctrl-C (`should_stop`) ends it after a chunk with a 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import sys
@@ -232,7 +233,7 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
             raise rundir.RunDirError(f"cannot resume: run directory {out} does not exist")
         created = not os.path.exists(out)
         os.makedirs(out, exist_ok=True)
-    with (rundir.locked(out) if primary else _nothing()):
+    with (rundir.locked(out) if primary else contextlib.nullcontext()):
         try:
             return _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0)
         except BaseException:
@@ -240,12 +241,6 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
                 os.remove(os.path.join(out, rundir.LOCK_FILE))
                 os.rmdir(out)
             raise
-
-
-def _nothing():
-    import contextlib
-
-    return contextlib.nullcontext()
 
 
 def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0) -> Result:
