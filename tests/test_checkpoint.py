@@ -217,8 +217,11 @@ def test_save_keeps_the_last_k_and_can_leave_the_buffer_out(small, tmp_path):
     assert checkpoint.restore(newest, like, with_buffer=False)[0].buffer is None
     with pytest.raises(checkpoint.CheckpointError, match=r"no checkpoint at env step 100 in .*; saved steps: 200, 300"):
         driver.restore_run(str(small), 100)
-    size = {name: sum(f.stat().st_size for f in (tmp_path / name).rglob("*") if f.is_file()) for name in ("full", "small")}
-    assert size["small"] < size["full"]
+    # Left out, the buffer takes no disk at all (totals differ by orbax's own file sizes, which
+    # vary from save to save by more than this tiny buffer holds, so the buffer item is compared).
+    step = f"step_{start + 300}"
+    buffer_bytes = sum(f.stat().st_size for f in (tmp_path / "full" / step / "buffer").rglob("*") if f.is_file())
+    assert buffer_bytes > 0 and not (tmp_path / "small" / step / "buffer").exists()
 
 
 def test_grow_buffer_keeps_a_wrapped_ring_in_order():
