@@ -86,7 +86,8 @@ def jaxsac_config(args, seeds: int):
         eval_episodes=args.eval_episodes,
     )
     given = dict(alpha_lr=args.alpha_lr, target_entropy=args.target_entropy, log_std_min=args.log_std_min,
-                 log_std_param=args.log_std_param, hidden_sizes=tuple(args.hidden) if args.hidden else None)
+                 log_std_param=args.log_std_param, hidden_sizes=tuple(args.hidden) if args.hidden else None,
+                 q_layer_norm=args.q_layer_norm or None)
     values.update({name: value for name, value in given.items() if value is not None})
     return TrainConfig(**values)
 
@@ -431,6 +432,7 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--hidden", type=int, nargs="+", default=None,
                    help="jaxsac: hidden layer widths, default the preset's (256 256, Brax's); for toy runs")
     p.add_argument("--log-std-min", type=float, default=None, help="jaxsac: lower log-std bound, default log 0.001")
+    p.add_argument("--q-layer-norm", action="store_true", help="jaxsac: LayerNorm in the Q networks (Brax's: none)")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,
                    help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form, "
                    "the default)")

@@ -39,6 +39,9 @@ cut part-way, as a row marked `partial`). The stages:
   each) and jaxsac's (about 300 s) need 1,260 s, so two of the three Brax seeds evaluate only
   at the end, which is what R, their mean final return, needs. `benchmarks/ttr.py` reads both
   files.
+- fast_a: the fast recipe's candidates (FAST_CANDIDATES), each 3 agents vmapped, 1M steps,
+  evaluated as in ttr_a; `benchmarks/ttr.py` with the ttr files picks the fastest to R.
+  Estimated on an H100 from the floors and update rates: 150-210 s each, about 560 s in all.
 """
 
 from __future__ import annotations
@@ -65,6 +68,17 @@ ONCE = ["--eval-every", "1000000"]
 # The v2 paper's temperature and std for halfcheetah (|A| = 6), against the defaults (Brax's).
 PAPER_TEMPERATURE = ["--target-entropy", "-6", "--alpha-lr", "6e-4", "--log-std-min", "-20", "--log-std-param", "clip"]
 TTR = ["--eval-every", "100000", "--eval-episodes", "128"]
+# Candidates of the fast recipe for halfcheetah (Brax's config but for these values), the most
+# likely to cut the time first: 1,024 envs with 128 updates of 1,024 (half Brax's updates per env
+# step, twice its batch), 1,024 envs with 64 of 2,048, and 512 envs with Brax's own ratio of
+# updates to env steps (0.25) and batch.
+FAST_CANDIDATES = [
+    ("e1024_b1024_u128", ["--num-envs", "1024", "--batch-size", "1024", "--updates-per-iteration", "128",
+                          "--q-layer-norm"]),
+    ("e1024_b2048_u64", ["--num-envs", "1024", "--batch-size", "2048", "--updates-per-iteration", "64",
+                         "--lr", "1e-3", "--q-layer-norm"]),
+    ("e512_b512_u128", ["--num-envs", "512", "--batch-size", "512", "--updates-per-iteration", "128"]),
+]
 
 
 class Run(NamedTuple):
@@ -116,6 +130,8 @@ def stages() -> dict[str, list[Run]]:
                       ["--impl", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "--brax-evals", "1", *TTR])],
         "ttr_b": [Run("ttr_halfcheetah_b", "bench_train",
                       ["--impl", "brax", "--brax-seeds", "2", "1", "--brax-evals", "1", "11", *TTR])],
+        "fast_a": [Run(f"ttr_halfcheetah_fast_{name}", "bench_train",
+                       ["--impl", "jaxsac", "--num-seeds", "3", *argv, *TTR]) for name, argv in FAST_CANDIDATES],
     }
 
 

@@ -100,20 +100,28 @@ def summarize(paths: list[str]) -> dict:
     for j in jaxsac:
         row, curve = j["row"], j["row"]["eval_curve"]
         n = len(curve[0]["eval_returns"]) if curve else row.get("seeds", 0)
+        args = next(f.get("args") or {} for f in files if f["path"] == j["file"])
+        per_seed = [first_crossing(curve, lambda p, k=k: p["eval_returns"][k], target) for k in range(n)]
         jax_out.append({
             "file": j["file"], "seeds": row.get("seeds"), "partial": j["partial"],
+            # The run's shape and rates, so that the rows of several candidates can be told apart.
+            "config": {"num_envs": row.get("num_envs"), **{k: args.get(k) for k in (
+                "batch_size", "updates_per_iteration", "lr", "q_layer_norm", "total_steps")}},
             "final_env_steps": curve[-1]["env_steps"] if curve else None,
             "final_returns": curve[-1]["eval_returns"] if curve else None,
             "final_return_mean": float(np.mean(curve[-1]["eval_returns"])) if curve else None,
             "tt_return": first_crossing(curve, lambda p: float(np.mean(p["eval_returns"])), target),
-            "tt_return_per_seed": [first_crossing(curve, lambda p, k=k: p["eval_returns"][k], target)
-                                   for k in range(n)],
+            "tt_return_per_seed": per_seed,
+            # The mean of the seeds' own first crossings, when every seed crossed.
+            "tt_return_seed_mean_s": float(np.mean([t["train_wall_s"] for t in per_seed]))
+            if per_seed and all(per_seed) else None,
         })
 
     reached = [b["tt_return"]["train_wall_s"] for b in brax_out if not b["partial"] and b["tt_return"]]
     brax_s = float(np.mean(reached)) if reached else None
-    candidates = [j["tt_return"]["train_wall_s"] for j in jax_out if (j["seeds"] or 0) >= 3 and j["tt_return"]]
-    jax_s = min(candidates) if candidates else None
+    candidates = [j for j in jax_out if (j["seeds"] or 0) >= 3 and j["tt_return"]]
+    best = min(candidates, key=lambda j: j["tt_return"]["train_wall_s"]) if candidates else None
+    jax_s = best["tt_return"]["train_wall_s"] if best else None
 
     ratios = []
     for f in files:
@@ -138,6 +146,7 @@ def summarize(paths: list[str]) -> dict:
         f"tt_return_brax_{env}_s": brax_s,
         "brax_seeds_reaching_r": f"{len(reached)} of {len([b for b in brax_out if not b['partial']])}",
         f"tt_return_{env}_s": jax_s,
+        "tt_return_best": {"file": best["file"], "config": best["config"]} if best else None,
         "tt_return_speedup_vs_brax": brax_s / jax_s if brax_s and jax_s else None,
         "sps": ratios,
         f"train_{env}_sps_ratio_vs_brax": float(np.mean([r["ratio"] for r in ratios])) if ratios else None,
@@ -165,7 +174,7 @@ def main(argv=None) -> int:
         print(f"brax seed {b['seed']} ({b['num_evals']} evals{', partial' if b['partial'] else ''}): "
               f"{_fmt(b['tt_return'])}")
     for j in result["jaxsac"]:
-        print(f"jaxsac {j['seeds']} seeds{' (partial)' if j['partial'] else ''}: mean {_fmt(j['tt_return'])}; "
+        print(f"jaxsac {j['seeds']} seeds {j['config']}{' (partial)' if j['partial'] else ''}: mean {_fmt(j['tt_return'])}; "
               f"per seed {[_fmt(t) for t in j['tt_return_per_seed']]}")
     for key in (f"tt_return_brax_{env}_s", f"tt_return_{env}_s", "tt_return_speedup_vs_brax",
                 f"train_{env}_sps_ratio_vs_brax"):

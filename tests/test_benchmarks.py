@@ -382,6 +382,29 @@ def test_ttr_gives_none_where_jaxsac_never_reaches_r(tmp_path):
     assert result["train_halfcheetah_sps_ratio_vs_brax"] is None  # this jaxsac row has no rate
 
 
+def test_ttr_picks_the_fastest_candidate_of_three_seeds_or_more_and_names_its_config(tmp_path):
+    brax = _ttr_file(tmp_path, "brax.json", [_brax_row(0, [100.0])])
+    slow = {"impl": "jaxsac", "seeds": 3, "num_envs": 128,
+            "eval_curve": [_point(100, 30.0, eval_returns=[120.0, 110.0, 100.0])]}
+    fast = {"impl": "jaxsac", "seeds": 3, "num_envs": 1024,
+            "eval_curve": [_point(100, 8.0, eval_returns=[120.0, 50.0, 90.0]),
+                           _point(200, 12.0, eval_returns=[130.0, 140.0, 150.0])]}
+    one_seed = {"impl": "jaxsac", "seeds": 1, "num_envs": 4096, "eval_curve": [_point(100, 1.0, eval_returns=[500.0])]}
+    files = [brax]
+    for name, row, batch in (("slow.json", slow, 512), ("fast.json", fast, 2048), ("one.json", one_seed, 4096)):
+        files.append(_ttr_file(tmp_path, name, [row]))
+        data = json.loads(open(files[-1]).read())
+        data["args"].update(batch_size=batch, updates_per_iteration=8, lr=1e-3, q_layer_norm=True)
+        open(files[-1], "w").write(json.dumps(data))
+    result = ttr.summarize(files)
+    assert result["tt_return_halfcheetah_s"] == 12.0  # one seed's 1.0 s does not count
+    assert result["tt_return_best"]["file"] == files[2]
+    assert result["tt_return_best"]["config"]["num_envs"] == 1024 and result["tt_return_best"]["config"]["batch_size"] == 2048
+    by_file = {j["file"]: j for j in result["jaxsac"]}
+    assert by_file[files[2]]["tt_return_seed_mean_s"] == pytest.approx((8.0 + 12.0 + 12.0) / 3)
+    assert by_file[files[1]]["tt_return_seed_mean_s"] == 30.0
+
+
 def test_ttr_refuses_files_that_do_not_combine_in_one_line(tmp_path, capsys):
     brax = _ttr_file(tmp_path, "a.json", [_brax_row(0, [100.0])])
     old = _ttr_file(tmp_path, "old.json", [{"impl": "brax", "seed": 1, "curve": []}])
