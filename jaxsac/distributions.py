@@ -1,12 +1,7 @@
-"""The tanh-squashed diagonal Gaussian of SAC's policy.
-
-With u = mean + std * eps (eps ~ N(0, I), one draw per element) and a = tanh(u), the density
-of a follows from the change of variables (SAC paper, appendix C, eq. 21):
-
-    log pi(a|s) = sum_i [ log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2) ].
-
-`log(1 - tanh(u)^2)` is computed as `2 (log 2 - u - softplus(-2u))`, exact for every u, where
-the seed's `log(1 - a^2 + 1e-6)` loses all precision once |u| > ~4 (tanh(u)^2 rounds to 1).
+"""The tanh-squashed diagonal Gaussian of SAC's policy: u = mean + std * eps (eps per element),
+a = tanh(u), log pi(a|s) = sum_i [log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2)] (SAC paper,
+eq. 21). log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) is exact for every u, where the
+seed's log(1 - a^2 + 1e-6) loses all precision once |u| > ~4 (tanh(u)^2 rounds to 1).
 """
 
 from __future__ import annotations

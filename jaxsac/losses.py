@@ -1,12 +1,7 @@
-"""SAC losses as pure module-level functions: `loss(params, ..., batch, key) -> (loss, aux)`.
-
-Equation names follow the seed text (Haarnoja et al. 2018, "SAC v1") and, for v2, Haarnoja et
-al. 2018b ("Soft Actor-Critic Algorithms and Applications"). Expectations over the replay
-buffer D are batch means. The squared errors carry the 1/2 of the equations; the twin critics'
-errors are summed, so one gradient step on the sum is one step on each critic's own loss.
-
-`nets` is a `SACNetworks` (static); hyperparameters (gamma, alpha, reward_scale, ...) may be
-traced arrays, so a population can differ in them under `vmap`.
+"""SAC losses as pure functions `loss(params, ..., batch, key) -> (loss, aux)`, named after the
+equations of Haarnoja et al. 2018 (v1) and 2018b (v2); expectations over D are batch means. The
+twin critics' errors are summed, so one step on the sum is one step on each critic's own loss.
+Hyperparameters may be traced arrays, so a population can differ in them under `vmap`.
 """
 
 from __future__ import annotations
@@ -24,7 +19,7 @@ from jaxsac.types import Params, PRNGKey, Transition
 
 @flax.struct.dataclass
 class SACNetworks:
-    """The modules whose `apply` the losses call. `v` is None for SAC v2."""
+    """The modules whose `apply` the losses call (static). `v` is None for SAC v2."""
 
     policy: nn.Module = flax.struct.field(pytree_node=False)
     q: nn.Module = flax.struct.field(pytree_node=False)
@@ -32,7 +27,7 @@ class SACNetworks:
 
 
 def sample_policy(nets: SACNetworks, policy_params: Params, obs: jax.Array, key: PRNGKey):
-    """a~ = tanh(mean + std * eps) with its summed log pi(a~|s); eps drawn per element from `key`."""
+    """a~ = tanh(mean + std * eps) with its summed log pi(a~|s); eps drawn per element."""
     mean, log_std = nets.policy.apply(policy_params, obs)
     return distributions.sample_and_log_prob(key, mean, log_std)
 
@@ -50,41 +45,19 @@ def critic_regression(q_params: Params, nets: SACNetworks, batch: Transition, ta
     return loss, {"q_loss": loss, "q_mean": jnp.mean(q), "q_target_mean": jnp.mean(target)}
 
 
-# ----------------------------------------------------------------------------- SAC v1
-
-
-def v1_q_loss(
-    q_params: Params,
-    target_v_params: Params,
-    batch: Transition,
-    *,
-    nets: SACNetworks,
-    gamma: jax.Array | float,
-    reward_scale: jax.Array | float = 1.0,
-):
-    """J_Q(theta) = E_D[1/2 (Q_theta(s_t, a_t) - Q^(s_t, a_t))^2], seed eq. "J_Q", with
-    Q^(s_t, a_t) = reward_scale * r + gamma (1 - terminated) V_psibar(s_{t+1}).
-
-    Truncated transitions have terminated = 0 and bootstrap from their real next observation.
-    """
+def v1_q_loss(q_params: Params, target_v_params: Params, batch: Transition, *, nets: SACNetworks,
+              gamma: jax.Array | float, reward_scale: jax.Array | float = 1.0):
+    """J_Q(theta) = E_D[1/2 (Q_theta(s, a) - Q^(s, a))^2], Q^ = reward_scale r + gamma (1 - terminated)
+    V_psibar(s'); a truncated transition (terminated 0) bootstraps from its real next observation."""
     v_next = nets.v.apply(target_v_params, batch.next_obs)
     target = reward_scale * batch.reward + gamma * (1.0 - batch.terminated) * v_next
     return critic_regression(q_params, nets, batch, target)
 
 
-def v1_v_loss(
-    v_params: Params,
-    policy_params: Params,
-    q_params: Params,
-    batch: Transition,
-    key: PRNGKey,
-    *,
-    nets: SACNetworks,
-    alpha: jax.Array | float = 1.0,
-):
-    """J_V(psi) = E_D[1/2 (V_psi(s_t) - E_{a~pi}[min_i Q_theta_i(s_t, a_t) - alpha log pi(a_t|s_t)])^2],
-    seed eq. "J_V", with one reparameterized a~ per state drawn from `key` (the same key as
-    `policy_loss` gives the same a~, as the seed's update shares one sample)."""
+def v1_v_loss(v_params: Params, policy_params: Params, q_params: Params, batch: Transition, key: PRNGKey, *,
+              nets: SACNetworks, alpha: jax.Array | float = 1.0):
+    """J_V(psi) = E_D[1/2 (V_psi(s) - E_{a~pi}[min_i Q_theta_i(s, a) - alpha log pi(a|s)])^2], one a~
+    per state (the same key as `policy_loss` gives the same a~, as the seed's update shares one)."""
     action, log_prob = sample_policy(nets, policy_params, batch.obs, key)
     target = jax.lax.stop_gradient(min_q(nets, q_params, batch.obs, action) - alpha * log_prob)
     v = nets.v.apply(v_params, batch.obs)
@@ -92,18 +65,10 @@ def v1_v_loss(
     return loss, {"v_loss": loss, "v_mean": jnp.mean(v)}
 
 
-def policy_loss(
-    policy_params: Params,
-    q_params: Params,
-    batch: Transition,
-    key: PRNGKey,
-    *,
-    nets: SACNetworks,
-    alpha: jax.Array | float = 1.0,
-):
-    """J_pi(phi) = E_{s~D, eps~N}[alpha log pi_phi(f_phi(eps; s) | s) - min_i Q_theta_i(s, f_phi(eps; s))],
-    seed eq. "J_pi" (reparameterized form); the same loss in v1 and v2. aux carries log pi
-    (held fixed) for the temperature loss."""
+def policy_loss(policy_params: Params, q_params: Params, batch: Transition, key: PRNGKey, *, nets: SACNetworks,
+                alpha: jax.Array | float = 1.0):
+    """J_pi(phi) = E_{s~D, eps~N}[alpha log pi_phi(f_phi(eps; s) | s) - min_i Q_theta_i(s, f_phi(eps; s))]
+    (v1 and v2); aux carries log pi, held fixed, for the temperature loss."""
     action, log_prob = sample_policy(nets, policy_params, batch.obs, key)
     q = min_q(nets, q_params, batch.obs, action)
     loss = jnp.mean(alpha * log_prob - q)
@@ -111,24 +76,11 @@ def policy_loss(
     return loss, aux
 
 
-# ----------------------------------------------------------------------------- SAC v2
-
-
-def v2_q_loss(
-    q_params: Params,
-    target_q_params: Params,
-    policy_params: Params,
-    batch: Transition,
-    key: PRNGKey,
-    *,
-    nets: SACNetworks,
-    gamma: jax.Array | float,
-    alpha: jax.Array | float,
-    reward_scale: jax.Array | float = 1.0,
-):
-    """J_Q(theta) = E_D[1/2 (Q_theta(s_t, a_t) - y)^2] (v2 paper eq. 5-6) with
-    y = reward_scale * r + gamma (1 - terminated) (min_i Q_thetabar_i(s', a') - alpha log pi(a'|s')),
-    a' ~ pi(.|s') drawn from `key`."""
+def v2_q_loss(q_params: Params, target_q_params: Params, policy_params: Params, batch: Transition, key: PRNGKey, *,
+              nets: SACNetworks, gamma: jax.Array | float, alpha: jax.Array | float,
+              reward_scale: jax.Array | float = 1.0):
+    """J_Q(theta) = E_D[1/2 (Q_theta(s, a) - y)^2] (v2 paper eq. 5-6), a' ~ pi(.|s'),
+    y = reward_scale r + gamma (1 - terminated) (min_i Q_thetabar_i(s', a') - alpha log pi(a'|s'))."""
     next_action, next_log_prob = sample_policy(nets, policy_params, batch.next_obs, key)
     next_v = min_q(nets, target_q_params, batch.next_obs, next_action) - alpha * next_log_prob
     target = reward_scale * batch.reward + gamma * (1.0 - batch.terminated) * next_v
@@ -136,8 +88,7 @@ def v2_q_loss(
 
 
 def temperature_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: jax.Array | float):
-    """J(alpha) = E_{a~pi}[-alpha log pi(a|s) - alpha Hbar] (v2 paper eq. 18), parameterized by
-    log alpha: -E[log_alpha (log pi + Hbar)] with log pi held fixed. Its gradient drives the
-    policy entropy -E[log pi] towards the target entropy Hbar."""
+    """J(alpha) = E_{a~pi}[-alpha log pi(a|s) - alpha Hbar] (v2 paper eq. 18) on log alpha, log pi
+    held fixed: its gradient drives the policy entropy -E[log pi] towards the target Hbar."""
     loss = -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
     return loss, {"alpha_loss": loss}

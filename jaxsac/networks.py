@@ -1,8 +1,6 @@
-"""Flax networks of SAC: the tanh-Gaussian policy, a twin-Q ensemble and the soft V.
-
-Hidden layers use PyTorch's default `nn.Linear` initialisation (weights and biases uniform in
-+-1/sqrt(fan_in)), as the seed's implementation does; every output layer is initialised
-uniform in +-`init_w` (3e-3), as in the seed. All modules are pure: `module.apply(params, ...)`.
+"""Flax networks of SAC: the tanh-Gaussian policy, a twin-Q ensemble and the soft V. As in the
+seed, hidden layers use PyTorch's default init (uniform in +-1/sqrt(fan_in)) and output layers
+uniform in +-`init_w` (3e-3).
 """
 
 from __future__ import annotations
@@ -15,14 +13,7 @@ import jax
 import jax.numpy as jnp
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "relu": nn.relu,
-    "tanh": jnp.tanh,
-    "elu": nn.elu,
-    "gelu": nn.gelu,
-    "silu": nn.silu,
-    "leaky_relu": nn.leaky_relu,
-}
-
+    "relu": nn.relu, "tanh": jnp.tanh, "elu": nn.elu, "gelu": nn.gelu, "silu": nn.silu, "leaky_relu": nn.leaky_relu}
 
 # How the policy's std head becomes a std (`Policy.log_std_param`).
 LOG_STD_PARAMS = ("clip", "softplus")
@@ -32,9 +23,7 @@ def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
     try:
         return ACTIVATIONS[name]
     except KeyError:
-        raise ValueError(
-            f"unknown activation {name!r}; choose one of {', '.join(sorted(ACTIVATIONS))}"
-        ) from None
+        raise ValueError(f"unknown activation {name!r}; choose one of {', '.join(sorted(ACTIVATIONS))}") from None
 
 
 def uniform_init(scale: float):
@@ -58,10 +47,8 @@ class TorchDense(nn.Module):
 
 
 class MLPTorso(nn.Module):
-    """The hidden layers: Dense + activation for every entry of `hidden_sizes`, each followed
-    by a LayerNorm (learned scale and bias) when `layer_norm` is set. That order, Dense ->
-    activation -> LayerNorm, is Brax's `MLP(layer_norm=True)`, which its SAC's
-    `q_network_layer_norm` builds; the output layer after the torso is never normalised."""
+    """Dense + activation per hidden size, each followed by a LayerNorm when `layer_norm` is set:
+    the order of Brax's `MLP(layer_norm=True)` (its SAC's `q_network_layer_norm`)."""
 
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
@@ -103,9 +90,7 @@ class Policy(nn.Module):
             log_std = jnp.log(jax.nn.softplus(log_std) + math.exp(self.log_std_min))
             return mean, jnp.minimum(log_std, self.log_std_max)
         if self.log_std_param != "clip":
-            raise ValueError(
-                f"unknown log_std_param {self.log_std_param!r}; choose one of {', '.join(LOG_STD_PARAMS)}"
-            )
+            raise ValueError(f"unknown log_std_param {self.log_std_param!r}; choose one of {', '.join(LOG_STD_PARAMS)}")
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
@@ -123,13 +108,8 @@ class _QNetwork(nn.Module):
 
 
 class QEnsemble(nn.Module):
-    """`num_critics` soft Q networks with stacked parameters, evaluated by one vmap.
-
-    Every parameter leaf has a leading axis of size `num_critics`; each member gets its own
-    initialisation key, so the critics start different. Output: [num_critics, *batch].
-    `layer_norm`: a LayerNorm after each hidden activation (see `MLPTorso`); off, the
-    parameters are exactly those of a network without the option.
-    """
+    """`num_critics` soft Q networks with stacked parameters (leading axis num_critics, each its
+    own init key), evaluated by one vmap. Output: [num_critics, *batch]."""
 
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
@@ -139,14 +119,8 @@ class QEnsemble(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        ensemble = nn.vmap(
-            _QNetwork,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=self.num_critics,
-        )
+        ensemble = nn.vmap(_QNetwork, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None,
+                           out_axes=0, axis_size=self.num_critics)
         return ensemble(self.hidden_sizes, self.activation, self.init_w, self.layer_norm, name="critics")(obs, action)
 
 

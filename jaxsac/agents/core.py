@@ -1,8 +1,5 @@
-"""The interface every agent implements, the registry of agents, and the update helpers they share.
-
-The loop, the driver, checkpoints, sweeps and the CLI see an agent only through `Agent`: a
-variant is one module that builds an `Agent` and registers it under a name (`register`).
-"""
+"""The interface every agent implements, the registry of agents, and the update helpers they
+share. The rest of jaxsac sees an agent only through `Agent`; a variant registers one by name."""
 
 from __future__ import annotations
 
@@ -24,7 +21,7 @@ ADAM = optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
 class Agent:
     """An agent bound to one observation and action size.
 
-    hparams(cfg) -> {name: float}   the traced hyperparameters, read from a config on the host
+    hparams(cfg) -> {name: float}   the traced hyperparameters, read from a config
     init(key, hparams) -> state     hparams as float32 scalars (arrays under vmap)
     update(state, batch, key) -> (state, metrics)   pure; metrics are float32 scalars
     act(policy_params, obs, key, deterministic) -> action in [-1, 1]
@@ -41,8 +38,7 @@ class Agent:
     policy_params: Callable[[Any], Params]
 
     def init_from(self, key: PRNGKey, cfg, dtype=jnp.float32):
-        """`init` with the hyperparameters of `cfg`."""
-        return self.init(key, {k: jnp.asarray(v, dtype) for k, v in self.hparams(cfg).items()})
+            return self.init(key, {k: jnp.asarray(v, dtype) for k, v in self.hparams(cfg).items()})
 
 
 # name -> make(cfg, observation_size, action_size, axis_name) -> Agent
@@ -59,8 +55,7 @@ def names() -> list[str]:
 
 
 def make(cfg, observation_size: int, action_size: int, axis_name: Optional[str] = None) -> Agent:
-    """The agent of `cfg.algo`. `axis_name`: a mapped axis of data-parallel replicas over which
-    gradients and metrics are averaged before every optimizer step."""
+    """The agent of `cfg.algo`; gradients and metrics are averaged over the replicas' `axis_name`."""
     if observation_size < 1 or action_size < 1:
         raise ValueError(f"observation_size and action_size must be >= 1, got {observation_size}, {action_size}")
     if cfg.algo not in _REGISTRY:
@@ -69,7 +64,6 @@ def make(cfg, observation_size: int, action_size: int, axis_name: Optional[str] 
 
 
 def mean_over(tree, axis_name: Optional[str]):
-    """Average over the replicas' axis (none: unchanged), so every replica takes the same step."""
     return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
 
 
@@ -81,8 +75,8 @@ def adam_step(params: Params, grads: Params, opt_state, lr: jax.Array):
 
 def gradient_step(loss_fn: Callable, params: Params, opt_state, lr: jax.Array, *args,
                   axis_name: Optional[str] = None, **kwargs):
-    """loss -> gradient -> average over the replicas -> Adam step. `loss_fn(params, *args,
-    **kwargs)` returns (loss, aux). Returns (params, opt_state, loss, aux)."""
+    """loss_fn(params, *args, **kwargs) = (loss, aux) -> gradient -> mean over the replicas -> Adam
+    step. Returns (params, opt_state, loss, aux)."""
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args, **kwargs)
     params, opt_state = adam_step(params, mean_over(grads, axis_name), opt_state, lr)
     return params, opt_state, loss, aux

@@ -28,8 +28,7 @@ class V1State:
 
 
 def update(nets, axis_name, state: V1State, batch, key):
-    """The seed's order: Q step; then V and policy, both with the updated Q and one shared
-    sample a~ ~ pi(.|s); then Polyak on the target V."""
+    """The seed's order: Q step; V and policy steps with the updated Q and one shared a~; Polyak."""
     hp = state.hparams
     alpha = jnp.exp(state.log_alpha)
     q_params, q_opt, _, q_aux = core.gradient_step(

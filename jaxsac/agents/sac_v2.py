@@ -28,8 +28,7 @@ class V2State:
 
 def update(nets, learn_alpha: bool, axis_name, state: V2State, batch, key):
     """Q step against the target Q; policy step with the updated Q; temperature step with that
-    sample's log pi; Polyak on the target Q. The Q target and the policy loss use alpha from
-    before this update's temperature step."""
+    sample's log pi; Polyak. The Q target and policy loss use alpha from before the update."""
     hp = state.hparams
     key_next, key_pi = jax.random.split(key)
     alpha = jnp.exp(state.log_alpha)
