@@ -1,9 +1,6 @@
 """Environments with one API: pure-JAX Pendulum-v1, every Brax env on every backend, and MuJoCo
-Playground's DM Control Suite envs on MJX-JAX or MuJoCo Warp.
-
-`make(name)` returns an `AutoResetEnv` whose `reset(key)` / `step(state, action)` act on ONE
-env (vmap them for a batch), take actions in [-1, 1], apply the time limit and autoreset.
-"""
+Playground's DM Control Suite envs on MJX-JAX or MuJoCo Warp. `make(name)` returns an
+`AutoResetEnv`: one env per `reset`/`step` (vmap them), actions in [-1, 1], time limit, autoreset."""
 
 from __future__ import annotations
 
@@ -14,21 +11,8 @@ from jaxsac.envs.pendulum import Pendulum
 from jaxsac.envs.playground import IMPLS, PlaygroundEnv
 from jaxsac.envs.wrappers import AutoResetEnv, check_episode_length
 
-__all__ = [
-    "BACKENDS",
-    "DEFAULT_BACKEND",
-    "IMPLS",
-    "AutoResetEnv",
-    "BraxEnv",
-    "EnvState",
-    "Pendulum",
-    "PlaygroundEnv",
-    "RawEnv",
-    "StepResult",
-    "make",
-    "names",
-    "refused",
-]
+__all__ = ["BACKENDS", "DEFAULT_BACKEND", "IMPLS", "AutoResetEnv", "BraxEnv", "EnvState", "Pendulum",
+           "PlaygroundEnv", "RawEnv", "StepResult", "make", "names", "refused"]
 
 
 def _brax_names():
@@ -47,23 +31,13 @@ def refused() -> dict[str, str]:
     return playground.refused()
 
 
-def make(
-    name: str,
-    *,
-    backend: str | None = None,
-    impl: str | None = None,
-    episode_length: int | None = None,
-    **options,
-) -> AutoResetEnv:
-    """Builds env `name`; `options` go to the underlying env (brax constructor kwargs, or
-    `PlaygroundEnv`'s action_repeat, obs_keys and config_overrides).
-
-    `backend` picks the Brax physics pipeline (default "generalized"); Pendulum and Playground
-    envs have none. `impl` picks a Playground env's physics, "jax" (MJX-JAX) or "warp" (MuJoCo
-    Warp); default warp on a CUDA GPU with warp-lang installed, jax otherwise; other envs have
-    none. `episode_length` is the time limit (default 200 for Pendulum, 1000 for Brax, the env
-    config's for Playground: 1000 control steps / action_repeat).
-    """
+def make(name: str, *, backend: str | None = None, impl: str | None = None, episode_length: int | None = None,
+         **options) -> AutoResetEnv:
+    """Env `name`; `options` go to the underlying env (brax constructor kwargs, or `PlaygroundEnv`'s
+    action_repeat, obs_keys and config_overrides). `backend`: a Brax env's physics (default
+    generalized); `impl`: a Playground env's (`playground.default_impl()`); `episode_length`: the
+    time limit (default 200 for Pendulum, 1000 for Brax, 1000 control steps / action_repeat for
+    Playground)."""
     if episode_length is not None:
         check_episode_length(episode_length)
     if impl is not None and not playground.is_playground(name):
@@ -74,10 +48,8 @@ def make(
         raw: RawEnv = Pendulum(name, **options)
     elif playground.is_playground(name):
         if backend is not None:
-            raise ValueError(
-                f"backend is for Brax envs; {name!r} is a MuJoCo Playground env, whose physics is "
-                f"chosen by impl ({', '.join(IMPLS)}), got backend {backend!r}"
-            )
+            raise ValueError(f"backend is for Brax envs; {name!r} is a MuJoCo Playground env, whose physics is "
+                             f"chosen by impl ({', '.join(IMPLS)}), got backend {backend!r}")
         raw = PlaygroundEnv(name, impl, **options)
     elif name in _brax_names():
         backend = DEFAULT_BACKEND if backend is None else backend
@@ -86,6 +58,4 @@ def make(
         raw = BraxEnv(name, backend, **options)
     else:
         raise ValueError(f"unknown env {name!r}; valid names: {', '.join(names())}")
-    if episode_length is None:
-        episode_length = raw.default_episode_length
-    return AutoResetEnv(raw, episode_length)
+    return AutoResetEnv(raw, raw.default_episode_length if episode_length is None else episode_length)

@@ -1,12 +1,9 @@
 """Brax environments (any registered name, any physics backend) as `RawEnv`s.
 
-Only brax's raw env is used: time limits and autoreset live in `wrappers.AutoResetEnv`.
-
-Action bounds: every stock brax env is meant to be driven with actions in [-1, 1]. Most
-pass the action straight to the actuators, whose ctrl range is then the true bound (the
-physics pipelines clip to it); a few (humanoid, humanoidstandup, inverted_pendulum, pusher)
-instead map [-1, 1] onto the ctrl range inside `step`, so for them [-1, 1] is the bound.
-Unlimited actuators, or envs without a system, fall back to [-1, 1].
+Action bounds: most brax envs pass the action straight to the actuators, whose ctrl range is
+then the true bound (the pipelines clip to it); a few (humanoid, humanoidstandup,
+inverted_pendulum, pusher) map [-1, 1] onto the ctrl range inside `step`, so theirs is [-1, 1],
+as is that of unlimited actuators or envs without a system.
 """
 
 from __future__ import annotations
@@ -24,19 +21,12 @@ DEFAULT_BACKEND = "generalized"
 def registry() -> dict:
     """Brax's name -> class registry, read live so later registrations are seen."""
     from brax import envs as brax_envs
-
     return brax_envs._envs
 
 
 def _self_scaling_classes() -> tuple[type, ...]:
     from brax.envs import humanoid, humanoidstandup, inverted_pendulum, pusher
-
-    return (
-        humanoid.Humanoid,
-        humanoidstandup.HumanoidStandup,
-        inverted_pendulum.InvertedPendulum,
-        pusher.Pusher,
-    )
+    return humanoid.Humanoid, humanoidstandup.HumanoidStandup, inverted_pendulum.InvertedPendulum, pusher.Pusher
 
 
 def action_bounds(env) -> tuple[np.ndarray, np.ndarray]:
@@ -61,16 +51,12 @@ class BraxEnv(RawEnv):
 
     def __init__(self, name: str, backend: str = DEFAULT_BACKEND, **options):
         from brax import envs as brax_envs
-
-        self.name = name
-        self.backend = backend
+        self.name, self.backend = name, backend
         self.env = brax_envs.get_environment(name, backend=backend, **options)
         # eval_shape traces without compiling or running the (slow, eager) brax reset.
         obs = jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)).obs
         if not hasattr(obs, "shape") or len(obs.shape) != 1:
-            raise ValueError(
-                f"brax env {name!r} must produce a flat observation vector, got {obs}"
-            )
+            raise ValueError(f"brax env {name!r} must produce a flat observation vector, got {obs}")
         self.observation_size = int(obs.shape[0])
         self.action_size = int(self.env.action_size)
         self.action_low, self.action_high = action_bounds(self.env)
@@ -81,9 +67,4 @@ class BraxEnv(RawEnv):
 
     def step(self, inner, action):
         s = self.env.step(inner, action)
-        return (
-            s,
-            s.obs.astype(jnp.float32),
-            jnp.asarray(s.reward, jnp.float32),
-            jnp.asarray(s.done, jnp.float32),
-        )
+        return s, s.obs.astype(jnp.float32), jnp.asarray(s.reward, jnp.float32), jnp.asarray(s.done, jnp.float32)

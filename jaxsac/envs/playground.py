@@ -1,41 +1,7 @@
-"""MuJoCo Playground's MJX environments (`pip install 'jaxsac[playground]'`) as `RawEnv`s.
-
-Names are Playground's own: every DM Control Suite env of playground 0.2.0 (`DMC_ENVS`:
-CartpoleBalance, CheetahRun, WalkerRun, HopperHop, HumanoidRun, ...). Its locomotion and
-manipulation envs (`MENAGERIE_ENVS`) are refused: every one of them builds its robot from MuJoCo
-Menagerie's assets, which the wheel does not ship (Playground clones them with git on first
-load), so they do not load offline.
-
-Through `AutoResetEnv` these envs keep the contract of the Brax envs:
-
-- Actions in [-1, 1]. Playground's envs take that range as is (its DM Control Suite models'
-  actuators have ctrlrange [-1, 1], which the physics clamps to, and its own trainers feed
-  tanh-squashed actions), so the bounds are [-1, 1] and the scaling is the identity; actions
-  outside are clipped.
-- The time limit is a truncation. The DM Control Suite envs never terminate: their `done` is 1
-  only where qpos or qvel turned NaN. jaxsac reports that as `StepResult.invalid`, never as a
-  termination; an episode ends at `episode_length` steps with `terminated` 0 and `truncated` 1,
-  and bootstraps from its real last observation.
-- `action_repeat` (default: the env config's `action_repeat`, 1 for every DM Control Suite env)
-  repeats each action that many control steps and sums their rewards, as Brax's training
-  wrapper does for Playground's own trainers. `episode_length` counts jaxsac steps; its default
-  is the env config's `episode_length` (1000 control steps) divided by `action_repeat`, rounded
-  up, so an episode lasts the same simulated time.
-- Observations are float32 vectors. A dict observation is flattened into one vector: its keys
-  in sorted order (or the order of `obs_keys`), each value raveled in C order.
-- Physics: `impl` is Playground's `impl`, "jax" (MJX-JAX, any device) or "warp" (MuJoCo Warp,
-  which needs warp-lang; it runs on a CUDA GPU or, slowly, on the CPU). Default: "warp" on a
-  CUDA GPU when warp-lang is installed, "jax" otherwise.
-
-MuJoCo Warp keeps one contact pool for all the envs of a program (Playground's `naconmax`, e.g.
-100,000 for CheetahRun, counts contacts over the whole batch): a large population of agents x
-envs may need more, through `config_overrides={"naconmax": ...}`. The pool is scratch space that
-every step rewrites, so jaxsac's env state leaves it out. Warp's physics cannot run inside a
-lax.cond that a vmap batches, so a warp env resets on every step (`RawEnv.resets_in_cond`).
-
-Importing Playground is slow (seconds) and chatty (it prints when warp is missing, MuJoCo warns
-about Playground's models); it happens on the first `PlaygroundEnv`, with all of that swallowed.
-"""
+"""MuJoCo Playground's MJX environments (`pip install 'jaxsac[playground]'`) as `RawEnv`s: every
+DM Control Suite env of playground 0.2.0 under Playground's own names; its Menagerie-based envs
+are refused (the wheel lacks their assets). The README's "MuJoCo Playground environments"
+section gives the contract (actions, time limit, action repeat, observations, physics)."""
 
 from __future__ import annotations
 
@@ -89,7 +55,6 @@ INSTALL_HINT = f"pip install 'jaxsac[playground]' (playground=={PLAYGROUND_VERSI
 
 
 def is_playground(name: str) -> bool:
-    """Whether `name` is one of Playground 0.2.0's env names (loadable or refused)."""
     return name in DMC_ENVS or name in MENAGERIE_ENVS
 
 
@@ -101,22 +66,18 @@ def _found(module: str) -> bool:
 
 
 def installed() -> bool:
-    """Whether the `mujoco_playground` package is importable (checked without importing it)."""
     return _found("mujoco_playground")
 
 
 def names() -> tuple[str, ...]:
-    """The Playground envs `PlaygroundEnv` loads: none when Playground is not installed."""
     return DMC_ENVS if installed() else ()
 
 
 def refused() -> dict[str, str]:
-    """Playground's env names that jaxsac refuses, each with its one-line reason."""
     return {name: _MENAGERIE_REASON for name in MENAGERIE_ENVS}
 
 
 def refusal(name: str) -> Optional[str]:
-    """Why Playground env `name` cannot be made here, in one line, or None if it can."""
     if name in MENAGERIE_ENVS:
         return f"MuJoCo Playground env {name!r} {_MENAGERIE_REASON}"
     if not installed():
@@ -125,12 +86,10 @@ def refusal(name: str) -> Optional[str]:
 
 
 def warp_installed() -> bool:
-    """Whether warp-lang is importable (checked without importing it)."""
     return _found("warp")
 
 
 def cuda_gpu() -> bool:
-    """Whether JAX has a CUDA GPU (MuJoCo Warp's GPU backend)."""
     try:
         return len(jax.devices("cuda")) > 0
     except RuntimeError:
@@ -138,22 +97,18 @@ def cuda_gpu() -> bool:
 
 
 def default_impl() -> str:
-    """"warp" on a CUDA GPU with warp-lang installed, "jax" otherwise."""
     return "warp" if cuda_gpu() and warp_installed() else "jax"
 
 
 def resolve_impl(impl: Optional[str]) -> str:
-    """`impl` checked ("jax" or "warp"), or the default for this machine when None. Raises
-    ValueError (one line) for an unknown impl or for warp without warp-lang."""
+    """`impl` checked, or the machine's default when None; a one-line ValueError otherwise."""
     if impl is None:
         return default_impl()
     if impl not in IMPLS:
         raise ValueError(f"unknown impl {impl!r}; valid impls: {', '.join(IMPLS)}")
     if impl == "warp" and not _warp_importable():
-        raise ValueError(
-            "impl 'warp' needs warp-lang, which is not installed or does not import here; install it "
-            "with pip install 'jaxsac[warp]', or choose impl 'jax'"
-        )
+        raise ValueError("impl 'warp' needs warp-lang, which is not installed or does not import here; install it "
+                         "with pip install 'jaxsac[warp]', or choose impl 'jax'")
     return impl
 
 
@@ -170,14 +125,12 @@ def _warp_importable() -> bool:
 
 @contextlib.contextmanager
 def quiet():
-    """Swallow what Playground, MJX and Warp print or warn while they import and build models,
-    and MuJoCo's own warnings (its compiler's deprecation notices on Playground's models, which
-    it would otherwise print and append to a MUJOCO_LOG.TXT in the working directory)."""
+    """Swallow what Playground, MJX and Warp print or warn while they import and build models, and
+    MuJoCo's own warnings (which it would also append to a MUJOCO_LOG.TXT in the working directory)."""
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             import mujoco
-
             previous = mujoco.get_mju_user_warning()
             mujoco.set_mju_user_warning(lambda message: None)
             try:
@@ -190,7 +143,6 @@ def registry():
     """`mujoco_playground.registry`, imported quietly on first use (Warp told to stay quiet too)."""
     with quiet():
         from mujoco_playground import registry as playground_registry
-
         warp = sys.modules.get("warp")
         if warp is not None and hasattr(warp, "config"):
             warp.config.quiet = True  # no "Warp initialized" banner
@@ -199,10 +151,8 @@ def registry():
 
 
 def _init_warp() -> None:
-    """Initialise Warp with its native output swallowed too (on a machine without a CUDA driver
-    it writes a warning to the process's stderr from C)."""
+    """Initialise Warp with its native output swallowed too (without a CUDA driver it warns from C)."""
     import warp
-
     sys.stdout.flush(), sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
     try:
@@ -226,8 +176,7 @@ def _key_data(key: jax.Array) -> jax.Array:
 
 
 def flatten_obs(obs: Any, keys: Optional[Sequence[str]] = None) -> jax.Array:
-    """One float32 vector: an array raveled, or a dict's values at `keys` (default: every key,
-    sorted) raveled in C order and concatenated in that order."""
+    """One float32 vector: an array raveled, or a dict's values at `keys` (default: sorted) raveled and joined."""
     if isinstance(obs, Mapping):
         keys = sorted(obs) if keys is None else list(keys)
         return jnp.concatenate([jnp.ravel(jnp.asarray(obs[k], jnp.float32)) for k in keys])
@@ -237,29 +186,16 @@ def flatten_obs(obs: Any, keys: Optional[Sequence[str]] = None) -> jax.Array:
 class PlaygroundEnv(RawEnv):
     """A MuJoCo Playground env; inner state is Playground's own `State`.
 
-    `impl`: "jax" or "warp" (None: `default_impl()`). `action_repeat`: control steps per jaxsac
-    step (None: the env config's). `obs_keys`: for a dict observation, which keys to flatten and
-    in which order (None: all, sorted). `config_overrides`: more of Playground's config overrides
-    (`impl` is set from `impl`). `env`: an already built Playground env (an `MjxEnv`) to wrap
-    instead of loading `name`; its config is read from it where it has one.
-    `done_is_invalid`: whether the env's `done` flags broken physics (reported as
-    `StepResult.invalid`) rather than a termination; default True for the DM Control Suite envs,
-    whose `done` means exactly that, False otherwise.
-    """
+    `action_repeat`: control steps per jaxsac step (None: the env config's). `obs_keys`: which
+    keys of a dict observation to flatten, in order (None: all, sorted). `env`: an already built
+    Playground env to wrap instead of loading `name`. `done_is_invalid`: whether `done` flags
+    broken physics (`StepResult.invalid`) rather than a termination (default: DMC envs only)."""
 
     backend = None
 
-    def __init__(
-        self,
-        name: str,
-        impl: Optional[str] = None,
-        *,
-        action_repeat: Optional[int] = None,
-        obs_keys: Optional[Sequence[str]] = None,
-        config_overrides: Optional[dict] = None,
-        env: Any = None,
-        done_is_invalid: Optional[bool] = None,
-    ):
+    def __init__(self, name: str, impl: Optional[str] = None, *, action_repeat: Optional[int] = None,
+                 obs_keys: Optional[Sequence[str]] = None, config_overrides: Optional[dict] = None, env: Any = None,
+                 done_is_invalid: Optional[bool] = None):
         if env is None:
             reason = refusal(name) if is_playground(name) else f"unknown MuJoCo Playground env {name!r}"
             if reason is not None:
@@ -290,15 +226,13 @@ class PlaygroundEnv(RawEnv):
             raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
         self.action_repeat = int(action_repeat)
         self.default_episode_length = max(1, math.ceil(int(config.get("episode_length", 1000)) / self.action_repeat))
-        # The DM Control Suite's `done` flags NaN physics only; elsewhere it is a termination.
         self.done_is_invalid = bool(name in DMC_ENVS if done_is_invalid is None else done_is_invalid)
         self.obs_keys = None if obs_keys is None else tuple(obs_keys)
         with quiet():
             abstract = jax.eval_shape(env.reset, jax.random.key_data(jax.random.key(0)))
         obs = abstract.obs
-        # MuJoCo Warp's data (`state.data._impl`, a DataWarp) has fields shared by all the envs
-        # of a vmap (the contact pool and its counters, not batched) and is rebuilt from a
-        # template around each step (see `_pack`).
+        # MuJoCo Warp's data (a DataWarp) has fields shared by all the envs of a vmap: it is rebuilt
+        # from a template around each step (see `_from_warp`).
         self._warp_template = None
         impl_data = getattr(getattr(abstract, "data", None), "_impl", None)
         if type(impl_data).__name__ == "DataWarp":
@@ -307,11 +241,8 @@ class PlaygroundEnv(RawEnv):
         # MJX's state holds zero-size arrays (e.g. the contacts of a model without any), which
         # checkpoints cannot store: the inner state keeps None in their place (see `_pack`).
         self._full_treedef = jax.tree.structure(abstract, is_leaf=_is_none)
-        self._empty = {
-            i: (leaf.shape, leaf.dtype)
-            for i, leaf in enumerate(jax.tree.leaves(abstract, is_leaf=_is_none))
-            if leaf is not None and math.prod(leaf.shape) == 0
-        }
+        self._empty = {i: (leaf.shape, leaf.dtype) for i, leaf in enumerate(jax.tree.leaves(abstract, is_leaf=_is_none))
+                       if leaf is not None and math.prod(leaf.shape) == 0}
         if isinstance(obs, Mapping):
             keys = sorted(obs) if self.obs_keys is None else list(self.obs_keys)
             missing = [k for k in keys if k not in obs]
@@ -330,14 +261,10 @@ class PlaygroundEnv(RawEnv):
         return flatten_obs(state.obs, self.obs_keys)
 
     def _from_warp(self, state):
-        """`state` with its DataWarp replaced by a dict of the fields that belong to one env.
-
-        The others are scratch space of the whole batch, rewritten by every step before it reads
-        them (the contact pool, sized naconmax for all the envs of a vmap together, and its
-        counts): jaxsac's per-env state cannot hold them (resets select per env; a state is
-        indexed and stacked per env and per seed), so `_to_warp` gives each step fresh zeros."""
+        """`state` with its DataWarp replaced by a dict of the fields that belong to one env. The
+        others (the contact pool of the whole batch and its counts) are scratch space that every
+        step rewrites before reading, which a per-env state cannot hold: `_to_warp` zeros them."""
         from mujoco.mjx.warp.types import DATA_NON_VMAP
-
         warp = state.data._impl
         fields = {f.name: getattr(warp, f.name) for f in dataclasses.fields(warp) if f.name not in DATA_NON_VMAP}
         arrays = {k: v for k, v in fields.items() if isinstance(v, (jax.Array, jax.ShapeDtypeStruct))}
@@ -356,8 +283,7 @@ class PlaygroundEnv(RawEnv):
         return state.replace(data=state.data.replace(_impl=dataclasses.replace(template, **fresh)))
 
     def _pack(self, state):
-        """Playground's state as jaxsac keeps it: zero-size arrays (they hold no data) replaced by
-        None, and MuJoCo Warp's data by its per-env fields (`_from_warp`)."""
+        """Playground's state as jaxsac keeps it: zero-size arrays as None, Warp's data per env."""
         if self._warp_template is not None:
             state = self._from_warp(state)
         if not self._empty:

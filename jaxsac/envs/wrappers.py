@@ -10,32 +10,25 @@ from jaxsac.envs.base import EnvState, RawEnv, StepResult
 
 
 def check_episode_length(episode_length) -> None:
-    """Raises ValueError unless `episode_length` is a positive int."""
     valid = isinstance(episode_length, (int, np.integer)) and not isinstance(episode_length, bool)
     if not valid or episode_length <= 0:
         raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
 
 
 class AutoResetEnv:
-    """Wraps a `RawEnv` into the public API: actions in [-1, 1], a time limit, autoreset.
+    """A `RawEnv` with actions in [-1, 1], a time limit and autoreset.
 
-    `reset` and `step` handle ONE environment and are pure, so they can be jitted and
-    vmapped over a batch of states. When an episode ends (terminated or truncated), the
-    env is reset from a fresh key split off `state.key`, `state.obs` becomes the reset
-    observation and `StepResult.next_obs` keeps the true last observation.
-
-    Every step also reports `StepResult.invalid`: 1 where the next observation or the reward
-    is not finite or the raw env flags broken physics (`RawEnv.step_checked`). An invalid
-    step ends nothing by itself; the run that sees one should stop.
+    `reset` and `step` handle ONE env and are pure (vmap them for a batch). When an episode ends
+    the env resets from a key split off `state.key`: `state.obs` becomes the reset observation
+    and `StepResult.next_obs` keeps the true last one. `StepResult.invalid` is 1 where the next
+    observation or reward is not finite or the raw env flags broken physics; it ends nothing by
+    itself, but the run that sees one should stop.
     """
 
     def __init__(self, raw: RawEnv, episode_length: int):
         check_episode_length(episode_length)
-        self.raw = raw
-        self.name = raw.name
-        self.backend = raw.backend
-        # MuJoCo Playground's physics implementation (jax or warp); None for other envs.
-        self.impl = getattr(raw, "impl", None)
+        self.raw, self.name, self.backend = raw, raw.name, raw.backend
+        self.impl = getattr(raw, "impl", None)  # MuJoCo Playground's physics (jax or warp)
         self.observation_size = int(raw.observation_size)
         self.action_size = int(raw.action_size)
         self.episode_length = int(episode_length)
@@ -60,17 +53,12 @@ class AutoResetEnv:
     def reset(self, key: jax.Array) -> EnvState:
         key, reset_key = jax.random.split(key)
         inner, obs = self.raw.reset(reset_key)
-        return EnvState(
-            inner=inner,
-            obs=jnp.asarray(obs, self.dtype),
-            step_count=jnp.zeros((), jnp.int32),
-            episode_return=jnp.zeros((), self.dtype),
-            key=key,
-        )
+        return EnvState(inner=inner, obs=jnp.asarray(obs, self.dtype), step_count=jnp.zeros((), jnp.int32),
+                        episode_return=jnp.zeros((), self.dtype), key=key)
 
     def _advance(self, state: EnvState, action: jax.Array):
         """The step without its reset: the stepped state, the transition and the reset key."""
-        inner, next_obs, reward, terminated, flagged = self._raw_step(state.inner, self.scale_action(action))
+        inner, next_obs, reward, terminated, flagged = self.raw.step_checked(state.inner, self.scale_action(action))
         next_obs = jnp.asarray(next_obs, self.dtype)
         reward = jnp.asarray(reward, self.dtype)
         terminated = (jnp.asarray(terminated) > 0).astype(jnp.float32)
@@ -79,32 +67,13 @@ class AutoResetEnv:
         invalid = ((jnp.asarray(flagged) > 0) | ~finite).astype(jnp.float32)
         step_count = state.step_count + 1
         episode_return = state.episode_return + reward
-        at_limit = step_count >= self.episode_length
-        truncated = (at_limit & (terminated == 0)).astype(jnp.float32)
-        done = jnp.maximum(terminated, truncated)
+        truncated = ((step_count >= self.episode_length) & (terminated == 0)).astype(jnp.float32)
         key, reset_key = jax.random.split(state.key)
-        stepped = EnvState(
-            inner=inner, obs=next_obs, step_count=step_count, episode_return=episode_return, key=key
-        )
-        result = StepResult(
-            next_obs=next_obs,
-            reward=reward,
-            terminated=terminated,
-            truncated=truncated,
-            done=done,
-            episode_return=episode_return,
-            episode_length=step_count,
-            invalid=invalid,
-        )
+        stepped = EnvState(inner=inner, obs=next_obs, step_count=step_count, episode_return=episode_return, key=key)
+        result = StepResult(next_obs=next_obs, reward=reward, terminated=terminated, truncated=truncated,
+                            done=jnp.maximum(terminated, truncated), episode_return=episode_return,
+                            episode_length=step_count, invalid=invalid)
         return stepped, result, reset_key
-
-    def _raw_step(self, inner, action):
-        """The raw env's step with its own invalid flag (0 for envs that flag nothing)."""
-        step_checked = getattr(self.raw, "step_checked", None)
-        if step_checked is not None:
-            return step_checked(inner, action)
-        inner, obs, reward, terminated = self.raw.step(inner, action)
-        return inner, obs, reward, terminated, jnp.zeros((), jnp.float32)
 
     def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:
         reset_inner, reset_obs = self.raw.reset(reset_key)
@@ -114,19 +83,16 @@ class AutoResetEnv:
             fresh = jnp.asarray(fresh)
             return jnp.where(is_done, fresh, old).astype(fresh.dtype)
 
-        return EnvState(
-            inner=jax.tree_util.tree_map(select, reset_inner, stepped.inner),
-            obs=jnp.where(is_done, jnp.asarray(reset_obs, self.dtype), stepped.obs),
-            step_count=jnp.where(is_done, 0, stepped.step_count).astype(jnp.int32),
-            episode_return=jnp.where(is_done, 0.0, stepped.episode_return).astype(self.dtype),
-            key=stepped.key,
-        )
+        return EnvState(inner=jax.tree_util.tree_map(select, reset_inner, stepped.inner),
+                        obs=jnp.where(is_done, jnp.asarray(reset_obs, self.dtype), stepped.obs),
+                        step_count=jnp.where(is_done, 0, stepped.step_count).astype(jnp.int32),
+                        episode_return=jnp.where(is_done, 0.0, stepped.episode_return).astype(self.dtype),
+                        key=stepped.key)
 
     def advance_batch(self, states: EnvState, actions: jax.Array) -> tuple[EnvState, StepResult]:
-        """`jax.vmap(step)` without the autoreset: an env whose episode ended keeps stepping on
-        from its last state (its results are meaningless from then on). For a fixed horizon
-        that masks everything after each episode's end, such as an evaluation; its program
-        holds no reset, which makes it a good deal faster to compile."""
+        """`jax.vmap(step)` without the autoreset (an ended env steps on, meaningless from then on):
+        for a fixed horizon that masks each episode's end, such as an evaluation, whose program
+        then holds no reset and compiles a good deal faster."""
         stepped, result, _ = jax.vmap(self._advance)(states, actions)
         return stepped, result
 
@@ -136,13 +102,11 @@ class AutoResetEnv:
         return self._reset_where_done(stepped, result.done, reset_key), result
 
     def step_batch(self, states: EnvState, actions: jax.Array) -> tuple[EnvState, StepResult]:
-        """`jax.vmap(step)` over a batch of envs, but the resets are computed only on the
-        iterations where some env finished (a `lax.cond`): a reset costs about as much as a
-        physics step, and most steps end no episode. Same results as `vmap(step)`; under a
-        further vmap (over seeds) the cond becomes a select and both paths run. A raw env whose
-        reset cannot be traced inside a cond (`RawEnv.resets_in_cond`) resets on every step."""
+        """`jax.vmap(step)`, but the resets run only on iterations where some env finished (a
+        `lax.cond`; a reset costs about a physics step and most steps end no episode). Under a
+        further vmap the cond becomes a select; a raw env without `resets_in_cond` resets always."""
         stepped, result, reset_keys = jax.vmap(self._advance)(states, actions)
         restart = lambda: jax.vmap(self._reset_where_done)(stepped, result.done, reset_keys)  # noqa: E731
-        if not getattr(self.raw, "resets_in_cond", True):
+        if not self.raw.resets_in_cond:
             return restart(), result  # the same results: envs whose episode did not end are kept
         return jax.lax.cond(jnp.any(result.done > 0), restart, lambda: stepped), result
