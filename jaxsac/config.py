@@ -24,6 +24,20 @@ def _positive(name: str, value, *, allow_zero: bool = False) -> None:
         raise ConfigError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value}")
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _require_type(cfg, names, ok, what: str) -> None:
+    for name in names:
+        if not ok(getattr(cfg, name)):
+            raise ConfigError(f"{name} must be {what}, got {getattr(cfg, name)!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
     """Hyperparameters of the SAC update (both variants)."""
@@ -37,8 +51,7 @@ class SACConfig:
     num_critics: int = 2
     """Soft Q networks in the ensemble (2 = twin Q; targets take their minimum)."""
     q_layer_norm: bool = False
-    """LayerNorm after each hidden layer's activation in the Q networks, as Brax's
-    q_network_layer_norm (MuJoCo Playground's tuned SAC config turns it on)."""
+    """LayerNorm after each hidden activation of the Q networks, as Brax's q_network_layer_norm."""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy."""
     q_lr: float = 3e-4
@@ -58,8 +71,7 @@ class SACConfig:
     target_entropy: Optional[float] = None
     """v2: target entropy; default target_entropy_per_action x |A|."""
     target_entropy_per_action: float = -1.0
-    """v2: the target entropy per action dimension when target_entropy is not given: -1 gives
-    the v2 paper's -|A|, -0.5 Brax's SAC's -|A|/2."""
+    """v2: target entropy per action dimension without target_entropy: -1 the v2 paper's, -0.5 Brax's."""
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the critic target (the v1 paper uses 5, Humanoid 20)."""
     log_std_min: float = -20.0
@@ -68,8 +80,8 @@ class SACConfig:
     """Upper clamp of the policy's log-std."""
     log_std_param: Literal["clip", "softplus"] = "clip"
     """How the policy's std head becomes a std: clip (log-std = clamp(x); no gradient outside
-    the bounds) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC; a gradient
-    for every x)."""
+    the bounds) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC)."""
+
     def __post_init__(self) -> None:
         validate_sac(self)
 
@@ -87,35 +99,21 @@ _SAC_NUMBERS = ("policy_lr", "q_lr", "v_lr", "alpha_lr", "gamma", "tau", "alpha"
                 "target_entropy_per_action", "log_std_min", "log_std_max")
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 def validate_sac(cfg: SACConfig) -> None:
     # Types first, so a config read from JSON with a string or list in the wrong place fails
     # with the field's name rather than deep inside a comparison.
-    for name in _SAC_NUMBERS:
-        if not _is_number(getattr(cfg, name)):
-            raise ConfigError(f"{name} must be a number, got {getattr(cfg, name)!r}")
-    if cfg.target_entropy is not None and not _is_number(cfg.target_entropy):
-        raise ConfigError(f"target_entropy must be a number or None, got {cfg.target_entropy!r}")
+    _require_type(cfg, _SAC_NUMBERS, _is_number, "a number")
+    _require_type(cfg, ("target_entropy",), lambda v: v is None or _is_number(v), "a number or None")
     # The update computes in float32: a value that is not a finite float32 turns the run NaN.
     for name in (*_SAC_NUMBERS, "target_entropy"):
         value = getattr(cfg, name)
         if value is not None and not (math.isfinite(value) and abs(value) <= FLOAT32_MAX):
             raise ConfigError(f"{name} must be finite and within float32 range (|x| <= 3.4e38), got {value}")
-    for name in ("algo", "activation", "log_std_param"):
-        if not isinstance(getattr(cfg, name), str):
-            raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
-    if not isinstance(cfg.hidden_sizes, (tuple, list)) or not all(
-        isinstance(h, int) and not isinstance(h, bool) for h in cfg.hidden_sizes
-    ):
-        raise ConfigError(f"hidden_sizes must be a sequence of integers, got {cfg.hidden_sizes!r}")
-    if isinstance(cfg.num_critics, bool) or not isinstance(cfg.num_critics, int):
-        raise ConfigError(f"num_critics must be an integer, got {cfg.num_critics!r}")
-    for name in ("learn_alpha", "q_layer_norm"):
-        if not isinstance(getattr(cfg, name), bool):
-            raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
+    _require_type(cfg, ("algo", "activation", "log_std_param"), lambda v: isinstance(v, str), "a string")
+    _require_type(cfg, ("hidden_sizes",), lambda v: isinstance(v, (tuple, list)) and all(map(_is_int, v)),
+                  "a sequence of integers")
+    _require_type(cfg, ("num_critics",), _is_int, "an integer")
+    _require_type(cfg, ("learn_alpha", "q_layer_norm"), lambda v: isinstance(v, bool), "true or false")
     from jaxsac import agents  # the registry: a variant registered by the user is valid too
 
     if cfg.algo not in agents.names():
@@ -123,9 +121,7 @@ def validate_sac(cfg: SACConfig) -> None:
     if cfg.log_std_param not in LOG_STD_PARAMS:
         raise ConfigError(f"unknown log_std_param {cfg.log_std_param!r}; choose one of {', '.join(LOG_STD_PARAMS)}")
     if cfg.activation not in ACTIVATIONS:
-        raise ConfigError(
-            f"unknown activation {cfg.activation!r}; choose one of {', '.join(sorted(ACTIVATIONS))}"
-        )
+        raise ConfigError(f"unknown activation {cfg.activation!r}; choose one of {', '.join(sorted(ACTIVATIONS))}")
     if not cfg.hidden_sizes or any(int(h) <= 0 for h in cfg.hidden_sizes):
         raise ConfigError(f"hidden_sizes must be non-empty positive widths, got {cfg.hidden_sizes}")
     if cfg.num_critics < 1:
@@ -137,9 +133,7 @@ def validate_sac(cfg: SACConfig) -> None:
     if not 0.0 < cfg.tau <= 1.0:
         raise ConfigError(f"tau must be in (0, 1], got {cfg.tau}")
     if cfg.log_std_min >= cfg.log_std_max:
-        raise ConfigError(
-            f"log_std_min must be < log_std_max, got {cfg.log_std_min} >= {cfg.log_std_max}"
-        )
+        raise ConfigError(f"log_std_min must be < log_std_max, got {cfg.log_std_min} >= {cfg.log_std_max}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,34 +188,18 @@ class TrainConfig(SACConfig):
 
 
 def validate_train(cfg: TrainConfig) -> None:
-    for name in ("env",):
-        if not isinstance(getattr(cfg, name), str):
-            raise ConfigError(f"{name} must be a string, got {getattr(cfg, name)!r}")
-    if cfg.backend is not None and not isinstance(cfg.backend, str):
-        raise ConfigError(f"backend must be a string, got {cfg.backend!r}")
+    _require_type(cfg, ("env",), lambda v: isinstance(v, str), "a string")
+    _require_type(cfg, ("backend",), lambda v: v is None or isinstance(v, str), "a string")
     if cfg.impl is not None and cfg.impl not in IMPLS:
         raise ConfigError(f"unknown impl {cfg.impl!r}; choose one of {', '.join(IMPLS)}")
-    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
+    if not _is_int(cfg.seed) or cfg.seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
-    if cfg.episode_length is not None and (isinstance(cfg.episode_length, bool) or not isinstance(cfg.episode_length, int)):
-        raise ConfigError(f"episode_length must be an integer, got {cfg.episode_length!r}")
-    for name in ("normalize_obs", "checkpoint_buffer"):
-        if not isinstance(getattr(cfg, name, False), bool):
-            raise ConfigError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
-    for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size",
-                 "updates_per_iteration", "eval_every", "eval_episodes", "log_every"):
-        value = getattr(cfg, name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name} must be an integer, got {value!r}")
-        _positive(name, value)
-    if isinstance(cfg.learning_starts, bool) or not isinstance(cfg.learning_starts, int):
-        raise ConfigError(f"learning_starts must be an integer, got {cfg.learning_starts!r}")
-    _positive("learning_starts", cfg.learning_starts, allow_zero=True)
-    for name in ("checkpoint_every", "keep_checkpoints"):
-        value = getattr(cfg, name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name} must be an integer, got {value!r}")
-        _positive(name, value)
+    _require_type(cfg, ("episode_length",), lambda v: v is None or _is_int(v), "an integer")
+    _require_type(cfg, ("normalize_obs", "checkpoint_buffer"), lambda v: isinstance(v, bool), "true or false")
+    for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration",
+                 "eval_every", "eval_episodes", "log_every", "learning_starts", "checkpoint_every", "keep_checkpoints"):
+        _require_type(cfg, (name,), _is_int, "an integer")
+        _positive(name, getattr(cfg, name), allow_zero=name == "learning_starts")
     # Seeds become uint32 keys on the device, episode lengths and env step counters int32.
     if cfg.seed + cfg.num_seeds - 1 > UINT32_MAX:
         raise ConfigError(f"seed + num_seeds - 1 must be <= 2**32 - 1, got seed {cfg.seed} with {cfg.num_seeds} seeds")
