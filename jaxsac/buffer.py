@@ -1,8 +1,7 @@
 """Fixed-capacity ring replay buffer that lives on the device as a pytree.
 
-All operations are pure and jit/vmap compatible. A buffer per seed is obtained by stacking
-buffers along a new leading axis (see `ReplayBuffer.replicate`) and mapping `add`/`sample`
-with `jax.vmap`; `capacity` is static and therefore shared by all stacked buffers.
+All operations are pure and jit/vmap compatible; buffers stacked on a leading axis
+(`ReplayBuffer.replicate`) share their static `capacity`.
 """
 
 from __future__ import annotations
@@ -28,8 +27,7 @@ def _leaf_spec(x: Any) -> jax.ShapeDtypeStruct:
     else:
         arr = np.asarray(x)
         shape, dtype = arr.shape, arr.dtype
-    # Canonicalize so that a float64 example under the default x64-off config is sized as the
-    # float32 array that `jnp.zeros` will actually allocate.
+    # Canonical: a float64 example under x64-off is sized as the float32 array `jnp.zeros` allocates.
     return jax.ShapeDtypeStruct(shape, jax.dtypes.canonicalize_dtype(dtype))
 
 
@@ -37,19 +35,10 @@ def _leaf_nbytes(shape: tuple[int, ...], dtype: Any) -> int:
     return math.prod(shape) * np.dtype(dtype).itemsize
 
 
-def _counters_nbytes() -> int:
-    return 2 * np.dtype(np.int32).itemsize
-
-
 def estimate_nbytes(capacity: int, example: Any) -> int:
-    """Bytes that `ReplayBuffer.create(capacity, example)` would occupy, without allocating.
-
-    Includes the two int32 counters, so it equals `ReplayBuffer.nbytes()` of that buffer.
-    For `k` stacked buffers multiply by `k`.
-    """
+    """`ReplayBuffer.create(capacity, example).nbytes()` (the two int32 counters included), unallocated."""
     specs = jax.tree.leaves(jax.tree.map(_leaf_spec, example))
-    data = sum(_leaf_nbytes((capacity, *s.shape), s.dtype) for s in specs)
-    return int(data) + _counters_nbytes()
+    return int(sum(_leaf_nbytes((capacity, *s.shape), s.dtype) for s in specs)) + 2 * np.dtype(np.int32).itemsize
 
 
 def _check_capacity(capacity: Any, batch_size: int | None, num_envs: int | None) -> int:
@@ -61,37 +50,24 @@ def _check_capacity(capacity: Any, batch_size: int | None, num_envs: int | None)
     if capacity > MAX_CAPACITY:
         raise ValueError(f"replay buffer capacity {capacity} exceeds the int32 limit {MAX_CAPACITY}")
     if batch_size is not None and capacity < batch_size:
-        raise ValueError(
-            f"replay buffer capacity ({capacity}) is smaller than batch_size ({batch_size})"
-        )
+        raise ValueError(f"replay buffer capacity ({capacity}) is smaller than batch_size ({batch_size})")
     if num_envs is not None and capacity < num_envs:
-        raise ValueError(
-            f"replay buffer capacity ({capacity}) is smaller than num_envs ({num_envs}): "
-            "one step of transitions would not fit"
-        )
+        raise ValueError(f"replay buffer capacity ({capacity}) is smaller than num_envs ({num_envs}): "
+                         "one step of transitions would not fit")
     return capacity
 
 
 def _wrapping_add(a: jax.Array, b: jax.Array, capacity: int) -> jax.Array:
-    """`(a + b) % capacity` for 0 <= a < capacity, 0 <= b <= capacity, with no int32 overflow.
-
-    Comparing against `capacity - b` instead of forming `a + b` keeps every intermediate below
-    `capacity`, so it stays exact even for capacities close to the int32 limit.
-    """
+    """`(a + b) % capacity` for 0 <= a < capacity, 0 <= b <= capacity. Comparing against
+    `capacity - b` instead of forming `a + b` never overflows int32, even near its limit."""
     room = capacity - b
     return jnp.where(a >= room, a - room, a + b)
 
 
 @flax.struct.dataclass
 class ReplayBuffer:
-    """Ring buffer of transitions.
-
-    Attributes:
-      data: every leaf has a leading `[capacity]` axis (plus a seed axis when stacked).
-      position: int32 scalar, next slot to write, always in `[0, capacity)`.
-      size: int32 scalar, number of filled slots; saturates at `capacity`.
-      capacity: static number of slots.
-    """
+    """Ring buffer of transitions: every leaf of `data` has a leading [capacity] axis; `position`
+    (int32, the next slot to write) stays in [0, capacity) and `size` (int32) saturates at it."""
 
     data: Transition
     position: jax.Array
@@ -99,54 +75,30 @@ class ReplayBuffer:
     capacity: int = flax.struct.field(pytree_node=False)
 
     @classmethod
-    def create(
-        cls,
-        capacity: int,
-        example: Transition,
-        *,
-        batch_size: int | None = None,
-        num_envs: int | None = None,
-    ) -> ReplayBuffer:
-        """Allocate an empty (zero-filled) buffer.
-
-        Args:
-          capacity: number of slots.
-          example: one transition without a leading axis; leaves may be arrays or
-            `jax.ShapeDtypeStruct`. Their shapes and dtypes define the storage.
-          batch_size: if given, refuse a capacity that could never yield a full batch.
-          num_envs: if given, refuse a capacity that cannot hold one vectorized step.
-        """
+    def create(cls, capacity: int, example: Transition, *, batch_size: int | None = None,
+               num_envs: int | None = None) -> ReplayBuffer:
+        """An empty (zero-filled) buffer shaped by one `example` transition (arrays or
+        ShapeDtypeStructs); refuses a capacity below `batch_size` or one step of `num_envs`."""
         capacity = _check_capacity(capacity, batch_size, num_envs)
 
         def alloc(x):
             spec = _leaf_spec(x)
             return jnp.zeros((capacity, *spec.shape), spec.dtype)
 
-        data = jax.tree.map(alloc, example)
-        return cls(
-            data=data,
-            position=jnp.zeros((), jnp.int32),
-            size=jnp.zeros((), jnp.int32),
-            capacity=capacity,
-        )
+        return cls(data=jax.tree.map(alloc, example), position=jnp.zeros((), jnp.int32),
+                   size=jnp.zeros((), jnp.int32), capacity=capacity)
 
     def replicate(self, num: int) -> ReplayBuffer:
         """Stack `num` copies along a new leading axis, for use with `jax.vmap`."""
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (num, *x.shape)).copy(), self)
 
     def add(self, rows: Transition) -> ReplayBuffer:
-        """Write `n` rows (leading axis `n`, `1 <= n <= capacity`) at the ring position.
-
-        The rows land in slots `(position + arange(n)) % capacity` via one scatter per field,
-        so the cost is O(n) and, with the buffer donated under jit, the update is in place.
-        """
+        """Write `n` rows (1 <= n <= capacity) at the ring position: one scatter per field, in place
+        when the buffer is donated under jit."""
         if jax.tree.structure(rows) != jax.tree.structure(self.data):
-            raise ValueError(
-                f"rows structure {jax.tree.structure(rows)} does not match "
-                f"buffer structure {jax.tree.structure(self.data)}"
-            )
-        row_leaves = jax.tree.leaves(rows)
-        buf_leaves = jax.tree.leaves(self.data)
+            raise ValueError(f"rows structure {jax.tree.structure(rows)} does not match "
+                             f"buffer structure {jax.tree.structure(self.data)}")
+        row_leaves, buf_leaves = jax.tree.leaves(rows), jax.tree.leaves(self.data)
         counts = {np.shape(r)[0] if np.ndim(r) else None for r in row_leaves}
         if len(counts) != 1 or None in counts:
             raise ValueError(f"all rows fields need the same leading axis, got sizes {counts}")
@@ -155,20 +107,12 @@ class ReplayBuffer:
             raise ValueError(f"can add 1..{self.capacity} rows at once, got {n}")
         for r, b in zip(row_leaves, buf_leaves):
             if tuple(np.shape(r)[1:]) != tuple(b.shape[1:]):
-                raise ValueError(
-                    f"row shape {tuple(np.shape(r)[1:])} does not match stored shape "
-                    f"{tuple(b.shape[1:])}"
-                )
+                raise ValueError(f"row shape {tuple(np.shape(r)[1:])} does not match stored shape {tuple(b.shape[1:])}")
 
         idx = _wrapping_add(self.position, jnp.arange(n, dtype=jnp.int32), self.capacity)
         # n <= capacity makes the slots distinct, which lets XLA skip conflict handling.
-        data = jax.tree.map(
-            lambda b, r: b.at[idx].set(
-                jnp.asarray(r, b.dtype), unique_indices=True, mode="promise_in_bounds"
-            ),
-            self.data,
-            rows,
-        )
+        data = jax.tree.map(lambda b, r: b.at[idx].set(jnp.asarray(r, b.dtype), unique_indices=True,
+                                                       mode="promise_in_bounds"), self.data, rows)
         n32 = jnp.int32(n)
         position = _wrapping_add(self.position, n32, self.capacity)
         # Same overflow-free form as the position: never computes size + n past capacity.
@@ -176,17 +120,12 @@ class ReplayBuffer:
         return self.replace(data=data, position=position, size=size)
 
     def sample(self, key: jax.Array, batch_size: int) -> Transition:
-        """Draw `batch_size` transitions uniformly, with replacement, from slots `[0, size)`.
-
-        Sampling an empty buffer is the caller's responsibility: it cannot raise under jit and
-        would return the zero-filled slot 0 repeatedly.
-        """
+        """`batch_size` transitions drawn uniformly with replacement from slots [0, size). An empty
+        buffer (which cannot raise under jit) returns the zero-filled slot 0."""
         return self._draw(key, (batch_size,))
 
     def sample_batches(self, key: jax.Array, num_batches: int, batch_size: int) -> Transition:
-        """`num_batches` independent batches in one gather: every leaf gets the leading shape
-        `(num_batches, batch_size)`. One large gather instead of one per batch, for the
-        several updates of a training iteration. Same uniform draw as `sample`."""
+        """`num_batches` batches ([num_batches, batch_size] leaves) in one gather, as `sample` draws."""
         return self._draw(key, (num_batches, batch_size))
 
     def _draw(self, key: jax.Array, shape: tuple[int, ...]) -> Transition:

@@ -1,6 +1,5 @@
-"""The `jaxsac` command: train, sweep, eval, plot and render; each a tyro dataclass whose field
-docstrings are its --help. Bad input ends with one line `jaxsac: error: ...` and exit status 2;
-a run stopped by NaN/inf exits 1."""
+"""The `jaxsac` command: train, sweep, eval, plot and render, each a tyro dataclass whose field
+docstrings are its --help. Bad input: one line `jaxsac: error: ...`, exit 2; NaN/inf: exit 1."""
 
 from __future__ import annotations
 
@@ -47,8 +46,6 @@ class TrainArgs(TrainConfig):
     curves.png (and summary.md, ranking.png for a sweep). Ctrl-C finishes the current chunk,
     saves a checkpoint and exits; --resume continues."""
 
-    algo: str = "v1"
-    """SAC variant: v1 (soft V, twin Q, target V, fixed alpha) or v2 (twin Q, target Q, learned alpha)."""
     log_std_param: str = "clip"
     """How the policy's std head becomes a std: clip (log-std = clamp(x)) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC)."""
     preset: Optional[str] = None
@@ -181,29 +178,28 @@ def _preparse(argv: Sequence[str]) -> argparse.Namespace:
 _FIELDS = sorted((f.name for f in dataclasses.fields(TrainConfig)), key=len, reverse=True)
 
 
+def _flag(name: str, argv: Sequence[str]) -> str:
+    """A config field as the flag the user typed: --lr where that set it."""
+    lr = name.endswith("_lr") and _given(argv, "lr") and not _given(argv, name)
+    return "--lr" if lr else "--" + name.replace("_", "-")
+
+
 def _as_flags(message: str, argv: Sequence[str]) -> str:
-    """A config's error in the words the user typed: its fields as flags (--lr where it set them)."""
+    """A config's error in the words the user typed: its fields as flags."""
     if not any(message.startswith(name + " ") for name in _FIELDS):
         return message
-
-    def flag(match):
-        name = match.group(0)
-        lr = name.endswith("_lr") and _given(argv, "lr") and not _given(argv, name)
-        return "--lr" if lr else "--" + name.replace("_", "-")
-
-    return re.sub(r"\b(" + "|".join(_FIELDS) + r")\b", flag, message)
+    return re.sub(r"\b(" + "|".join(_FIELDS) + r")\b", lambda match: _flag(match.group(0), argv), message)
 
 
 def _config_values(path: str) -> dict:
     from jaxsac.run.rundir import RunDirError, read_record
-
+    run_dir = os.path.dirname(os.path.abspath(path))
+    if os.path.basename(path) != "config.json" or not os.path.isdir(run_dir):
+        raise UsageError(f"--config takes a run directory's config.json, got {path}")
     try:
-        values = dict(read_record(os.path.dirname(os.path.abspath(path)))["config"]) if os.path.basename(path) == \
-            "config.json" and os.path.isdir(os.path.dirname(os.path.abspath(path))) else None
+        values = dict(read_record(run_dir)["config"])
     except RunDirError as error:
         raise UsageError(str(error)) from None
-    if values is None:
-        raise UsageError(f"--config takes a run directory's config.json, got {path}")
     if isinstance(values.get("hidden_sizes"), list):
         values["hidden_sizes"] = tuple(values["hidden_sizes"])
     unknown = sorted(set(values) - {f.name for f in dataclasses.fields(TrainConfig)})
@@ -223,8 +219,7 @@ def _default_out(cfg: TrainConfig) -> str:
 
 @contextlib.contextmanager
 def stop_on_interrupt():
-    """A first Ctrl-C sets the yielded flag, for the run to stop after its chunk; a second raises
-    KeyboardInterrupt. Only the main thread receives signals."""
+    """A first Ctrl-C sets the flag (the run stops after its chunk); a second raises KeyboardInterrupt."""
     class Flag:
         requested = False
 
@@ -247,8 +242,8 @@ def stop_on_interrupt():
 
 
 def _quiet_imports() -> None:
-    """Brax warns on import that it is unmaintained (its envs and physics; jaxsac says so in its
-    README) and mujoco prints a notice when its warp backend is missing: neither is ours."""
+    """Brax warns on import that it is unmaintained (the README says so) and mujoco prints a notice
+    when its warp backend is missing: neither is ours."""
     warnings.filterwarnings("ignore", message=".*(no longer|not actively) (being )?maintained.*")
     with contextlib.redirect_stdout(io.StringIO()):
         import brax.envs  # noqa: F401
@@ -262,7 +257,6 @@ def _setup_devices(args: TrainArgs) -> None:
             raise ConfigError(f"--cpu-devices must be >= 1, got {args.cpu_devices}")
         jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     from jaxsac.run import population
-
     population.initialize(args.coordinator, args.num_processes, args.process_id)
     if args.replicas < 1:
         raise ConfigError(f"--replicas must be >= 1, got {args.replicas}")
@@ -309,7 +303,6 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
 
 def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
     from jaxsac.run import driver, rundir
-
     run_dir = pre.resume
     if pre.preset is not None or pre.config is not None:
         raise UsageError("--resume continues with the run's own config.json; drop --preset/--config")
@@ -319,9 +312,7 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
         lock = contextlib.nullcontext()
     with lock:
         record = rundir.read_record(run_dir)
-        from jaxsac.run.driver import load_config
-
-        saved = load_config(record)
+        saved = driver.load_config(record)
         rest = [t for i, t in enumerate(argv) if not (t == "--resume" or t.startswith("--resume=")
                                                        or (i > 0 and argv[i - 1] == "--resume"))]
         args = parse_flags(TrainArgs, rest, default=TrainArgs(**dataclasses.asdict(saved)), prog="jaxsac train")
@@ -336,10 +327,9 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
         for f in dataclasses.fields(TrainConfig):
             given, old = getattr(cfg, f.name), getattr(saved, f.name)
             if given != old and f.name not in driver.RESUMABLE:
-                flag = "--lr" if f.name.endswith("_lr") and args.lr is not None and not _given(rest, f.name) \
-                    else "--" + f.name.replace("_", "-")
-                raise UsageError(f"{flag} {given} conflicts with the saved config of {run_dir} ({old}); a resumed run "
-                                 f"may only change {', '.join('--' + n.replace('_', '-') for n in driver.RESUMABLE)}")
+                resumable = ", ".join("--" + n.replace("_", "-") for n in driver.RESUMABLE)
+                raise UsageError(f"{_flag(f.name, rest)} {given} conflicts with the saved config of {run_dir} ({old}); "
+                                 f"a resumed run may only change {resumable}")
         if cfg.total_steps < saved.total_steps:
             raise UsageError(f"--total-steps can only grow on resume (saved {saved.total_steps}, given {cfg.total_steps})")
         _setup_devices(args)
@@ -352,14 +342,14 @@ def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs) -> 
     import numpy as np
 
     from jaxsac.run import driver
-
+    from jaxsac.run.population import is_primary
     with stop_on_interrupt() as stop:
         try:
             result = driver.train(cfg, members, out=out, resume=resume, replicas=args.replicas, devices=args.devices,
                                   should_stop=lambda: stop.requested)
         except KeyboardInterrupt:
             raise Aborted("interrupted again: quit without saving; --resume continues from the last checkpoint") from None
-    if not _primary():
+    if not is_primary():
         return 0
     step = int(result.history[-1]["env_steps"]) if result.history else 0
     if result.already_done:
@@ -381,17 +371,10 @@ def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs) -> 
                    f"({next(iter(result.diverged.values()))})"
     if len(result.members) > 1:
         from jaxsac.sweep import SUMMARY_MD
-
         with open(os.path.join(out, SUMMARY_MD)) as f:
             print(f.read(), end="")
     print(f"jaxsac: done: {step:,} env steps{summary}; run directory {out}", flush=True)
     return 0
-
-
-def _primary() -> bool:
-    from jaxsac.run.population import is_primary
-
-    return is_primary()
 
 
 class Aborted(Exception):
@@ -401,7 +384,6 @@ class Aborted(Exception):
 def _check_out(out: str, run_dirs: Sequence[str]) -> None:
     """An output may not be a directory, nor replace what a run keeps."""
     from jaxsac.run import rundir
-
     if os.path.isdir(out):
         raise UsageError(f"--out {out} is a directory; give a file path")
     target = os.path.realpath(out)
@@ -414,7 +396,6 @@ def _check_out(out: str, run_dirs: Sequence[str]) -> None:
 
 def _restore(run_dir: str, step: Optional[int], episodes: Optional[int] = None):
     from jaxsac.run import checkpoint, driver
-
     _quiet_imports()
     try:
         return driver.restore_run(run_dir, step, eval_episodes=episodes)
@@ -428,8 +409,7 @@ def _eval_command(argv: Sequence[str]) -> int:
     import jax
     import numpy as np
 
-    from jaxsac.run import memory, rundir
-
+    from jaxsac.run import driver, memory, rundir
     args = parse_flags(EvalArgs, argv, prog="jaxsac eval")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be > 0, got {args.episodes}")
@@ -439,9 +419,8 @@ def _eval_command(argv: Sequence[str]) -> int:
     evaluate = program.evaluate.lower(state).compile()
     extra = memory.beyond_arguments(evaluate)
     if extra is not None:
-        agents_ = f"{program.size} agent{'s' * (program.size > 1)}"
-        memory.require(extra, f"evaluating {args.episodes:,} episodes at once x {agents_} needs {{needed}} "
-                       "beside the run's parameters", "lower --episodes")
+        memory.require(extra, f"evaluating {args.episodes:,} episodes at once x {driver.agents_text(program.size)} "
+                       "needs {needed} beside the run's parameters", "lower --episodes")
     n = len(record["members"]) * cfg.num_seeds
     result = {k: np.asarray(v, np.float64)[:n] for k, v in jax.device_get(evaluate(state)).items()}
     means, stds = result["eval_return_mean"], result["eval_return_std"]
@@ -460,7 +439,6 @@ def _eval_command(argv: Sequence[str]) -> int:
 
 def _plot_command(argv: Sequence[str]) -> int:
     from jaxsac.plotting import plot_runs
-
     args = parse_flags(PlotArgs, argv, prog="jaxsac plot")
     _check_out(args.out, args.runs)
     try:
@@ -475,7 +453,6 @@ def _render_command(argv: Sequence[str]) -> int:
     from jaxsac.envs import BraxEnv
     from jaxsac.render import render_state
     from jaxsac.run import rundir
-
     args = parse_flags(RenderArgs, argv, prog="jaxsac render")
     record = rundir.read_record(args.run_dir)
     members, seeds = len(record["members"]), int(record["config"]["num_seeds"])
@@ -505,7 +482,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from jaxsac.run.checkpoint import CheckpointError
     from jaxsac.run.driver import RunStopped
     from jaxsac.run.rundir import RunDirError
-
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE, end="", file=sys.stdout if argv else sys.stderr)

@@ -1,9 +1,6 @@
-"""The training loop of one agent as pure functions: act in N envs, store, sample, update.
-
-`make_loop(cfg, env, agent)` returns `init(key, hparams)`, `run_chunk(state)` (a `lax.scan`
-over iterations, each one step of every env and `updates_per_iteration` updates) and
-`evaluate(state)`, all for ONE agent; `jaxsac.run.population` maps them over agents and
-data-parallel replicas and compiles them.
+"""The training loop of ONE agent as pure functions (`make_loop`): `init`, `run_chunk` (a scan
+over iterations, each one step of every env and `updates_per_iteration` updates) and `evaluate`;
+`jaxsac.run.population` maps them over agents and replicas and compiles them.
 """
 
 from __future__ import annotations
@@ -73,9 +70,8 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None) -> Loop:
     iterations_per_chunk, num_chunks = chunking(cfg)
     num_envs, action_size, updates = cfg.num_envs, env.action_size, cfg.updates_per_iteration
     obs_spec = jax.ShapeDtypeStruct((env.observation_size,), jnp.float32)
-    example = Transition(obs=obs_spec, action=jax.ShapeDtypeStruct((action_size,), jnp.float32),
-                         reward=jax.ShapeDtypeStruct((), jnp.float32), next_obs=obs_spec,
-                         terminated=jax.ShapeDtypeStruct((), jnp.float32))
+    scalar = jax.ShapeDtypeStruct((), jnp.float32)
+    example = Transition(obs_spec, jax.ShapeDtypeStruct((action_size,), jnp.float32), scalar, obs_spec, scalar)
     psum = (lambda x: x) if axis_name is None else (lambda x: jax.lax.psum(x, axis_name))
 
     def normalize(stats: RunningStats, obs):
@@ -125,8 +121,7 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None) -> Loop:
         agent_state, metrics = jax.lax.cond(learning, update_all, no_update, ts.agent, buffer, stats, key_update)
         ts = ts.replace(agent=agent_state, buffer=buffer, env_state=env_state, obs_stats=stats, key=key,
                         env_steps=env_steps, grad_steps=ts.grad_steps + learning.astype(jnp.int32) * updates)
-        # Physics that went NaN or inf (`StepResult.invalid`): the driver stops the run at the end
-        # of the chunk, before anything of it is saved.
+        # NaN/inf physics (`StepResult.invalid`): the driver stops the run before the chunk is saved.
         return ts, {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
                     "return_sum": jnp.sum(step.done * step.episode_return),
                     "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(step.invalid)}
@@ -144,7 +139,6 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None) -> Loop:
         return ts, metrics
 
     def act(agent_state, stats: RunningStats, obs, key=None, deterministic: bool = True):
-        """The policy on raw observations: an action in [-1, 1]."""
         return agent.act(agent.policy_params(agent_state), normalize(stats, obs), key, deterministic)
 
     def evaluate(ts: LoopState) -> dict:

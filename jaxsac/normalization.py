@@ -6,21 +6,16 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-# The sample count is an exact int32 that stops growing here. A float32 count would stall at
-# 2**24 (adding a small batch no longer changes it) and int32 would overflow past 2**31, both
-# well within a long vectorized run. Past the cap each batch is merged with weight
-# n / (COUNT_CAP + n), i.e. the statistics become a moving average over ~1e9 samples, which is
-# already finer than float32 `mean` can resolve.
+# The sample count is an exact int32 that stops growing here (a float32 count stalls at 2**24, an
+# int32 overflows past 2**31): past it the statistics become a moving average over ~1e9 samples,
+# already finer than a float32 mean resolves.
 COUNT_CAP = 2**30
 
 
 @flax.struct.dataclass
 class RunningStats:
-    """Running per-feature mean and (population) variance, merged batch by batch.
-
-    Batches are combined with the parallel (Chan et al.) update of count, mean and M2, which
-    is exact in real arithmetic and avoids the cancellation of sum / sum-of-squares forms.
-    """
+    """Running per-feature mean and (population) variance, merged batch by batch with Chan et al.'s
+    parallel update, which avoids the cancellation of sum / sum-of-squares forms."""
 
     mean: jax.Array  # [size] float32
     var: jax.Array  # [size] float32, ddof=0; 1 before any data so normalize is the identity
@@ -28,12 +23,8 @@ class RunningStats:
 
     @classmethod
     def create(cls, size: int) -> RunningStats:
-        """Empty statistics for vectors of length `size`."""
-        return cls(
-            mean=jnp.zeros((size,), jnp.float32),
-            var=jnp.ones((size,), jnp.float32),
-            count=jnp.zeros((), jnp.int32),
-        )
+        return cls(mean=jnp.zeros((size,), jnp.float32), var=jnp.ones((size,), jnp.float32),
+                   count=jnp.zeros((), jnp.int32))
 
     def update(self, batch: jax.Array) -> RunningStats:
         """Merge a batch `[..., size]`; all leading axes are treated as samples."""
@@ -52,8 +43,7 @@ class RunningStats:
         # Two-pass variance: centring first keeps precision when |mean| >> std.
         batch_var = jnp.mean(jnp.square(batch - batch_mean), axis=0)
 
-        # Weights are formed from the exact integer counts, so the only rounding is one
-        # float32 conversion each; the products na*nb never appear.
+        # Weights from the exact integer counts: one float32 rounding each, no product na*nb.
         na = self.count.astype(jnp.float32)
         nb = jnp.float32(n)
         total = na + nb

@@ -24,8 +24,7 @@ class Curves:
 
 
 def load_curves(run_dir: str, name: Optional[str] = None) -> list[Curves]:
-    """Eval returns of a run (training episode returns where it never evaluated): one Curves per
-    member, each [points, seeds]."""
+    """Eval returns of a run (training episode returns where it never evaluated): one Curves per member."""
     try:
         record = read_record(run_dir)
         rows = read_rows(run_dir)
@@ -45,7 +44,6 @@ def load_curves(run_dir: str, name: Optional[str] = None) -> list[Curves]:
     except (KeyError, TypeError, ValueError):
         raise ValueError(f"{run_dir}/{METRICS_FILE} does not hold per-agent {key} and wall_time") from None
     from jaxsac.sweep import describe
-
     base = name or os.path.basename(os.path.normpath(run_dir))
     return [Curves(name=base if len(members) == 1 else f"{base} [{m}: {describe(member)}]",
                    title=f"{env} SAC {cfg.get('algo', '')}".strip(), env=env,
@@ -58,13 +56,11 @@ def plot_runs(run_dirs: Sequence[str], out: str, labels: Optional[Sequence[str]]
     """Write a two-panel PNG comparing the runs; returns `out`."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-
     if not run_dirs:
         raise ValueError("give at least one run directory to plot")
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"got {len(labels)} labels for {len(run_dirs)} runs")
     curves = [c for i, d in enumerate(run_dirs) for c in load_curves(d, None if labels is None else labels[i])]
-
     longest = max(float(np.nanmax(c.wall_time)) for c in curves)
     wall_unit, wall_scale = ("minutes", 60.0) if longest > 180 else ("seconds", 1.0)
     fig = Figure(figsize=(10, 4), dpi=100, layout="constrained")

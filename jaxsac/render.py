@@ -14,16 +14,11 @@ from jaxsac.envs import BraxEnv, Pendulum
 
 
 def rollout(loop, state, index: int = 0) -> tuple[Any, np.ndarray, float]:
-    """One episode of agent `index` (of a population state, replica 0) with actions tanh(mean),
-    on the raw env (no autoreset, so the last frame is the real last state).
-
-    The episode starts where the first evaluation episode at this env step starts, so its
-    return matches that episode's. Returns (inner states stacked over time, starting with the
-    reset state; alive mask per frame; episode return).
-    """
-    env = loop.env
-    raw = env.raw
-    num_eval = loop.config.eval_episodes
+    """One episode of agent `index` (replica 0) with actions tanh(mean) on the raw env (no autoreset:
+    the last frame is the real last state), from where the first evaluation episode at this env
+    step starts, so their returns match. Returns (inner states over time from the reset state,
+    shown mask per frame, episode return)."""
+    env, raw, num_eval = loop.env, loop.env.raw, loop.config.eval_episodes
     agent = jax.tree.map(lambda x: x[index, 0], state.agent)
     stats = jax.tree.map(lambda x: x[index, 0], state.obs_stats)
     eval_key = state.eval_key[index, 0]
@@ -59,7 +54,6 @@ def rollout(loop, state, index: int = 0) -> tuple[Any, np.ndarray, float]:
 def write_brax_html(sys, pipeline_states, path: str) -> str:
     """brax's HTML viewer of `pipeline_states` (a pytree stacked over time) to `path`."""
     from brax.io import html
-
     n = int(jax.tree.leaves(pipeline_states)[0].shape[0])
     states = [jax.tree.map(lambda x, i=i: x[i], pipeline_states) for i in range(n)]
     text = html.render(sys, states, height=480, colab=False)
@@ -73,7 +67,6 @@ def write_pendulum_gif(thetas: np.ndarray, path: str, *, fps: int = 20, title: s
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-
     fig = Figure(figsize=(3, 3), dpi=64)
     FigureCanvasAgg(fig)
     ax = fig.add_axes((0, 0, 1, 1))
@@ -97,8 +90,7 @@ def write_pendulum_gif(thetas: np.ndarray, path: str, *, fps: int = 20, title: s
 
 
 def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
-    """Write the viewer for agent `index` of `state`; returns (path, episode return). Brax's
-    viewer page loads three.js from the internet when it is opened."""
+    """Write the viewer for agent `index` of `state`; returns (path, episode return)."""
     raw = loop.env.raw
     ext = os.path.splitext(out)[1].lower()
     if isinstance(raw, BraxEnv) and ext not in (".html", ".htm"):

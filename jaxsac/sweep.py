@@ -1,5 +1,5 @@
-"""Sweeps: a grid (or list) of members, each a set of the agent's traced hyperparameters, and
-their ranking. The members x seeds train as one population (`jaxsac.run.driver.train`)."""
+"""Sweeps: a grid (or list) of members, each a set of the agent's traced hyperparameters, trained
+as one population (`jaxsac.run.driver.train`), and their ranking."""
 
 from __future__ import annotations
 
@@ -21,16 +21,14 @@ SUMMARY_MD, SUMMARY_CSV, RANKING_PNG = "summary.md", "summary.csv", "ranking.png
 
 
 def member_fields(member: dict, sweepable: Sequence[str]) -> dict:
-    """A member's config fields: "lr" sets every learning rate the agent traces (a specific
-    rate in the same member wins)."""
+    """A member's config fields: "lr" sets every learning rate the agent traces (a specific one wins)."""
     fields = {n: member["lr"] for n in LR_FIELDS if n in sweepable} if "lr" in member else {}
     fields.update({k: v for k, v in member.items() if k != "lr"})
     return fields
 
 
 def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members: Optional[list] = None) -> list[dict]:
-    """The members: the product of `grid` (last name fastest) or the list `members`; one-line
-    ConfigErrors name what is wrong."""
+    """The members: the product of `grid` (last name fastest) or the list `members`, checked."""
     if grid is not None and members is not None:
         raise ConfigError("give either --grid or --members, not both")
     if grid is not None:
@@ -146,10 +144,9 @@ def write_summary(out: str, result) -> list[dict]:
 
 
 def _plot_ranking(summary: list[dict], path: str, title: str) -> None:
-    """Each member's mean final return with the std over seeds and each seed as a dot, best on
-    top (points, not bars: returns are often negative)."""
+    """Each member's mean final return ± std over seeds and each seed as a dot, best on top
+    (points, not bars: returns are often negative)."""
     import matplotlib
-
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 

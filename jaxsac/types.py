@@ -11,12 +11,8 @@ Params = Any
 
 
 class Transition(NamedTuple):
-    """One environment transition (or a batch of them, with leading axes).
-
-    `terminated` is 1.0 where the episode reached a true terminal state: such a transition does
-    not bootstrap. A time-limit truncation is *not* terminal: its `next_obs` is the real last
-    observation and its target bootstraps from it.
-    """
+    """One environment transition (or a batch). `terminated` is 1.0 at a true terminal state (no
+    bootstrap); a time-limit truncation is not terminal: it bootstraps from its real `next_obs`."""
 
     obs: jax.Array
     action: jax.Array

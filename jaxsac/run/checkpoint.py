@@ -1,10 +1,8 @@
 """One checkpoint format for every run: `checkpoints/step_<env_steps>/`, an orbax directory of the
-whole population state (parameters, optimizer states, buffers, env states, keys, counters; the
-buffer optional), its layout and metadata, and `checksums.json`, the SHA-256 of every file.
-
-Orbax writes into a temporary name and renames when done, so a process killed mid-save leaves
-no partial checkpoint; the checksums are written last, so a checkpoint without them, or whose
-files no longer match them, is damaged: it is set aside and the next older one restores.
+whole population state (the buffer optional), its layout and metadata, and `checksums.json`, the
+SHA-256 of every file. Orbax renames a finished save into place, so a killed save leaves nothing;
+the checksums come last, so a checkpoint without them, or whose files no longer match them, is
+damaged: it is set aside and the next older one restores.
 """
 
 from __future__ import annotations
@@ -24,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsac.run.population import all_processes, barrier, is_primary
+from jaxsac.run.population import all_processes, barrier, is_key, is_primary
 
 FORMAT = 2
 CHECKSUMS = "checksums.json"
@@ -44,10 +42,6 @@ def _one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text[:160]}" if text else type(error).__name__
 
 
-def _is_key(x) -> bool:
-    return jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key)
-
-
 def _flatten(tree):
     """Leaves under index names (orbax keys must be plain), their key paths, and the PRNG
     implementation of each typed key (stored as its key data)."""
@@ -56,7 +50,7 @@ def _flatten(tree):
     for i, (path, leaf) in enumerate(path_leaves):
         name = f"{i:05d}"
         paths.append(jax.tree_util.keystr(path))
-        if _is_key(leaf):
+        if is_key(leaf):
             if isinstance(leaf, jax.Array):
                 key_impls[name] = str(jax.random.key_impl(leaf))
                 leaf = jax.random.key_data(leaf)
@@ -80,8 +74,7 @@ def _digests(path: str) -> dict[str, str]:
 
 
 def list_steps(directory: str) -> list[tuple[int, str]]:
-    """(step, path) of the checkpoints under `directory`, oldest first (a `step_<n>` that is not
-    a directory is listed too, and reads as damaged)."""
+    """(step, path) of the checkpoints under `directory`, oldest first (a non-directory too: damaged)."""
     if not os.path.isdir(directory):
         return []
     found = [(int(m.group(1)), os.path.join(directory, n)) for n in os.listdir(directory) if (m := _STEP.match(n))]
@@ -89,11 +82,9 @@ def list_steps(directory: str) -> list[tuple[int, str]]:
 
 
 def save(directory: str, state, metadata: dict, *, keep: int, with_buffer: bool = True) -> str:
-    """Write `state` (sharded or not; every process calls this) as the checkpoint of
-    `metadata["env_steps"]`, then its checksums, then drop all but the newest `keep`. Returns
-    when the checkpoint is complete, so the caller may donate `state`."""
+    """Write `state` (every process calls this) as the checkpoint of `metadata["env_steps"]`, then
+    its checksums, then drop all but the newest `keep`. Returns when complete: `state` may be donated."""
     import orbax.checkpoint as ocp
-
     path = os.path.join(directory, f"step_{int(metadata['env_steps'])}")
     if is_primary():
         os.makedirs(directory, exist_ok=True)
@@ -149,10 +140,9 @@ class _StrayReads(logging.Filter):
 
 
 def _drop_stray_reads() -> None:
-    """A restore that fails on one array leaves orbax's reads of the others in flight. When they
-    end, after the restore (and `_quiet`) returned, their tasks are reported unretrieved, or
-    their callbacks find the event loop closed: a traceback each. Not the user's concern:
-    dropped, by a log filter and an unraisable hook installed once."""
+    """A restore that fails on one array leaves orbax's reads of the others in flight; ending after
+    the restore returned, each reports a traceback (task never retrieved, or event loop closed).
+    Not the user's concern: dropped by a log filter and an unraisable hook, installed once."""
     previous = sys.unraisablehook
     if getattr(previous, "jaxsac", False):
         return
@@ -184,7 +174,6 @@ def _quiet():
 
 def read_metadata(path: str) -> dict:
     import orbax.checkpoint as ocp
-
     verify(path)
     try:
         with _quiet(), ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
@@ -199,11 +188,9 @@ def read_metadata(path: str) -> dict:
 
 
 def restore(path: str, like: Callable[[dict], Any], with_buffer: bool = True) -> tuple[Any, dict]:
-    """The state at `path`, verified, onto the abstract state `like(metadata)` returns (shapes and
-    shardings, its buffer at the saved capacity). Without a saved buffer, or with
-    `with_buffer=False`, the state's buffer is None. Returns (state, metadata)."""
+    """(state, metadata) at `path`, verified, onto the abstract state `like(metadata)` (its buffer at
+    the saved capacity). Without a saved buffer, or with `with_buffer=False`, the buffer is None."""
     import orbax.checkpoint as ocp
-
     layout = read_metadata(path)
     meta = layout["metadata"]
     try:
@@ -253,8 +240,7 @@ def restore_newest(directory: str, like: Callable[[dict], Any], with_buffer: boo
 
 
 def set_aside(path: str) -> str:
-    """Rename a damaged checkpoint to `damaged-<name>[-n]` beside it (kept for inspection, out
-    of the way of `list_steps`). Returns the new path."""
+    """Rename a damaged checkpoint to `damaged-<name>[-n]` beside it (out of `list_steps`' way)."""
     head, name = os.path.split(os.path.abspath(path))
     target, n = os.path.join(head, f"damaged-{name}"), 1
     while os.path.lexists(target):
@@ -272,8 +258,8 @@ def with_capacity(buffer, capacity: int):
 
 
 def grow_buffer(buffer, capacity: int, sharding=None):
-    """The same transitions ([agents, replicas] first) in a larger ring, oldest first from slot 0,
-    as a buffer of that capacity would hold them (a run extended on resume)."""
+    """The same transitions ([agents, replicas] first) in a larger ring, oldest first from slot 0, as a
+    buffer of that capacity would hold them (a run extended on resume)."""
     if capacity == buffer.capacity:
         return buffer
 

@@ -1,8 +1,6 @@
-"""The one host driver: every run (one agent, seeds, a sweep, data-parallel replicas, one or
-many processes) is `train(cfg, members, ...)` over one compiled population program. It runs
-the chunks, evaluates, stops on NaN/inf, warns on divergence, checkpoints, resumes, logs
-metrics and shows progress; Ctrl-C (`should_stop`) ends it after a chunk with a checkpoint.
-"""
+"""The one host driver: every run (one agent, seeds, a sweep, replicas, processes) is
+`train(cfg, members, ...)` over one compiled population program: chunks, evaluation, NaN/inf
+stop, divergence warnings, checkpoints, resume, metrics and progress."""
 
 from __future__ import annotations
 
@@ -22,8 +20,8 @@ from jaxsac.run import checkpoint, memory, rundir
 from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_primary, make_mesh, make_program,
                                    population_inputs, to_host)
 
-# A loss or value estimate past this size marks a diverged agent: with rewards of order 10 per
-# step and gamma 0.99, healthy Q values stay under about 1e4 (losses about 1e8).
+# A loss or value estimate past this marks a diverged agent: with rewards of order 10 per step and
+# gamma 0.99, healthy Q values stay under about 1e4 (losses about 1e8).
 DIVERGED = 1e10
 # What a resumed run may change: nothing that alters the steps already taken.
 RESUMABLE = ("total_steps", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
@@ -37,8 +35,8 @@ class RunStopped(Exception):
 
 @dataclasses.dataclass
 class Result:
-    """A finished (or stopped) run. `history`: one dict a chunk, every metric an array over the
-    agents (agent m * num_seeds + k: member m, seed k), evaluations included where they ran."""
+    """A finished (or stopped) run. `history`: a dict per chunk, every metric an array over the
+    agents (agent m * num_seeds + k: member m, seed k)."""
 
     config: Any
     members: list[dict]
@@ -48,10 +46,6 @@ class Result:
     stopped: bool = False
     already_done: bool = False  # resumed at or past total_steps: nothing ran
     diverged: dict = dataclasses.field(default_factory=dict)  # agent -> "q_loss is 3e30 at env step N"
-
-    @property
-    def num_agents(self) -> int:
-        return len(self.members) * self.config.num_seeds
 
     def index(self, member: int = 0, seed: int = 0) -> int:
         if not (0 <= member < len(self.members) and 0 <= seed < self.config.num_seeds):
@@ -64,23 +58,28 @@ class Result:
         evals = [r for r in self.history if "eval_return_mean" in r]
         return None if not evals else np.asarray(evals[-1]["eval_return_mean"]).reshape(len(self.members), -1)
 
+    def _pick(self, tree, member: int, seed: int):
+        i = self.index(member, seed)
+        return jax.tree.map(lambda x: x[i, 0], tree)
+
     def agent(self, member: int = 0, seed: int = 0):
         """That agent's state (replica 0), as numpy."""
-        i = self.index(member, seed)
-        return to_host(jax.jit(lambda s: jax.tree.map(lambda x: x[i, 0], s))(self.state.agent))
+        return to_host(jax.jit(lambda s: self._pick(s, member, seed))(self.state.agent))
 
     def policy(self, obs, member: int = 0, seed: int = 0, deterministic: bool = True, key=None):
         """Action in [-1, 1] from that agent for raw observations `obs`."""
-        i = self.index(member, seed)
-        pick = lambda tree: jax.tree.map(lambda x: x[i, 0], tree)  # noqa: E731
-        return self.program.loop.act(pick(self.state.agent), pick(self.state.obs_stats), jnp.asarray(obs, jnp.float32),
+        return self.program.loop.act(self._pick(self.state.agent, member, seed),
+                                     self._pick(self.state.obs_stats, member, seed), jnp.asarray(obs, jnp.float32),
                                      key, deterministic)
+
+
+def agents_text(n: int) -> str:
+    return f"{n} agent{'s' * (n > 1)}"
 
 
 def member_config(cfg, member: dict, seed_index: int = 0):
     """The single run that member `member`, seed `seed_index` of a population equals."""
     from jaxsac import sweep
-
     fields = sweep.member_fields(member, sweep.LR_FIELDS + tuple(member))
     return cfg.replace(**fields, seed=cfg.seed + seed_index, num_seeds=1)
 
@@ -88,7 +87,6 @@ def member_config(cfg, member: dict, seed_index: int = 0):
 def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: int = 1, devices: Optional[int] = None):
     """(program, per-agent hparams, seeds) of a population of members x cfg.num_seeds agents."""
     from jaxsac import agents, sweep
-
     # The members are checked first (one-line ConfigErrors), before anything is built for them.
     members = sweep.expand(cfg, agents.make(cfg, 1, 1).sweepable, members=None if members is None else list(members))
     mesh = mesh if mesh is not None else make_mesh(devices, replicas)
@@ -107,7 +105,6 @@ def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: in
 
 def load_config(record: dict):
     from jaxsac.config import TrainConfig
-
     values = dict(record["config"])
     if isinstance(values.get("hidden_sizes"), list):
         values["hidden_sizes"] = tuple(values["hidden_sizes"])
@@ -119,8 +116,8 @@ def load_config(record: dict):
 
 def restore_run(run_dir: str, step: Optional[int] = None, with_buffer: bool = False,
                 eval_episodes: Optional[int] = None):
-    """A run directory's checkpoint at `step` (default: the newest): (program, state, metadata,
-    record, config); the state's buffer is None unless `with_buffer`."""
+    """(program, state, metadata, record, config) of a run's checkpoint at `step` (default: the
+    newest); the state's buffer is None unless `with_buffer`."""
     record = rundir.read_record(run_dir)
     cfg = load_config(record)
     if eval_episodes is not None:
@@ -142,8 +139,7 @@ def restore_run(run_dir: str, step: Optional[int] = None, with_buffer: bool = Fa
 
 
 def _finite_by_part(agent_state) -> dict:
-    """For each top-level part of the agent's state (its parameters, optimizer states, ...):
-    [agents] True where every value is finite."""
+    """For each top-level part of the agent's state: [agents] True where every value is finite."""
     out: dict = {}
     for path, x in jax.tree_util.tree_flatten_with_path(agent_state)[0]:
         if jnp.issubdtype(x.dtype, jnp.floating):
@@ -165,10 +161,9 @@ def _like_at(abstract, capacity_of_run: int) -> Callable[[dict], Any]:
 
 
 def check_memory(program: Program, like, state_bytes: int) -> None:
-    """Refuse, before anything is compiled or allocated, a state (mostly the replay buffer) or an
-    evaluation that cannot fit: lower bounds, exact for the state."""
-    n = program.size
-    agents_ = f"{n} agent{'s' * (n > 1)}"
+    """Refuse, before anything is compiled or allocated, a state or an evaluation that cannot
+    fit: lower bounds, exact for the state."""
+    agents_ = agents_text(program.size)
     buffer_bytes = checkpoint.nbytes(like.buffer)
     if buffer_bytes >= state_bytes / 2:
         what = f"the replay buffer ({like.buffer.capacity:,} transitions x {agents_}) needs {{needed}}"
@@ -182,20 +177,18 @@ def check_memory(program: Program, like, state_bytes: int) -> None:
 
 
 def check_eval_memory(program: Program, flag: str, limit=None) -> None:
-    """Refuse an evaluation whose episodes (all at once, every agent) cannot fit: their env
-    states alone, a lower bound."""
+    """Refuse an evaluation whose episodes' env states alone (all at once, every agent) cannot fit."""
     cfg, env = program.loop.config, program.loop.env
     need = checkpoint.nbytes(jax.eval_shape(env.reset, jax.random.key(0))) * cfg.eval_episodes * program.size
-    memory.require(need / program.mesh.size, f"evaluating {cfg.eval_episodes:,} episodes at once x {program.size} "
-                   f"agent{'s' * (program.size > 1)} needs at least {{needed}}", f"lower {flag}",
+    memory.require(need / program.mesh.size, f"evaluating {cfg.eval_episodes:,} episodes at once x "
+                   f"{agents_text(program.size)} needs at least {{needed}}", f"lower {flag}",
                    limit or memory.available(devices=program.mesh.local_devices))
 
 
 def compile_within_memory(program: Program, like, state_bytes: int, restored: bool, show: bool):
-    """The chunk and evaluation compiled (the run then finds them); a one-line ConfigError
-    where one of them cannot fit a device beside the state, as XLA's buffer assignment counts."""
-    cfg = program.loop.config
-    with rundir.compiling(f"compiling SAC {cfg.algo} on {cfg.env} ({program.size} agent{'s' * (program.size > 1)})", show):
+    """The chunk and evaluation compiled; a ConfigError where one cannot fit beside the state."""
+    cfg, agents_ = program.loop.config, agents_text(program.size)
+    with rundir.compiling(f"compiling SAC {cfg.algo} on {cfg.env} ({agents_})", show):
         compiled = program.compile(like)
     per_device = state_bytes // program.mesh.size
 
@@ -203,7 +196,6 @@ def compile_within_memory(program: Program, like, state_bytes: int, restored: bo
         largest = memory.largest_need({k: p for k, (p, _) in compiled.items()}, {k: per_device for k in compiled})
         if largest is not None:
             name, need = largest
-            agents_ = f"{program.size} agent{'s' * (program.size > 1)}"
             what = (f"evaluating {cfg.eval_episodes:,} episodes at once x {agents_}" if name == "eval"
                     else f"a chunk of {agents_}")
             hint = "lower --eval-episodes" if name == "eval" else "lower --num-envs, --batch-size, --buffer-size or --num-seeds"
@@ -211,7 +203,7 @@ def compile_within_memory(program: Program, like, state_bytes: int, restored: bo
                            memory.available(held=per_device if restored else 0, devices=program.mesh.local_devices))
 
     agree(check)
-    return compiled["chunk"][0], compiled["eval"][0], sum(s for _, s in compiled.values())
+    return compiled["chunk"][0], compiled["eval"][0]
 
 
 def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] = None, resume: bool = False,
@@ -219,11 +211,10 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
           should_stop: Optional[Callable[[], bool]] = None, show: bool = True) -> Result:
     """Train len(members) x cfg.num_seeds agents for cfg.total_steps env steps each.
 
-    `members`: per-member values of the agent's traced hyperparameters (default: one member,
-    the config itself). `out`: the run directory (written by process 0; None writes nothing);
-    with `resume` the run continues there from its newest intact checkpoint. `callback(row)`
-    sees every chunk's host metrics; `should_stop()`, asked after every chunk, ends the run
-    there with a checkpoint."""
+    `members`: per-member values of the agent's traced hyperparameters (default: the config
+    itself). `out`: the run directory (written by process 0; None writes nothing), continued
+    with `resume`. `callback(row)` sees every chunk's metrics; `should_stop()`, asked after
+    every chunk, ends the run there with a checkpoint."""
     t0 = time.perf_counter()
     primary = is_primary() and out is not None
     if out is not None and primary:
@@ -274,15 +265,17 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         if state.buffer is None:
             state = state.replace(buffer=checkpoint.empty_buffer(like.buffer, program.sharding))
         state = state.replace(buffer=checkpoint.grow_buffer(state.buffer, like.buffer.capacity, program.sharding))
-        history = [_as_arrays(r) for r in rundir.read_rows(out) if r["env_steps"] <= saved]
+        rows = [r for r in rundir.read_rows(out) if r["env_steps"] <= saved]
+        history = [{k: np.asarray([np.nan if x is None else x for x in v], np.float64) if isinstance(v, list) else v
+                    for k, v in r.items()} for r in rows]
         if writes:
             for path, error in damaged:
                 print(f"jaxsac: warning: {error}; it is kept as {checkpoint.set_aside(path)} and the run resumes "
                       f"from env step {saved:,}", file=sys.stderr, flush=True)
-            rundir.keep_rows(out, [r for r in rundir.read_rows(out) if r["env_steps"] <= saved])
+            rundir.keep_rows(out, rows)
     done = saved or 0
     if show and done < total:
-        agents_ = f"{num_agents} agent{'s' * (num_agents > 1)}"
+        agents_ = agents_text(num_agents)
         if resume:
             note = "" if meta.get("has_buffer") else " (its checkpoint has no replay buffer: it refills from here)"
             print(f"jaxsac: resuming {out} at env step {done:,} of {total:,} ({agents_}){note}", file=sys.stderr, flush=True)
@@ -290,7 +283,7 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
             print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {total:,} env steps x {agents_}"
                   + (f"; run directory {out}" if out else ""), file=sys.stderr, flush=True)
     if done < total:
-        run_chunk, evaluate, _ = compile_within_memory(program, like, state_bytes, state is not None, show)
+        run_chunk, evaluate = compile_within_memory(program, like, state_bytes, state is not None, show)
     else:
         run_chunk, evaluate = program.run_chunk, program.evaluate
     if writes:
@@ -363,21 +356,15 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         result.state = state
         if log is not None:
             log.close()
-            _write_curves(out)
+            from jaxsac.plotting import plot_runs
+            try:
+                plot_runs([out], os.path.join(out, rundir.CURVES_FILE))
+            except ValueError as error:
+                print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
     if writes and num_members > 1 and not result.stopped:
         from jaxsac import sweep
-
         sweep.write_summary(out, result)
     return result
-
-
-def _write_curves(out: str) -> None:
-    from jaxsac.plotting import plot_runs
-
-    try:
-        plot_runs([out], os.path.join(out, rundir.CURVES_FILE))
-    except ValueError as error:
-        print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
 
 
 def _first_bad(row: dict, finite: dict, n: int) -> Optional[tuple[str, int]]:
@@ -397,8 +384,3 @@ def _first_bad(row: dict, finite: dict, n: int) -> Optional[tuple[str, int]]:
         if not ok.all():
             return f"{part}: not finite", int(np.flatnonzero(~ok)[0])
     return None
-
-
-def _as_arrays(row: dict) -> dict:
-    return {k: (np.asarray([np.nan if x is None else x for x in v], np.float64) if isinstance(v, list) else v)
-            for k, v in row.items()}

@@ -26,11 +26,10 @@ def _stats(device) -> Optional[dict]:
 
 
 def available(held: int = 0, devices=None) -> tuple[int, str]:
-    """(bytes free, what they are) on the fullest of `devices` (default: the first device), or
-    the host RAM available where devices have no memory of their own (the CPU's share it).
-    `held`: bytes this process already holds on each device and counts in what it needs."""
+    """(bytes free, what they are) on the fullest of `devices` (default: the first), or the host
+    RAM available where devices have none of their own. `held`: bytes already held, and counted
+    in what is needed, on each device."""
     import jax
-
     devices = list(devices) if devices is not None else jax.devices()[:1]
     stats = [_stats(d) for d in devices]
     if not all(stats):
@@ -42,8 +41,7 @@ def available(held: int = 0, devices=None) -> tuple[int, str]:
 
 
 def host_available(meminfo: str = "/proc/meminfo") -> int:
-    """Host RAM a new allocation can take without swapping (MemAvailable), or all of it where
-    the system does not say."""
+    """Host RAM a new allocation can take without swapping (MemAvailable), else all of it."""
     try:
         with open(meminfo) as f:
             for line in f:
@@ -64,8 +62,8 @@ def require(needed: float, what: str, hint: str, limit: Optional[tuple[int, str]
 
 
 def beyond_arguments(compiled) -> Optional[int]:
-    """Bytes a compiled program allocates besides its arguments (temporaries, outputs that reuse
-    no donated input), as XLA's buffer assignment reports; None where it reports nothing."""
+    """Bytes a compiled program allocates besides its arguments (temporaries, outputs not aliasing a
+    donated input), as XLA's buffer assignment reports; None where it reports nothing."""
     try:
         stats = compiled.memory_analysis()
     except Exception:

@@ -1,10 +1,7 @@
-"""One compiled program for a population: agents (members x seeds) on a leading axis, each with
-optional data-parallel replicas on a second, sharded over a `jax.sharding.Mesh` of any number
-of devices and processes. A single run is a population of one agent with one replica.
-
-State leaves are [agents, replicas, ...]. Replicas of an agent hold their own envs and a share
-of the buffer and batch; gradients are averaged over them (`vmap` with an axis name, which XLA
-turns into an all-reduce where the axis is split over devices), so their parameters stay equal.
+"""One compiled program for a population: state leaves [agents, replicas, ...] (agents: members x
+seeds; replicas: data parallelism) sharded over a `jax.sharding.Mesh` of any devices and
+processes. Replicas hold their own envs and a share of the buffer and batch; gradients are
+averaged over them (a named vmap axis, an all-reduce across devices), so they stay equal.
 """
 
 from __future__ import annotations
@@ -27,14 +24,10 @@ from jaxsac.loop import Loop, chunking, make_loop
 AGENTS, DATA = "agents", "data"
 
 
-# ------------------------------------------------------------------------- processes and devices
-
-
 def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] = None,
                process_id: Optional[int] = None) -> bool:
-    """Join a multi-process run (`jax.distributed`), before any JAX computation. Missing values
-    come from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID; with no
-    coordinator this is a plain single-process run (returns False)."""
+    """Join a multi-process run (`jax.distributed`) before any JAX computation; missing values come
+    from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID. No coordinator: False."""
     env = {name: os.environ.get(f"JAX_{name}") or None for name in ("COORDINATOR_ADDRESS", "NUM_PROCESSES", "PROCESS_ID")}
     coordinator = coordinator or env["COORDINATOR_ADDRESS"]
     try:
@@ -65,7 +58,6 @@ def is_primary() -> bool:
 def barrier(name: str) -> None:
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 
@@ -78,7 +70,6 @@ def agree(check: Callable[[], Any]) -> Any:
         value, error = None, refused
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
-
         text = np.zeros(2048, np.uint8)
         if error is not None:
             raw = (str(error) or "refused").encode()[:2048]
@@ -97,18 +88,17 @@ def all_processes(flag: bool) -> bool:
     if jax.process_count() == 1:
         return bool(flag)
     from jax.experimental import multihost_utils
-
     return bool(np.all(multihost_utils.process_allgather(np.asarray(int(bool(flag)), np.int32))))
 
 
-def _is_key(x) -> bool:
+def is_key(x) -> bool:
     return jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key)
 
 
 def to_host(tree):
-    """Every leaf as numpy on every process (keys as key data); leaves spread over other
-    processes are gathered in one program, so keep this for small trees."""
-    leaves, treedef = jax.tree.flatten(jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree))
+    """Every leaf as numpy on every process (keys as key data); leaves spread over processes are
+    gathered in one program, so keep this for small trees."""
+    leaves, treedef = jax.tree.flatten(jax.tree.map(lambda x: jax.random.key_data(x) if is_key(x) else x, tree))
     spread = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array) and not x.is_fully_addressable]
     if spread:
         whole = [leaves[i].sharding.update(spec=PartitionSpec()) for i in spread]
@@ -117,15 +107,9 @@ def to_host(tree):
     return jax.tree.unflatten(treedef, [np.asarray(x) for x in jax.device_get(leaves)])
 
 
-def global_array(host, sharding) -> jax.Array:
-    """A global array from a host array every process holds whole (each places its shards)."""
-    host = np.asarray(host)
-    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
-
-
 def make_mesh(num_devices: Optional[int] = None, replicas: int = 1) -> Mesh:
-    """The devices (default all, of every process) as an (agents, data) mesh: the data axis
-    takes as many devices as divide both the device count and the replicas."""
+    """The devices (default all, of every process) as an (agents, data) mesh; the data axis takes
+    as many devices as divide both the device count and the replicas."""
     devices = jax.devices()
     if num_devices is not None:
         if not 1 <= num_devices <= len(devices):
@@ -135,12 +119,8 @@ def make_mesh(num_devices: Optional[int] = None, replicas: int = 1) -> Mesh:
     return Mesh(np.asarray(devices, dtype=object).reshape(len(devices) // data, data), (AGENTS, DATA))
 
 
-# --------------------------------------------------------------------------------------- programs
-
-
 def replica_config(cfg, replicas: int):
-    """One replica's share of `cfg`: D replicas together run `cfg`'s loop (the same chunks,
-    learning from the same global step)."""
+    """One replica's share of `cfg`: D replicas together run `cfg`'s loop (same chunks, same learning start)."""
     if replicas == 1:
         return cfg
     for name in ("num_envs", "batch_size"):
@@ -157,8 +137,8 @@ def replica_config(cfg, replicas: int):
 
 
 def _over(fn: Callable, n: int, axis_name: Optional[str] = None, in_axes=0) -> Callable:
-    """`fn` mapped over a leading axis of size n. An axis of one runs unmapped (under vmap every
-    `lax.cond` of the chunk would become a select that runs both branches)."""
+    """`fn` mapped over a leading axis of size n; one runs unmapped (under vmap every `lax.cond`
+    of the chunk would become a select that runs both branches)."""
     if n != 1:
         return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)
 
@@ -196,9 +176,8 @@ class Program(NamedTuple):
         return NamedSharding(self.mesh, PartitionSpec(AGENTS))
 
     def compile(self, like) -> dict[str, tuple[Any, float]]:
-        """The chunk and evaluation compiled for the abstract state `like`: name -> (program,
-        seconds). Side by side in threads (XLA compiles outside the GIL) where cores are free
-        for it, that is anywhere but a small CPU."""
+        """The chunk and evaluation compiled for the abstract state `like`: name -> (program, seconds);
+        side by side in threads (XLA compiles outside the GIL) anywhere but on a small CPU."""
         jobs = {"chunk": lambda: self.run_chunk.lower(like).compile(), "eval": lambda: self.evaluate.lower(like).compile()}
 
         def timed(job):
@@ -222,7 +201,7 @@ def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int 
     local = replica_config(cfg, replicas)
     axis = DATA if replicas > 1 else None
     loop = make_loop(local, env, agents.make(cfg, env.observation_size, env.action_size, axis), axis)
-    sharding = NamedSharding(mesh, PartitionSpec(AGENTS, DATA))
+    sharding, sharding_1d = NamedSharding(mesh, PartitionSpec(AGENTS, DATA)), NamedSharding(mesh, PartitionSpec(AGENTS))
 
     def init_agent(seed, hparams):
         key = jax.random.key(seed)
@@ -235,7 +214,6 @@ def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int 
     def eval_agent(state):  # replicas hold the same agent: evaluate replica 0's copy
         return loop.evaluate(jax.tree.map(lambda x: x[0], state))
 
-    sharding_1d = NamedSharding(mesh, PartitionSpec(AGENTS))
     return Program(
         loop=loop, mesh=mesh, size=size, replicas=replicas, sharding=sharding,
         init=jax.jit(_over(init_agent, size), in_shardings=(sharding_1d, sharding_1d), out_shardings=sharding),
@@ -245,11 +223,13 @@ def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int 
 
 def population_inputs(program: Program, hparams: Sequence[dict], seeds: Sequence[int]):
     """Global arrays for `Program.init` from one hparams dict and seed per agent (padded with
-    copies of agent 0 up to the program's size)."""
+    copies of agent 0 up to the program's size); every process holds them whole."""
     pad = program.size - len(seeds)
     seeds = list(seeds) + [seeds[0]] * pad
     hparams = list(hparams) + [hparams[0]] * pad
-    sharding = NamedSharding(program.mesh, PartitionSpec(AGENTS))
-    stacked = {k: np.asarray([h[k] for h in hparams], np.float32) for k in hparams[0]}
-    return (global_array(np.asarray(seeds, np.uint32), sharding),
-            {k: global_array(v, sharding) for k, v in stacked.items()})
+
+    def place(host):
+        return jax.make_array_from_callback(host.shape, program.sharding_1d, lambda index: host[index])
+
+    return place(np.asarray(seeds, np.uint32)), {k: place(np.asarray([h[k] for h in hparams], np.float32))
+                                                 for k in hparams[0]}

@@ -64,11 +64,9 @@ _HELD: dict[str, int] = {}
 
 @contextlib.contextmanager
 def locked(run_dir: str):
-    """Hold the run directory's lock (re-entrant within a process): an advisory flock on
-    RUN_DIR/.lock, which the kernel drops however the holder exits. A second process gets a
-    one-line RunLocked naming the holder's pid."""
+    """Hold the run directory's lock (re-entrant): a flock on RUN_DIR/.lock, which the kernel drops
+    however the holder exits. A second process gets a one-line RunLocked naming the holder's pid."""
     import fcntl
-
     key = os.path.realpath(run_dir)
     if key in _HELD:
         yield
@@ -126,8 +124,7 @@ def read_record(run_dir: str) -> dict:
 
 
 def read_rows(run_dir: str) -> list[dict]:
-    """metrics.jsonl's rows; a torn last line (a killed run) is skipped, any other bad line is a
-    one-line RunDirError."""
+    """metrics.jsonl's rows; a torn last line (a killed run) is skipped, another bad line refused."""
     path = os.path.join(run_dir, METRICS_FILE)
     if not os.path.exists(path):
         return []
@@ -166,12 +163,11 @@ def _nanmean(values) -> Optional[float]:
 
 
 class MetricsLog:
-    """Appends rows to metrics.jsonl (flushed per row, so a killed run keeps what it logged) and
-    to TensorBoard."""
+    """Appends rows to metrics.jsonl (flushed per row: a killed run keeps what it logged) and to
+    TensorBoard."""
 
     def __init__(self, run_dir: str, num_members: int, resume_step: Optional[int] = None):
         from tensorboardX import SummaryWriter
-
         self._file = open(os.path.join(run_dir, METRICS_FILE), "a")
         self.num_members = num_members
         # Events a dead run wrote past the resumed checkpoint are hidden, not duplicated.
@@ -181,17 +177,13 @@ class MetricsLog:
         self._file.write(json.dumps(clean(row)) + "\n")
         self._file.flush()
         for name, value in row.items():
-            if name == "env_steps" or name == "eval_returns":
-                continue
-            if name in COUNTERS:
+            if name in COUNTERS and name != "env_steps":
                 self._tb.add_scalar(f"time/{name}", value, row["env_steps"])
+            if name in COUNTERS or name == "eval_returns":
                 continue
             tag = f"eval/{name.removeprefix('eval_')}" if name.startswith("eval_") else f"train/{name}"
-            groups = [("", value)]
-            if self.num_members > 1:
-                groups += [(f"member_{m}/", part) for m, part in enumerate(np.array_split(np.asarray(value, float),
-                                                                                      self.num_members))]
-            for prefix, part in groups:
+            members = np.array_split(np.asarray(value, float), self.num_members) if self.num_members > 1 else []
+            for prefix, part in [("", value)] + [(f"member_{m}/", split) for m, split in enumerate(members)]:
                 mean = _nanmean(part)
                 if mean is not None:
                     self._tb.add_scalar(prefix + tag, mean, row["env_steps"])
@@ -208,15 +200,14 @@ def _tty(stream) -> bool:
 
 @contextlib.contextmanager
 def compiling(what: str, show: bool = True, stream=None):
-    """A spinner on a terminal while the programs compile; elsewhere (logs, nohup, CI) a line
-    when it starts and one with its seconds when it ends."""
+    """A spinner on a terminal while the programs compile; elsewhere (logs, CI) a line when it
+    starts and one with its seconds when it ends."""
     stream = stream or sys.stderr
     start = time.perf_counter()
     if not show:
         yield
     elif _tty(stream):
         from rich.console import Console
-
         with Console(file=stream).status(what):
             yield
     else:
@@ -230,13 +221,10 @@ class Progress:
     lines at every evaluation elsewhere."""
 
     def __init__(self, total: int, start: int, label: str, show: bool = True, stream=None):
-        self.stream, self.total, self.label = stream or sys.stderr, total, label
-        self._bar = None
-        self.show = show
+        self.stream, self.total, self.label, self.show, self._bar = stream or sys.stderr, total, label, show, None
         if show and _tty(self.stream):
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress as Bar, TextColumn, TimeRemainingColumn
-
             self._bar = Bar(TextColumn("[bold]{task.description}"), BarColumn(bar_width=12), MofNCompleteColumn(),
                             TextColumn("env steps · {task.fields[sps]}/s · eval {task.fields[eval]} · ETA"),
                             TimeRemainingColumn(compact=True), console=Console(file=self.stream))
