@@ -51,19 +51,23 @@ from benchmarks.profile_summary import profile_of  # noqa: E402
 from jaxsac.config import ConfigError  # noqa: E402
 
 
+# Brax's SAC pmaps over this axis name; under current JAX a pmap's outputs are NamedShardings on
+# Mesh(devices, (BRAX_PMAP_AXIS,)).
+BRAX_PMAP_AXIS = "i"
+
+
 def install_brax_shim() -> None:
-    """Brax 0.14.2's SAC calls `jax.device_put_replicated`, which current JAX removed."""
+    """Brax 0.14.2's SAC calls `jax.device_put_replicated`, which current JAX removed. The shim
+    replicates onto the mesh that Brax's pmap outputs live on: on any other mesh the policy
+    parameters and evaluation state switch meshes between evaluations and Brax's evaluator
+    compiles again (4 compiles in 11 evaluations on another axis name, 2 on this one)."""
     if hasattr(jax, "device_put_replicated"):
         return
 
     def device_put_replicated(x, devices):
-        n = len(devices)
-        sharding = jax.sharding.PositionalSharding(devices) if hasattr(jax.sharding, "PositionalSharding") else None
-        stacked = jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * n), x)
-        if sharding is None:
-            mesh = jax.sharding.Mesh(np.asarray(devices), ("d",))
-            sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
-        return jax.device_put(stacked, sharding)
+        mesh = jax.sharding.Mesh(np.asarray(devices), (BRAX_PMAP_AXIS,))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(BRAX_PMAP_AXIS))
+        return jax.device_put(jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x), sharding)
 
     jax.device_put_replicated = device_put_replicated
 

@@ -42,6 +42,15 @@ cut part-way, as a row marked `partial`). The stages:
 - fast_a: the fast recipe's candidates (FAST_CANDIDATES), each 3 agents vmapped, 1M steps,
   evaluated as in ttr_a; `benchmarks/ttr.py` with the ttr files picks the fastest to R.
   Estimated on an H100 from the floors and update rates: 150-210 s each, about 560 s in all.
+- pg_jax_floor: MuJoCo Playground's CheetahRun on MJX-JAX (bench_playground.py), the env alone: raw
+  at 128, 1,024, 4,096 envs, Brax's training wrapper and jaxsac's env at 128 (2 processes; ~6 min).
+- pg_jax_a: CheetahRun, MJX-JAX, `playground-dmc` config, 1M steps, evaluated every 100k on 128
+  episodes: jaxsac's 3 vmapped seeds, then Brax's SAC seed 0, in one process (~5-7.5 min).
+- pg_jax_b: the same, Brax's SAC seeds 1 and 2 (~5-7 min).
+- pg_warp_floor: the floor on MuJoCo Warp (CUDA GPU only); first, as it fills Warp's kernel cache.
+- pg_warp_a: pg_jax_a on Warp (~ as MJX-JAX, less XLA compile, plus any cold Warp kernel compile).
+- pg_warp_b: pg_jax_b on Warp. (Estimates: H100, not measured; compile as on the 2-core CPU, about
+  1.5 min per Brax run, and 2-4 ms per step of 128 envs; run with --timeout 540.)
 """
 
 from __future__ import annotations
@@ -132,6 +141,32 @@ def stages() -> dict[str, list[Run]]:
                       ["--impl", "brax", "--brax-seeds", "2", "1", "--brax-evals", "1", "11", *TTR])],
         "fast_a": [Run(f"ttr_halfcheetah_fast_{name}", "bench_train",
                        ["--impl", "jaxsac", "--num-seeds", "3", *argv, *TTR]) for name, argv in FAST_CANDIDATES],
+        "pg_jax_floor": [
+            Run("pg_floor_cheetahrun_jax", "bench_playground",
+                ["--arm", "floor", "--env", "CheetahRun", "--physics", "jax", "--num-envs", "128", "1024", "4096",
+                 "--floor-steps", "200", "--floor-variants", "raw"]),
+            Run("pg_floor_wrapped_cheetahrun_jax", "bench_playground",
+                ["--arm", "floor", "--env", "CheetahRun", "--physics", "jax", "--num-envs", "128",
+                 "--floor-steps", "200", "--floor-variants", "brax_wrapped", "jaxsac_env"])],
+        "pg_jax_a": [Run("pg_cheetahrun_jax_a", "bench_playground",
+                         ["--arm", "jaxsac", "brax", "--env", "CheetahRun", "--physics", "jax", "--num-seeds", "3",
+                          "--brax-seeds", "0", "--total-steps", "1000000", *TTR])],
+        "pg_jax_b": [Run("pg_cheetahrun_jax_b", "bench_playground",
+                         ["--arm", "brax", "--env", "CheetahRun", "--physics", "jax", "--brax-seeds", "1", "2",
+                          "--total-steps", "1000000", *TTR])],
+        "pg_warp_floor": [
+            Run("pg_floor_cheetahrun_warp", "bench_playground",
+                ["--arm", "floor", "--env", "CheetahRun", "--physics", "warp", "--num-envs", "128", "1024", "4096",
+                 "--floor-steps", "200", "--floor-variants", "raw"]),
+            Run("pg_floor_wrapped_cheetahrun_warp", "bench_playground",
+                ["--arm", "floor", "--env", "CheetahRun", "--physics", "warp", "--num-envs", "128",
+                 "--floor-steps", "200", "--floor-variants", "brax_wrapped", "jaxsac_env"])],
+        "pg_warp_a": [Run("pg_cheetahrun_warp_a", "bench_playground",
+                          ["--arm", "jaxsac", "brax", "--env", "CheetahRun", "--physics", "warp", "--num-seeds", "3",
+                           "--brax-seeds", "0", "--total-steps", "1000000", *TTR])],
+        "pg_warp_b": [Run("pg_cheetahrun_warp_b", "bench_playground",
+                          ["--arm", "brax", "--env", "CheetahRun", "--physics", "warp", "--brax-seeds", "1", "2",
+                           "--total-steps", "1000000", *TTR])],
     }
 
 

@@ -8,7 +8,7 @@ import re
 import jax
 import pytest
 
-from benchmarks import bench_train, bench_update, plot_results, profile_summary, ttr
+from benchmarks import bench_playground, bench_train, bench_update, plot_results, profile_summary, ttr
 from jaxsac.config import ConfigError
 
 
@@ -235,7 +235,8 @@ def test_bench_update_refuses_bad_sizes(argv, capsys):
 def test_suite_stages_are_valid_benchmark_commands(capsys):
     from benchmarks import suite
 
-    parsers = {"bench_train": bench_train.parser(), "bench_update": bench_update.parser()}
+    parsers = {"bench_train": bench_train.parser(), "bench_update": bench_update.parser(),
+               "bench_playground": bench_playground.parser()}
     runs = [run for runs in suite.stages().values() for run in runs]
     for run in runs:
         args = parsers[run.script].parse_args(suite.command(run, "h100")[2:])

@@ -1,0 +1,510 @@
+"""MuJoCo Playground, jaxsac against Brax's SAC in one process, on MJX-JAX and on MuJoCo Warp.
+
+The env is a Playground DM Control Suite env (default CheetahRun) with Playground's physics
+`impl` ("jax": MJX-JAX; "warp": MuJoCo Warp, which needs warp-lang and a CUDA GPU). Three arms:
+
+- brax: Brax's SAC driven as Playground's notebook (learning/notebooks/dm_control_suite.ipynb)
+  drives it: `sac.train(**brax_sac_config(env), network_factory=partial(make_sac_networks,
+  **config.network_factory), environment=registry.load(env, config_overrides={"impl": impl}),
+  wrap_env_fn=wrapper.wrap_for_brax_training)`. Overridden: num_timesteps (the run's total),
+  num_evals (an evaluation at step 0 and every `--eval-every` env steps: total / eval-every + 1),
+  seed, num_eval_envs (`--eval-episodes`, 128 as Brax's default). Dropped: the config's
+  keys that Brax's `sac.train` does not take (playground 0.2.0's `num_resets_per_eval`, a PPO
+  setting; the notebook's `**dict(sac_params)` raises a TypeError with brax 0.14.2). Brax's
+  seeds run one after another, one `sac.train` call each, in the same process, after jaxsac's
+  run. `jax.device_put_replicated`, which Brax calls and current JAX lacks, is shimmed onto
+  the mesh of Brax's own pmap (else its evaluator recompiles every evaluation or so). Both
+  sides evaluate deterministically (the mean action), so their returns measure the same thing;
+  Playground's own runs evaluate Brax's stochastic policy (`--brax-stochastic-eval`).
+- jaxsac: the `playground-dmc` preset (the same file's values) on the same env and impl, with
+  `--num-seeds` agents vmapped in one program, evaluated on `--eval-episodes` deterministic
+  episodes at the first chunk end past every multiple of `--eval-every` and after the last.
+- floor: the env alone, a jitted rollout of `--floor-steps` steps of every env (random actions
+  in [-1, 1], `lax.scan` over `vmap(step)`) at each `--num-envs`: Playground's raw env
+  (`raw`), the same under Brax's training wrapper as Brax's SAC steps it (`brax_wrapped`:
+  episode limit and autoreset) and jaxsac's env (`jaxsac_env`).
+
+    python benchmarks/bench_playground.py --arm floor jaxsac brax --physics jax --out r.json
+    python benchmarks/bench_playground.py --arm floor --physics jax warp --num-envs 128 1024 4096
+    python benchmarks/bench_playground.py --summarize benchmarks/results/pg_*_h100.json
+
+Every training row has: `setup_s` (building the env and the program or, for Brax, loading the
+env), `compile_s` (jaxsac: the ahead-of-time compile of its programs; Brax: its first epoch
+minus the median later one), `compile_measured_s` (JAX's own trace, lower and compile events
+inside the run, `CompileClock`), `total_s` (wall-clock, compile and evaluation included),
+`eval_s` (every evaluation's seconds; Brax's hold its evaluator's compiles, jaxsac's
+evaluation program is compiled before the run, beside its chunk, in compile_s),
+`train_wall_s` (total_s minus eval_s: the run as if it had not evaluated), `env_steps_per_s`
+(env steps of all its agents over train_wall_s, compile included),
+`train_env_steps_per_s_per_agent` (the steady rate: jaxsac's chunks past warm-up, Brax's
+epochs with JAX's compile inside them taken out), `eval_curve` (per evaluation: env steps,
+return, `wall_s` since the run started, `eval_s`, `train_wall_s`), `eval_return_mean` (the
+final evaluation's return; jaxsac: the mean over its seeds, each in `eval_returns`) and `card`.
+The file is rewritten after every row, every jaxsac chunk and every Brax evaluation, so a
+process stopped by a time limit keeps what it finished (an unfinished run as a `partial` row).
+
+`--summarize FILES` prints the headline numbers of result files (of one card) as JSON, under
+keys starting `playground_` (for benchmarks/results/summary.json): per env and impl, the mean
+final eval return of each side, their wall-clock and train wall-clock (mean per Brax seed),
+env steps/s, `speedup_vs_brax` (Brax's mean train_wall_s times jaxsac's seed count over
+jaxsac's train_wall_s: the time to train as many seeds, compile included, evaluation not) and
+the floor's raw env steps/s at each num_envs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import inspect
+import json
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
+
+from benchmarks.bench_train import (  # noqa: E402
+    CompileClock, brax_timeline, buffer_ideal_bytes, divergence, install_brax_shim, training_rate,
+)
+from benchmarks.common import card_name, environment, markdown_table, write_json  # noqa: E402
+from jaxsac.config import ConfigError  # noqa: E402
+from jaxsac.envs import playground  # noqa: E402
+
+PRESET = "playground-dmc"
+FLOOR_VARIANTS = ("raw", "brax_wrapped", "jaxsac_env")
+
+
+# --- checks -----------------------------------------------------------------------------------
+
+
+def check_physics(args) -> None:
+    """Refuse, in one line and before anything runs, an env or impl that cannot run here."""
+    if args.env not in playground.DMC_ENVS:
+        reason = playground.refusal(args.env) if playground.is_playground(args.env) else None
+        raise ConfigError(reason or f"--env must be a Playground DM Control Suite env ({', '.join(playground.DMC_ENVS)}), "
+                          f"got {args.env!r}")
+    if not playground.installed():
+        raise ConfigError(f"MuJoCo Playground is not installed; {playground.INSTALL_HINT}")
+    for impl in args.physics:
+        try:
+            playground.resolve_impl(impl)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        if impl == "warp" and not playground.cuda_gpu() and not args.allow_warp_on_cpu:
+            raise ConfigError(f"--physics warp needs a CUDA GPU (MuJoCo Warp); JAX here has only "
+                              f"{jax.devices()[0].platform} (--allow-warp-on-cpu runs Warp's CPU kernels, for tests)")
+    for name in ("total_steps", "eval_every", "eval_episodes", "floor_steps", "floor_repeats", "chunk_steps"):
+        if getattr(args, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if min(args.num_envs) < 1 or min(args.num_seeds) < 1:
+        raise ConfigError("--num-envs and --num-seeds must be at least 1")
+
+
+def load_env(name: str, impl: str):
+    """Playground's env as the notebook loads it, with its physics set to `impl`."""
+    registry = playground.registry()
+    if impl == "warp":
+        playground._init_warp()  # Warp's own banner and kernel-load lines swallowed, as jaxsac's env does
+    try:
+        with playground.quiet():
+            return registry.load(name, config_overrides={"impl": impl})
+    except (ValueError, KeyError, RuntimeError) as e:
+        raise ConfigError(f"Playground could not load {name!r} with impl {impl!r}: {' '.join(str(e).split())}") from None
+
+
+def env_info(env) -> dict:
+    config = getattr(env, "_config", None)
+    keys = ("ctrl_dt", "sim_dt", "episode_length", "action_repeat", "naconmax", "njmax")
+    return {k: config.get(k) for k in keys if config is not None and k in config}
+
+
+# --- Brax ----------------------------------------------------------------------------------------
+
+def brax_sac_config(env_name: str) -> dict:
+    """Playground's `brax_sac_config(env_name)` as a plain dict (network_factory a dict too)."""
+    with playground.quiet():
+        from mujoco_playground.config import dm_control_suite_params
+
+        config = dm_control_suite_params.brax_sac_config(env_name)
+    values = dict(config)
+    if "network_factory" in values:
+        values["network_factory"] = dict(config.network_factory)
+    return values
+
+
+def brax_num_evals(args) -> int:
+    """An evaluation at step 0 and one after each of total / eval-every epochs."""
+    return max(1, args.total_steps // args.eval_every) + 1
+
+
+def brax_call(args, seed: int) -> tuple[dict, dict, dict]:
+    """(sac.train's keyword values, the network factory's, {dropped key: value}): Playground's
+    config with this run's overrides, less what `sac.train` does not take."""
+    from brax.training.agents.sac import train as brax_sac
+
+    values = brax_sac_config(args.env)
+    network = values.pop("network_factory", {}) or {}
+    values.update(num_timesteps=args.total_steps, num_evals=brax_num_evals(args), seed=seed,
+                  num_eval_envs=args.eval_episodes)
+    values["deterministic_eval"] = not args.brax_stochastic_eval
+    # The toy-run overrides (CPU proofs); None keeps Playground's values.
+    for key, given in (("num_envs", args.train_envs), ("min_replay_size", args.learning_starts),
+                       ("batch_size", args.batch_size), ("episode_length", args.episode_length)):
+        if given is not None:
+            values[key] = given
+    if args.hidden:
+        network["hidden_layer_sizes"] = tuple(args.hidden)
+    accepted = inspect.signature(brax_sac.train).parameters
+    dropped = {k: values.pop(k) for k in list(values) if k not in accepted}
+    return values, network, dropped
+
+
+def run_brax(args, impl: str, seed: int, on_eval=None) -> dict:
+    """One Brax SAC run; `on_eval(row)` gets the row so far after each evaluation (`partial`)."""
+    install_brax_shim()
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as brax_sac
+    from mujoco_playground import wrapper
+
+    kwargs, network, dropped = brax_call(args, seed)
+    num_evals = kwargs["num_evals"]
+    prefill_steps = -(-kwargs.get("min_replay_size", 0) // kwargs["num_envs"]) * kwargs["num_envs"]
+    stamps = []  # (perf_counter, env steps, scalar metrics) at each progress call (after each evaluation)
+    head = {"arm": "brax", "impl": impl, "env": args.env, "seeds": 1, "seed": seed, "card": card_name(),
+            "num_envs": kwargs["num_envs"], "num_evals": num_evals, "brax_kwargs": kwargs,
+            "network_factory": network, "dropped_config_keys": dropped,
+            "deterministic_eval": bool(kwargs.get("deterministic_eval", False))}
+    with CompileClock() as clock:
+        t0 = time.perf_counter()
+        env = load_env(args.env, impl)
+        setup_s = time.perf_counter() - t0
+
+        def progress(step, metrics):
+            stamps.append((time.perf_counter(), int(step), {k: float(v) for k, v in metrics.items() if np.ndim(v) == 0}))
+            print("brax eval", step, round(stamps[-1][2].get("eval/episode_reward", float("nan")), 1),
+                  f"{stamps[-1][0] - t0:.1f}s", flush=True)
+            if on_eval is not None:
+                on_eval({**head, "partial": True, "setup_s": setup_s, **brax_timeline(stamps, t0, clock, prefill_steps)})
+
+        _, _, metrics = brax_sac.train(
+            environment=env, wrap_env_fn=wrapper.wrap_for_brax_training,
+            network_factory=functools.partial(sac_networks.make_sac_networks, **network),
+            progress_fn=progress, **kwargs)
+        total_s = time.perf_counter() - t0
+    walltimes = [m["training/walltime"] for _, _, m in stamps if "training/walltime" in m]
+    epochs = np.diff([0.0] + walltimes).tolist() if walltimes else []
+    compile_est = (epochs[0] - statistics.median(epochs[1:])) if len(epochs) > 1 else None
+    timeline = brax_timeline(stamps, t0, clock, prefill_steps)
+    env_steps = stamps[-1][1] if stamps else None
+    train_wall_s = total_s - timeline["eval_s"]
+    return {
+        **head, "env_info": env_info(env), "env_steps": env_steps, "setup_s": setup_s, "total_s": total_s,
+        "compile_s": compile_est, "compile_measured_s": clock.within(t0, t0 + total_s),
+        "train_wall_s": train_wall_s,
+        "env_steps_per_s": env_steps / train_wall_s if env_steps else None,
+        # JAX's compile inside Brax's evaluations (in its eval_s; see install_brax_shim in bench_train).
+        "eval_compile_measured_s": sum(point["eval_compile_s"] for point in timeline["eval_curve"]),
+        "epoch_training_s": epochs,
+        "outside_training_s": total_s - sum(epochs) if epochs else None,
+        "brax_sps_last_epoch": float(metrics.get("training/sps", np.nan)),
+        "eval_return_mean": float(metrics["eval/episode_reward"]),
+        "eval_return_std": float(metrics.get("eval/episode_reward_std", np.nan)),
+        **timeline,
+    }
+
+
+# --- jaxsac --------------------------------------------------------------------------------------
+
+
+def jaxsac_config(args, impl: str, seeds: int):
+    """The `playground-dmc` preset on this env and impl, with the run's length and evaluation."""
+    from jaxsac import presets
+    from jaxsac.config import TrainConfig
+
+    values = presets.resolve(PRESET, args.env)
+    values.update(impl=impl, num_seeds=seeds, seed=args.seed, total_steps=args.total_steps,
+                  log_every=args.chunk_steps, eval_every=args.eval_every, eval_episodes=args.eval_episodes)
+    given = dict(num_envs=args.train_envs, learning_starts=args.learning_starts, batch_size=args.batch_size,
+                 episode_length=args.episode_length, hidden_sizes=tuple(args.hidden) if args.hidden else None)
+    values.update({k: v for k, v in given.items() if v is not None})
+    return TrainConfig(**values)
+
+
+def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
+    """One jaxsac run of `seeds` vmapped agents (as bench_train's, on the Playground env)."""
+    from jaxsac.run import driver
+    from jaxsac.run.population import population_inputs
+
+    cfg = jaxsac_config(args, impl, seeds)
+    with CompileClock() as clock:
+        t0 = time.perf_counter()
+        try:
+            program, _, hparams, seed_list = driver.build(cfg)
+        except ValueError as e:
+            raise ConfigError(" ".join(str(e).split())) from None
+        setup_s = time.perf_counter() - t0
+        compiled = program.compile(program.abstract_state(hparams[0]))
+        run_chunk, evaluate = compiled["chunk"][0], compiled["eval"][0]
+        inputs = population_inputs(program, hparams, seed_list)
+        t = time.perf_counter()
+        init = jax.jit(program.init).lower(*inputs).compile()
+        compiled["init"] = (init, time.perf_counter() - t)
+        program_compile_s = {name: seconds for name, (_, seconds) in compiled.items()}
+        compile_s = time.perf_counter() - t0 - setup_s
+        state = init(*inputs)
+        jax.block_until_ready(state)
+        trainer = program.loop
+        head = {"arm": "jaxsac", "impl": impl, "env": args.env, "seeds": seeds, "card": card_name(),
+                "num_envs": cfg.num_envs, "preset": PRESET, "setup_s": setup_s, "compile_s": compile_s,
+                "program_compile_s": program_compile_s, "eval_every": cfg.eval_every,
+                "eval_episodes": cfg.eval_episodes, "deterministic_eval": True}
+        chunk_times, curve, eval_curve = [], [], []
+        evaluated_s, last_bucket, metrics = 0.0, 0, {}
+        for i in range(trainer.num_chunks):
+            t = time.perf_counter()
+            state, metrics = run_chunk(state)
+            jax.block_until_ready(metrics)
+            chunk_times.append(time.perf_counter() - t)
+            metrics = {k: np.asarray(v)[:seeds, 0] for k, v in jax.device_get(metrics).items()}
+            curve.append({k: np.asarray(metrics[k]).tolist() for k in
+                          ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy", "invalid_steps")
+                          if k in metrics})
+            done = int(np.asarray(metrics["env_steps"]).reshape(-1)[0])
+            print("jaxsac chunk", i + 1, "/", trainer.num_chunks, done, f"{chunk_times[-1]:.2f}s", flush=True)
+            if done // cfg.eval_every > last_bucket or i == trainer.num_chunks - 1:
+                last_bucket = done // cfg.eval_every
+                t = time.perf_counter()
+                ev = jax.device_get(evaluate(state))
+                now = time.perf_counter()
+                evaluated_s += now - t
+                returns = np.asarray(ev["eval_return_mean"], np.float64)[:seeds].tolist()
+                eval_curve.append({"env_steps": done, "eval_returns": returns, "eval_return": float(np.mean(returns)),
+                                   "wall_s": now - t0, "eval_s": now - t, "train_wall_s": now - t0 - evaluated_s})
+                print("jaxsac eval", done, np.round(returns, 1).tolist(), f"{now - t0:.1f}s", flush=True)
+            if on_chunk is not None:
+                on_chunk({**head, "partial": True, "chunks_done": i + 1, "chunks": trainer.num_chunks,
+                          "chunk_times_s": chunk_times, "curve": curve, "eval_curve": eval_curve,
+                          **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds)})
+        total_s = time.perf_counter() - t0
+    returns = eval_curve[-1]["eval_returns"]
+    train_wall_s = total_s - evaluated_s
+    buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
+    return {
+        **head, "env_info": env_info(trainer.env.raw.env), "env_steps": trainer.total_steps,
+        "total_s": total_s, "compile_measured_s": clock.within(t0, t0 + total_s),
+        "train_s": sum(chunk_times), "eval_s": evaluated_s, "evals": len(eval_curve), "train_wall_s": train_wall_s,
+        "env_steps_per_s": trainer.total_steps * seeds / train_wall_s,
+        **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds),
+        "eval_return_mean": float(np.mean(returns)), "eval_returns": returns, "eval_curve": eval_curve,
+        "chunk_times_s": chunk_times, "curve": curve, **divergence(curve, cfg.learning_starts),
+        "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
+        "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": buffer_ideal_bytes(state),
+        "config": {k: getattr(cfg, k) for k in ("num_envs", "batch_size", "updates_per_iteration", "policy_lr",
+                                                "q_lr", "alpha_lr", "gamma", "tau", "hidden_sizes", "q_layer_norm",
+                                                "normalize_obs", "buffer_size", "learning_starts", "log_every",
+                                                "target_entropy_per_action", "log_std_param", "log_std_min")},
+    }
+
+
+# --- floor ---------------------------------------------------------------------------------------
+
+
+def run_floor(args, impl: str, num_envs: int) -> dict:
+    """Env steps/s of the env alone at num_envs, for each of `args.floor_variants`."""
+    from mujoco_playground import wrapper
+
+    from jaxsac import envs
+
+    t0 = time.perf_counter()
+    raw = load_env(args.env, impl)
+    setup_s = time.perf_counter() - t0
+    episode_length = args.episode_length or int(env_info(raw).get("episode_length", 1000))
+    steps = args.floor_steps
+    key = jax.random.key(0)
+    keys = jax.random.split(key, num_envs)
+    raw_keys = jax.random.key_data(keys)
+    actions = jax.random.uniform(key, (steps, num_envs, raw.action_size), minval=-1, maxval=1)
+
+    def scan(step):
+        return lambda states, actions: jax.lax.scan(lambda s, a: (step(s, a), None), states, actions)[0]
+
+    def variant(name):
+        if name == "raw":
+            return scan(jax.vmap(raw.step)), jax.jit(jax.vmap(raw.reset))(raw_keys)
+        if name == "brax_wrapped":
+            wrapped = wrapper.wrap_for_brax_training(raw, episode_length=episode_length, action_repeat=1)
+            return scan(wrapped.step), jax.jit(wrapped.reset)(raw_keys)
+        ours = envs.make(args.env, impl=impl, episode_length=episode_length)
+        return scan(lambda s, a: ours.step_batch(s, a)[0]), jax.jit(jax.vmap(ours.reset))(keys)
+
+    row = {"arm": "floor", "impl": impl, "env": args.env, "num_envs": num_envs, "card": card_name(),
+           "floor_steps": steps, "setup_s": setup_s, "env_info": env_info(raw)}
+    for name in args.floor_variants:
+        with CompileClock() as clock, playground.quiet():
+            t = time.perf_counter()
+            fn, states = variant(name)
+            jax.block_until_ready(states)
+            reset_s = time.perf_counter() - t  # building the variant and its jitted reset, compile included
+            f = jax.jit(fn)
+            t = time.perf_counter()
+            jax.block_until_ready(f(states, actions))
+            first = time.perf_counter() - t
+            times = []
+            for _ in range(args.floor_repeats):
+                t = time.perf_counter()
+                jax.block_until_ready(f(states, actions))
+                times.append(time.perf_counter() - t)
+        median = statistics.median(times)
+        sps = steps * num_envs / median
+        row[name] = {"env_steps_per_s": sps, "ms_per_step": 1e3 * median / steps, "reset_s": reset_s, "first_call_s": first,
+                     "compile_s": first - median, "compile_measured_s": clock.within(), "times_s": times,
+                     "seconds_for_total_steps": args.total_steps / sps}
+        print("floor", impl, num_envs, name, f"{sps:,.0f} env steps/s", f"compile {first - median:.1f}s", flush=True)
+    return row
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+
+def run_all(args, on_row=None) -> list[dict]:
+    """For each impl: the floor at every num_envs, jaxsac at every seed count, Brax's seeds.
+    `on_row(rows)` after every finished row, and with a partial row last after every jaxsac
+    chunk and Brax evaluation."""
+    rows = []
+    done = on_row or (lambda rows: None)
+    partial = lambda part: done([*rows, part])  # noqa: E731
+    for impl in args.physics:
+        if "floor" in args.arm:
+            for num_envs in args.num_envs:
+                rows.append(run_floor(args, impl, num_envs))
+                done(rows)
+        if "jaxsac" in args.arm:
+            for seeds in args.num_seeds:
+                rows.append(run_jaxsac(args, impl, seeds, on_chunk=partial))
+                print(brief(rows[-1]), flush=True)
+                done(rows)
+        if "brax" in args.arm:
+            for seed in args.brax_seeds:
+                rows.append(run_brax(args, impl, seed, on_eval=partial))
+                print(brief(rows[-1]), flush=True)
+                done(rows)
+    return rows
+
+
+def brief(row: dict) -> dict:
+    keys = ("arm", "impl", "seeds", "seed", "env_steps", "setup_s", "compile_s", "compile_measured_s", "total_s",
+            "eval_s", "train_wall_s", "env_steps_per_s", "train_env_steps_per_s_per_agent", "eval_return_mean")
+    return {k: row[k] for k in keys if k in row}
+
+
+# --- headline numbers ----------------------------------------------------------------------------
+
+
+def summarize(paths: list[str]) -> dict:
+    """The `playground_` headline numbers of these result files (finished rows only)."""
+    rows, cards = [], set()
+    for path in paths:
+        with open(path) as f:
+            payload = json.load(f)
+        if payload.get("benchmark") != "playground":
+            raise ConfigError(f"{path} is not a bench_playground result")
+        cards.add(payload["environment"]["card"])
+        rows += [r for r in payload["rows"] if not r.get("partial")]
+    if len(cards) > 1:
+        raise ConfigError(f"the files come from different cards: {', '.join(sorted(cards))}")
+    out = {"playground_card": cards.pop() if cards else None}
+    for env, impl in sorted({(r["env"], r["impl"]) for r in rows}):
+        p = f"playground_{env.lower()}_{impl}_"
+        mine = [r for r in rows if r["env"] == env and r["impl"] == impl]
+        for floor in (r for r in mine if r["arm"] == "floor" and "raw" in r):
+            out[f"{p}floor_{floor['num_envs']}envs_env_steps_per_s"] = round(floor["raw"]["env_steps_per_s"], 1)
+        jax_rows = [r for r in mine if r["arm"] == "jaxsac"]
+        brax_rows = [r for r in mine if r["arm"] == "brax"]
+        if jax_rows:
+            js = max(jax_rows, key=lambda r: r["seeds"])
+            out.update({f"{p}jaxsac_seeds": js["seeds"], f"{p}jaxsac_final_return": round(js["eval_return_mean"], 1),
+                        f"{p}jaxsac_wall_s": round(js["total_s"], 1),
+                        f"{p}jaxsac_train_wall_s": round(js["train_wall_s"], 1),
+                        f"{p}jaxsac_compile_s": round(js["compile_s"], 1),
+                        f"{p}jaxsac_env_steps_per_s": round(js["env_steps_per_s"], 1)})
+        if brax_rows:
+            def mean(key):
+                return float(np.mean([r[key] for r in brax_rows]))
+
+            out.update({f"{p}brax_seeds": len(brax_rows), f"{p}brax_final_return": round(mean("eval_return_mean"), 1),
+                        f"{p}brax_wall_s": round(mean("total_s"), 1),
+                        f"{p}brax_train_wall_s": round(mean("train_wall_s"), 1),
+                        f"{p}brax_compile_measured_s": round(mean("compile_measured_s"), 1),
+                        f"{p}brax_env_steps_per_s": round(mean("env_steps_per_s"), 1)})
+            if jax_rows:
+                out[f"{p}speedup_vs_brax"] = round(mean("train_wall_s") * js["seeds"] / js["train_wall_s"], 3)
+    return out
+
+
+def parser(add_help: bool = True) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], add_help=add_help)
+    p.add_argument("--arm", nargs="+", default=["jaxsac", "brax"], choices=["floor", "jaxsac", "brax"])
+    p.add_argument("--physics", nargs="+", default=["jax"], choices=list(playground.IMPLS),
+                   help="Playground's impl: jax (MJX-JAX) or warp (MuJoCo Warp, CUDA GPU only); each in turn")
+    p.add_argument("--env", default="CheetahRun", help="a Playground DM Control Suite env")
+    p.add_argument("--total-steps", type=int, default=1_000_000, help="env steps per run (per agent)")
+    p.add_argument("--num-envs", type=int, nargs="+", default=[128, 1024, 4096], help="floor: envs per rollout")
+    p.add_argument("--floor-steps", type=int, default=200, help="floor: env steps per timed rollout")
+    p.add_argument("--floor-repeats", type=int, default=3, help="floor: timed rollouts after the first")
+    p.add_argument("--floor-variants", nargs="+", default=list(FLOOR_VARIANTS), choices=FLOOR_VARIANTS)
+    p.add_argument("--num-seeds", type=int, nargs="+", default=[3], help="jaxsac: agents vmapped in one run")
+    p.add_argument("--brax-seeds", type=int, nargs="+", default=[0, 1, 2], help="Brax: one run each, in turn")
+    p.add_argument("--seed", type=int, default=0, help="jaxsac: its first seed")
+    p.add_argument("--eval-every", type=int, default=100_000, help="env steps between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=128, help="episodes per evaluation (Brax: num_eval_envs)")
+    p.add_argument("--chunk-steps", type=int, default=20_480,
+                   help="jaxsac: env steps per compiled chunk (160 iterations of 128 envs; evaluations fall on "
+                   "chunk ends, 102,400 steps apart at the default --eval-every)")
+    p.add_argument("--brax-stochastic-eval", action="store_true",
+                   help="Brax: evaluate the stochastic policy, as Playground's own runs do (default: the mean action, "
+                   "as jaxsac)")
+    # Toy-run overrides for CPU proofs; left out, both arms take Playground's values.
+    p.add_argument("--train-envs", type=int, default=None, help="training envs per agent (Playground: 128)")
+    p.add_argument("--learning-starts", type=int, default=None, help="min replay size (Playground: 8192)")
+    p.add_argument("--batch-size", type=int, default=None, help="Playground: 512")
+    p.add_argument("--episode-length", type=int, default=None, help="Playground: the env's (1000)")
+    p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths (Playground: 256 256)")
+    p.add_argument("--allow-warp-on-cpu", action="store_true", help="let --physics warp run without a CUDA GPU")
+    p.add_argument("--summarize", nargs="+", default=None, metavar="FILE",
+                   help="print the playground_ headline numbers of these result files and exit")
+    p.add_argument("--out", default=None)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        if args.summarize:
+            print(json.dumps(summarize(args.summarize), indent=2))
+            return 0
+        check_physics(args)
+        info = environment()
+
+        def save(rows: list[dict], complete: bool) -> str:
+            table = markdown_table([r for r in rows if r["arm"] != "floor"],
+                                   ["arm", "impl", "seeds", "seed", "env_steps", "setup_s", "compile_s",
+                                    "compile_measured_s", "total_s", "eval_s", "train_wall_s", "env_steps_per_s",
+                                    "train_env_steps_per_s_per_agent", "eval_return_mean"])
+            write_json(args.out, {"benchmark": "playground", "environment": info, "args": vars(args),
+                                  "complete": complete, "rows": rows, "table": table})
+            return table
+
+        rows = run_all(args, on_row=lambda rows: save(rows, complete=False))
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(save(rows, complete=True))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
