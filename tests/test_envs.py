@@ -16,7 +16,7 @@ from scipy import stats
 import jaxsac.envs as envs
 from jaxsac.envs import brax_env
 from jaxsac.envs.base import EnvState, RawEnv
-from jaxsac.envs.wrappers import AutoResetEnv
+from jaxsac.envs.base import AutoResetEnv
 
 # brax announces it is unmaintained and uses MuJoCo fields MJX has deprecated: noise here.
 pytestmark = [

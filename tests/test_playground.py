@@ -28,7 +28,7 @@ from jaxsac import envs, presets  # noqa: E402
 from jaxsac.cli import main  # noqa: E402
 from jaxsac.config import TrainConfig  # noqa: E402
 from jaxsac.envs import playground  # noqa: E402
-from jaxsac.envs.wrappers import AutoResetEnv  # noqa: E402
+from jaxsac.envs.base import AutoResetEnv  # noqa: E402
 from jaxsac.networks import QEnsemble  # noqa: E402
 
 ENV = "CartpoleBalance"

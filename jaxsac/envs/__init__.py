@@ -5,11 +5,10 @@ Playground's DM Control Suite envs on MJX-JAX or MuJoCo Warp. `make(name)` retur
 from __future__ import annotations
 
 from jaxsac.envs import brax_env, pendulum, playground
-from jaxsac.envs.base import EnvState, RawEnv, StepResult
+from jaxsac.envs.base import AutoResetEnv, EnvState, RawEnv, StepResult, check_episode_length
 from jaxsac.envs.brax_env import BACKENDS, DEFAULT_BACKEND, BraxEnv
 from jaxsac.envs.pendulum import Pendulum
 from jaxsac.envs.playground import IMPLS, PlaygroundEnv
-from jaxsac.envs.wrappers import AutoResetEnv, check_episode_length
 
 __all__ = ["BACKENDS", "DEFAULT_BACKEND", "IMPLS", "AutoResetEnv", "BraxEnv", "EnvState", "Pendulum",
            "PlaygroundEnv", "RawEnv", "StepResult", "make", "names", "refused"]
@@ -33,11 +32,9 @@ def refused() -> dict[str, str]:
 
 def make(name: str, *, backend: str | None = None, impl: str | None = None, episode_length: int | None = None,
          **options) -> AutoResetEnv:
-    """Env `name`; `options` go to the underlying env (brax constructor kwargs, or `PlaygroundEnv`'s
-    action_repeat, obs_keys and config_overrides). `backend`: a Brax env's physics (default
-    generalized); `impl`: a Playground env's (`playground.default_impl()`); `episode_length`: the
-    time limit (default 200 for Pendulum, 1000 for Brax, 1000 control steps / action_repeat for
-    Playground)."""
+    """Env `name`; `options` go to the raw env (brax kwargs, or `PlaygroundEnv`'s action_repeat, obs_keys,
+    config_overrides). `backend` is a Brax env's physics, `impl` a Playground env's; `episode_length`
+    defaults to 200 for Pendulum, 1000 for Brax, 1000 control steps / action_repeat for Playground."""
     if episode_length is not None:
         check_episode_length(episode_length)
     if impl is not None and not playground.is_playground(name):

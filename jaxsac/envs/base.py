@@ -1,4 +1,5 @@
-"""Shared environment types and the contract every backend implements."""
+"""The env contract every backend implements (`RawEnv`), its state and step records, and
+`AutoResetEnv`: time limit, action scaling and autoreset, shared by every backend."""
 
 from __future__ import annotations
 
@@ -68,3 +69,106 @@ class RawEnv(abc.ABC):
         """`step` plus `invalid`: 1 where the simulator itself flags broken physics (here never)."""
         inner, obs, reward, terminated = self.step(inner, action)
         return inner, obs, reward, terminated, jnp.zeros((), jnp.float32)
+
+
+def check_episode_length(episode_length) -> None:
+    valid = isinstance(episode_length, (int, np.integer)) and not isinstance(episode_length, bool)
+    if not valid or episode_length <= 0:
+        raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
+
+
+class AutoResetEnv:
+    """A `RawEnv` with actions in [-1, 1], a time limit and autoreset.
+
+    `reset` and `step` handle ONE env and are pure (vmap them for a batch). When an episode ends
+    the env resets from a key split off `state.key`: `state.obs` becomes the reset observation
+    and `StepResult.next_obs` keeps the true last one. `StepResult.invalid` is 1 where the next
+    observation or reward is not finite or the raw env flags broken physics; it ends nothing by
+    itself, but the run that sees one should stop.
+    """
+
+    def __init__(self, raw: RawEnv, episode_length: int):
+        check_episode_length(episode_length)
+        self.raw, self.name, self.backend = raw, raw.name, raw.backend
+        self.impl = getattr(raw, "impl", None)  # MuJoCo Playground's physics (jax or warp)
+        self.observation_size = int(raw.observation_size)
+        self.action_size = int(raw.action_size)
+        self.episode_length = int(episode_length)
+        self.action_low = np.asarray(raw.action_low, np.float32).reshape(self.action_size)
+        self.action_high = np.asarray(raw.action_high, np.float32).reshape(self.action_size)
+        # Observations and rewards keep the simulator's float type (float32 unless it says).
+        self.dtype = jnp.dtype(getattr(raw, "dtype", jnp.float32))
+        # Centre/half-width form keeps a unit range an exact identity map.
+        self._centre = (self.action_low + self.action_high) / 2
+        self._half = (self.action_high - self.action_low) / 2
+
+    def __repr__(self) -> str:
+        backend = f", backend={self.backend!r}" if self.backend else ""
+        impl = f", impl={self.impl!r}" if self.impl else ""
+        return f"AutoResetEnv({self.name!r}{backend}{impl}, episode_length={self.episode_length})"
+
+    def scale_action(self, action: jax.Array) -> jax.Array:
+        """Maps an action in [-1, 1] (clipped to it) onto [action_low, action_high]."""
+        a = jnp.clip(jnp.asarray(action, self.dtype), -1.0, 1.0)
+        return jnp.asarray(self._centre) + jnp.asarray(self._half) * a
+
+    def reset(self, key: jax.Array) -> EnvState:
+        key, reset_key = jax.random.split(key)
+        inner, obs = self.raw.reset(reset_key)
+        return EnvState(inner=inner, obs=jnp.asarray(obs, self.dtype), step_count=jnp.zeros((), jnp.int32),
+                        episode_return=jnp.zeros((), self.dtype), key=key)
+
+    def _advance(self, state: EnvState, action: jax.Array):
+        """The step without its reset: the stepped state, the transition and the reset key."""
+        inner, next_obs, reward, terminated, flagged = self.raw.step_checked(state.inner, self.scale_action(action))
+        next_obs = jnp.asarray(next_obs, self.dtype)
+        reward = jnp.asarray(reward, self.dtype)
+        terminated = (jnp.asarray(terminated) > 0).astype(jnp.float32)
+        # NaN physics (or an overflow) must not pass for a transition: see StepResult.invalid.
+        finite = jnp.all(jnp.isfinite(next_obs)) & jnp.isfinite(reward)
+        invalid = ((jnp.asarray(flagged) > 0) | ~finite).astype(jnp.float32)
+        step_count = state.step_count + 1
+        episode_return = state.episode_return + reward
+        truncated = ((step_count >= self.episode_length) & (terminated == 0)).astype(jnp.float32)
+        key, reset_key = jax.random.split(state.key)
+        stepped = EnvState(inner=inner, obs=next_obs, step_count=step_count, episode_return=episode_return, key=key)
+        result = StepResult(next_obs=next_obs, reward=reward, terminated=terminated, truncated=truncated,
+                            done=jnp.maximum(terminated, truncated), episode_return=episode_return,
+                            episode_length=step_count, invalid=invalid)
+        return stepped, result, reset_key
+
+    def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:
+        reset_inner, reset_obs = self.raw.reset(reset_key)
+        is_done = done > 0
+
+        def select(fresh, old):
+            fresh = jnp.asarray(fresh)
+            return jnp.where(is_done, fresh, old).astype(fresh.dtype)
+
+        return EnvState(inner=jax.tree_util.tree_map(select, reset_inner, stepped.inner),
+                        obs=jnp.where(is_done, jnp.asarray(reset_obs, self.dtype), stepped.obs),
+                        step_count=jnp.where(is_done, 0, stepped.step_count).astype(jnp.int32),
+                        episode_return=jnp.where(is_done, 0.0, stepped.episode_return).astype(self.dtype),
+                        key=stepped.key)
+
+    def advance_batch(self, states: EnvState, actions: jax.Array) -> tuple[EnvState, StepResult]:
+        """`jax.vmap(step)` without the autoreset (an ended env steps on, meaningless from then on):
+        for a fixed horizon that masks each episode's end, such as an evaluation, whose program
+        then holds no reset and compiles a good deal faster."""
+        stepped, result, _ = jax.vmap(self._advance)(states, actions)
+        return stepped, result
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        stepped, result, reset_key = self._advance(state, action)
+        # Resetting unconditionally and selecting keeps the step branch-free, which vmap needs.
+        return self._reset_where_done(stepped, result.done, reset_key), result
+
+    def step_batch(self, states: EnvState, actions: jax.Array) -> tuple[EnvState, StepResult]:
+        """`jax.vmap(step)`, but the resets run only on iterations where some env finished (a
+        `lax.cond`; a reset costs about a physics step and most steps end no episode). Under a
+        further vmap the cond becomes a select; a raw env without `resets_in_cond` resets always."""
+        stepped, result, reset_keys = jax.vmap(self._advance)(states, actions)
+        restart = lambda: jax.vmap(self._reset_where_done)(stepped, result.done, reset_keys)  # noqa: E731
+        if not self.raw.resets_in_cond:
+            return restart(), result  # the same results: envs whose episode did not end are kept
+        return jax.lax.cond(jnp.any(result.done > 0), restart, lambda: stepped), result
