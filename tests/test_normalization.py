@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsac.normalization import COUNT_CAP, RunningStats
+from jaxsac.loop import COUNT_CAP, RunningStats
 
 SIZE = 4
 # Columns with very different offsets and scales, including |mean| >> std.
