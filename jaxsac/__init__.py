@@ -1,8 +1,5 @@
-"""jaxsac: Soft Actor-Critic (v1 and v2) in JAX/Flax.
-
-`jaxsac.train(config, members=None, out=None, ...)` trains a population (one agent by default)
-through the one driver; `jaxsac.agents.register` adds a variant.
-"""
+"""jaxsac: Soft Actor-Critic (v1 and v2) in JAX/Flax. `jaxsac.train(config, members=None, out=None,
+...)` trains a population (one agent by default); `jaxsac.agents.register` adds a variant."""
 
 from jaxsac import agents
 from jaxsac.agents import Agent

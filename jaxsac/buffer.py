@@ -1,8 +1,5 @@
-"""Fixed-capacity ring replay buffer that lives on the device as a pytree.
-
-All operations are pure and jit/vmap compatible; buffers stacked on a leading axis
-(`ReplayBuffer.replicate`) share their static `capacity`.
-"""
+"""Fixed-capacity ring replay buffer that lives on the device as a pytree; pure, jit/vmap-able
+operations (stacked buffers share their static `capacity`)."""
 
 from __future__ import annotations
 
@@ -93,8 +90,7 @@ class ReplayBuffer:
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (num, *x.shape)).copy(), self)
 
     def add(self, rows: Transition) -> ReplayBuffer:
-        """Write `n` rows (1 <= n <= capacity) at the ring position: one scatter per field, in place
-        when the buffer is donated under jit."""
+        """Write `n` rows (1 <= n <= capacity) at the ring position: a scatter per field, in place if donated."""
         if jax.tree.structure(rows) != jax.tree.structure(self.data):
             raise ValueError(f"rows structure {jax.tree.structure(rows)} does not match "
                              f"buffer structure {jax.tree.structure(self.data)}")

@@ -51,7 +51,8 @@ class SACConfig:
     num_critics: int = 2
     """Soft Q networks in the ensemble (2 = twin Q; targets take their minimum)."""
     q_layer_norm: bool = False
-    """LayerNorm after each hidden activation of the Q networks, as Brax's q_network_layer_norm."""
+    """LayerNorm after each hidden layer's activation in the Q networks, as Brax's
+    q_network_layer_norm (MuJoCo Playground's tuned SAC config turns it on)."""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy."""
     q_lr: float = 3e-4
@@ -71,7 +72,8 @@ class SACConfig:
     target_entropy: Optional[float] = None
     """v2: target entropy; default target_entropy_per_action x |A|."""
     target_entropy_per_action: float = -1.0
-    """v2: target entropy per action dimension without target_entropy: -1 the v2 paper's, -0.5 Brax's."""
+    """v2: the target entropy per action dimension when target_entropy is not given: -1 gives
+    the v2 paper's -|A|, -0.5 Brax's SAC's -|A|/2."""
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the critic target (the v1 paper uses 5, Humanoid 20)."""
     log_std_min: float = -20.0

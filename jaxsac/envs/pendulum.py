@@ -10,7 +10,11 @@ from jaxsac.envs.base import RawEnv
 
 NAMES = ("Pendulum-v1", "pendulum")
 
-MAX_SPEED, MAX_TORQUE, DT, MASS, LENGTH = 8.0, 2.0, 0.05, 1.0, 1.0
+MAX_SPEED = 8.0
+MAX_TORQUE = 2.0
+DT = 0.05
+MASS = 1.0
+LENGTH = 1.0
 # gymnasium samples theta in [-pi, pi] and theta_dot in [-1, 1] by default.
 INIT_HIGH = (np.pi, 1.0)
 
@@ -30,7 +34,9 @@ class Pendulum(RawEnv):
     default_episode_length = 200
 
     def __init__(self, name: str = "Pendulum-v1", g: float = 10.0, dtype=jnp.float32):
-        self.name, self.g, self.dtype = name, float(g), jnp.dtype(dtype)
+        self.name = name
+        self.g = float(g)
+        self.dtype = jnp.dtype(dtype)
         self.action_low = np.full((1,), -MAX_TORQUE, np.float32)
         self.action_high = np.full((1,), MAX_TORQUE, np.float32)
 

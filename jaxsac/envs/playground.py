@@ -125,8 +125,7 @@ def _warp_importable() -> bool:
 
 @contextlib.contextmanager
 def quiet():
-    """Swallow what Playground, MJX and Warp print or warn while they import and build models, and
-    MuJoCo's own warnings (which it would also append to a MUJOCO_LOG.TXT in the working directory)."""
+    """Swallow what Playground, MJX, Warp and MuJoCo print or warn (MuJoCo: also into MUJOCO_LOG.TXT)."""
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

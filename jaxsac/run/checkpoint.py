@@ -16,7 +16,7 @@ import re
 import shutil
 import sys
 import traceback
-from typing import Any, Callable, Optional
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -43,8 +43,7 @@ def _one_line(error: BaseException) -> str:
 
 
 def _flatten(tree):
-    """Leaves under index names (orbax keys must be plain), their key paths, and the PRNG
-    implementation of each typed key (stored as its key data)."""
+    """Leaves under index names (orbax keys must be plain), their paths, and each typed key's PRNG impl."""
     path_leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
     flat, paths, key_impls = {}, [], {}
     for i, (path, leaf) in enumerate(path_leaves):
@@ -128,15 +127,13 @@ def verify(path: str) -> None:
             raise DamagedCheckpoint(f"checkpoint {path}: file {name} {what}")
 
 
-class _StrayReads(logging.Filter):
-    """asyncio's report of an orbax read that failed after the restore had given up."""
-
-    def filter(self, record):
-        text = record.getMessage()
-        if not text.startswith(("Task exception was never retrieved", "Future exception was never retrieved")):
-            return True
-        frames = traceback.extract_tb(record.exc_info[2]) if record.exc_info and record.exc_info[2] else []
-        return not ("orbax" in text or any("orbax" in f.filename for f in frames))
+def _not_a_stray_read(record: logging.LogRecord) -> bool:
+    """A log filter: False for asyncio's report of an orbax read that failed after the restore gave up."""
+    text = record.getMessage()
+    if not text.startswith(("Task exception was never retrieved", "Future exception was never retrieved")):
+        return True
+    frames = traceback.extract_tb(record.exc_info[2]) if record.exc_info and record.exc_info[2] else []
+    return not ("orbax" in text or any("orbax" in f.filename for f in frames))
 
 
 def _drop_stray_reads() -> None:
@@ -154,7 +151,7 @@ def _drop_stray_reads() -> None:
 
     hook.jaxsac = True
     sys.unraisablehook = hook
-    logging.getLogger("asyncio").addFilter(_StrayReads())
+    logging.getLogger("asyncio").addFilter(_not_a_stray_read)
 
 
 @contextlib.contextmanager
@@ -220,8 +217,8 @@ def restore(path: str, like: Callable[[dict], Any], with_buffer: bool = True) ->
 
 
 def restore_newest(directory: str, like: Callable[[dict], Any], with_buffer: bool = True):
-    """`restore` of the newest checkpoint that every process reads intact; the newer damaged ones
-    are skipped. Returns (state, metadata, [(path, error) of each skipped one])."""
+    """`restore` of the newest checkpoint every process reads intact: (state, metadata, [(path, error)
+    of each newer damaged one])."""
     skipped = []
     for _, path in reversed(list_steps(directory)):
         try:

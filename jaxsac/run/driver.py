@@ -161,8 +161,7 @@ def _like_at(abstract, capacity_of_run: int) -> Callable[[dict], Any]:
 
 
 def check_memory(program: Program, like, state_bytes: int) -> None:
-    """Refuse, before anything is compiled or allocated, a state or an evaluation that cannot
-    fit: lower bounds, exact for the state."""
+    """Refuse, before anything is allocated, a state or evaluation that cannot fit (exact for the state)."""
     agents_ = agents_text(program.size)
     buffer_bytes = checkpoint.nbytes(like.buffer)
     if buffer_bytes >= state_bytes / 2:

@@ -1,5 +1,4 @@
-"""What fits: the memory free where a run will live, and the one-line refusal of what does not,
-given before anything is allocated or written."""
+"""What fits: the memory free where a run will live, and the one-line refusal of what does not."""
 
 from __future__ import annotations
 
@@ -72,8 +71,7 @@ def beyond_arguments(compiled) -> Optional[int]:
 
 
 def largest_need(programs: dict, resident: dict) -> Optional[tuple[str, int]]:
-    """(name, bytes) of the program that needs the most while it runs: `beyond_arguments` plus
-    `resident[name]`, what the device holds meanwhile. None without memory analysis."""
+    """(name, bytes) of the program that needs the most, `resident[name]` included; None without analysis."""
     needs = {name: beyond_arguments(p) for name, p in programs.items()}
     if any(v is None for v in needs.values()):
         return None

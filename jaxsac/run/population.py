@@ -1,8 +1,6 @@
-"""One compiled program for a population: state leaves [agents, replicas, ...] (agents: members x
-seeds; replicas: data parallelism) sharded over a `jax.sharding.Mesh` of any devices and
-processes. Replicas hold their own envs and a share of the buffer and batch; gradients are
-averaged over them (a named vmap axis, an all-reduce across devices), so they stay equal.
-"""
+"""One compiled program for a population: state leaves [agents, replicas, ...] sharded over a mesh
+of any devices and processes. Replicas hold their own envs and a share of the buffer and batch;
+gradients are averaged over them (a named vmap axis), so they stay equal."""
 
 from __future__ import annotations
 
@@ -108,8 +106,7 @@ def to_host(tree):
 
 
 def make_mesh(num_devices: Optional[int] = None, replicas: int = 1) -> Mesh:
-    """The devices (default all, of every process) as an (agents, data) mesh; the data axis takes
-    as many devices as divide both the device count and the replicas."""
+    """The devices (default all) as an (agents, data) mesh, data = gcd(devices, replicas)."""
     devices = jax.devices()
     if num_devices is not None:
         if not 1 <= num_devices <= len(devices):
@@ -191,8 +188,8 @@ class Program(NamedTuple):
 
 
 def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int = 1, env=None) -> Program:
-    """Compile-ready functions for `size` agents of `cfg` (members differ only in the traced
-    hyperparameters passed to `init`), each with `replicas` data-parallel replicas."""
+    """Compile-ready functions for `size` agents of `cfg` (differing only in the hyperparameters
+    `init` is given), each with `replicas` data-parallel replicas."""
     mesh = mesh if mesh is not None else make_mesh(replicas=replicas)
     if size % mesh.shape[AGENTS]:
         raise ConfigError(f"{size} agents do not divide over {mesh.shape[AGENTS]} devices")

@@ -56,7 +56,7 @@ def write_json(path: str, value) -> None:
 
 
 class RunLocked(RunDirError):
-    pass
+    """Another process holds the run directory's lock."""
 
 
 _HELD: dict[str, int] = {}
@@ -163,8 +163,7 @@ def _nanmean(values) -> Optional[float]:
 
 
 class MetricsLog:
-    """Appends rows to metrics.jsonl (flushed per row: a killed run keeps what it logged) and to
-    TensorBoard."""
+    """Appends rows to metrics.jsonl (flushed per row: a killed run keeps them) and to TensorBoard."""
 
     def __init__(self, run_dir: str, num_members: int, resume_step: Optional[int] = None):
         from tensorboardX import SummaryWriter
@@ -221,7 +220,8 @@ class Progress:
     lines at every evaluation elsewhere."""
 
     def __init__(self, total: int, start: int, label: str, show: bool = True, stream=None):
-        self.stream, self.total, self.label, self.show, self._bar = stream or sys.stderr, total, label, show, None
+        self.stream, self.total, self.label = stream or sys.stderr, total, label
+        self.show, self._bar = show, None
         if show and _tty(self.stream):
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress as Bar, TextColumn, TimeRemainingColumn
