@@ -39,6 +39,8 @@ cut part-way, as a row marked `partial`). The stages:
   each) and jaxsac's (about 300 s) need 1,260 s, so two of the three Brax seeds evaluate only
   at the end, which is what R, their mean final return, needs. `benchmarks/ttr.py` reads both
   files.
+- ttr_b_once: ttr_b's seeds 1 and 2 both evaluated once, at the end (about 380 s on an H100),
+  for a call with too little time left for ttr_b; Brax's times to R are then upper bounds.
 - fast_a: the fast recipe's candidates (FAST_CANDIDATES), each 3 agents vmapped, 1M steps,
   evaluated as in ttr_a; `benchmarks/ttr.py` with the ttr files picks the fastest to R.
   Estimated on an H100 from the floors and update rates: 150-210 s each, about 560 s in all.
@@ -139,6 +141,9 @@ def stages() -> dict[str, list[Run]]:
                       ["--impl", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "--brax-evals", "1", *TTR])],
         "ttr_b": [Run("ttr_halfcheetah_b", "bench_train",
                       ["--impl", "brax", "--brax-seeds", "2", "1", "--brax-evals", "1", "11", *TTR])],
+        # ttr_b where a call has under ~450 s: R's two other seeds, each evaluated once at the end.
+        "ttr_b_once": [Run("ttr_halfcheetah_b_once", "bench_train",
+                           ["--impl", "brax", "--brax-seeds", "1", "2", "--brax-evals", "1", *TTR])],
         "fast_a": [Run(f"ttr_halfcheetah_fast_{name}", "bench_train",
                        ["--impl", "jaxsac", "--num-seeds", "3", *argv, *TTR]) for name, argv in FAST_CANDIDATES],
         "pg_jax_floor": [

@@ -425,10 +425,11 @@ def test_ttr_refuses_files_that_do_not_combine_in_one_line(tmp_path, capsys):
 def test_suite_ttr_stages_run_every_brax_seed_of_r_once():
     from benchmarks import suite
 
-    seeds = []
-    for stage in ("ttr_a", "ttr_b"):
-        (run,) = suite.stages()[stage]
-        args = bench_train.parser().parse_args(suite.command(run, "h100")[2:])
-        assert (args.eval_every, args.eval_episodes, args.total_steps) == (100_000, 128, 1_000_000)
-        seeds += list(zip(args.brax_seeds, bench_train.brax_num_evals(args)))
-    assert sorted(seeds) == [(0, 1), (1, 11), (2, 1)]
+    for second, evals in (("ttr_b", [(0, 1), (1, 11), (2, 1)]), ("ttr_b_once", [(0, 1), (1, 1), (2, 1)])):
+        seeds = []
+        for stage in ("ttr_a", second):
+            (run,) = suite.stages()[stage]
+            args = bench_train.parser().parse_args(suite.command(run, "h100")[2:])
+            assert (args.eval_every, args.eval_episodes, args.total_steps) == (100_000, 128, 1_000_000)
+            seeds += list(zip(args.brax_seeds, bench_train.brax_num_evals(args)))
+        assert sorted(seeds) == evals
