@@ -472,6 +472,8 @@ def _plot_command(argv: Sequence[str]) -> int:
 
 
 def _render_command(argv: Sequence[str]) -> int:
+    # MuJoCo picks its GL backend when first imported: headless EGL unless the user chose one.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     from jaxsac.envs import BraxEnv
     from jaxsac.render import render_state
     from jaxsac.run import rundir

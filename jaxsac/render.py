@@ -1,5 +1,6 @@
 """A deterministic episode of a trained policy: an HTML viewer for Brax envs (brax's own
-exporter) and an animated GIF for Pendulum."""
+exporter), an animated GIF for Pendulum and for MuJoCo Playground envs (MuJoCo's renderer,
+headless through EGL: `jaxsac render` sets MUJOCO_GL=egl unless it is set)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsac.envs import BraxEnv, Pendulum
+from jaxsac.envs.playground import PlaygroundEnv
 
 
 def rollout(loop, state, index: int = 0) -> tuple[Any, np.ndarray, float]:
@@ -96,6 +98,32 @@ def write_pendulum_gif(thetas: np.ndarray, path: str, *, fps: int = 20, title: s
     return path
 
 
+def write_mujoco_gif(mj_model, qpos: np.ndarray, path: str, *, control_dt: float, size=(240, 320)) -> str:
+    """An animated GIF of `mj_model` at the configurations `qpos` [frames, nq], at most 30
+    frames per second of simulated time; the model's first camera (the DM Control Suite's
+    tracking ones), or the free camera where it has none."""
+    import mujoco
+    from PIL import Image
+
+    try:
+        renderer = mujoco.Renderer(mj_model, *size)
+    except Exception as e:  # no GL context on this machine: EGL missing, no display for GLFW
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"no MuJoCo renderer on this machine (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}: "
+                         f"{reason}); rendering a Playground env needs EGL or OSMesa") from None
+    stride = max(1, round(1.0 / (30.0 * control_dt)))
+    data = mujoco.MjData(mj_model)
+    frames = []
+    with renderer:
+        for q in qpos[::stride]:
+            data.qpos[:] = q
+            mujoco.mj_forward(mj_model, data)
+            renderer.update_scene(data, camera=0 if mj_model.ncam else -1)
+            frames.append(Image.fromarray(renderer.render()))
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 * stride * control_dt), loop=0)
+    return path
+
+
 def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
     """Write the viewer for agent `index` of `state`; returns (path, episode return). Brax's
     viewer page loads three.js from the internet when it is opened."""
@@ -103,9 +131,10 @@ def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
     ext = os.path.splitext(out)[1].lower()
     if isinstance(raw, BraxEnv) and ext not in (".html", ".htm"):
         raise ValueError(f"a Brax env renders to an HTML viewer; use an --out ending in .html, got {out}")
-    if isinstance(raw, Pendulum) and ext != ".gif":
-        raise ValueError(f"Pendulum renders to an animated GIF; use an --out ending in .gif, got {out}")
-    if not isinstance(raw, (BraxEnv, Pendulum)):
+    for kind, name in ((Pendulum, "Pendulum"), (PlaygroundEnv, "A Playground env")):
+        if isinstance(raw, kind) and ext != ".gif":
+            raise ValueError(f"{name} renders to an animated GIF; use an --out ending in .gif, got {out}")
+    if not isinstance(raw, (BraxEnv, Pendulum, PlaygroundEnv)):
         raise ValueError(f"no renderer for env {loop.env.name!r}")
     inners, shown, ret = rollout(loop, state, index)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
@@ -113,6 +142,9 @@ def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
     if isinstance(raw, BraxEnv):
         pipeline = jax.tree.map(lambda x: x[frames], inners.pipeline_state)
         write_brax_html(raw.env.sys, pipeline, out)
+    elif isinstance(raw, PlaygroundEnv):
+        qpos = np.asarray(inners.data.qpos)[frames]
+        write_mujoco_gif(raw.env.mj_model, qpos, out, control_dt=raw.control_dt)
     else:
         write_pendulum_gif(np.asarray(inners)[frames, 0], out, title=f"return {ret:.1f}")
     return out, ret

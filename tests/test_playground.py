@@ -444,3 +444,52 @@ def test_warp_steps_a_population_as_it_steps_the_same_envs_one_batch():
     start = jax.vmap(jax_env.reset)(keys)
     reference = jax.device_get(jax.jit(lambda s, a: rollout(jax_env.step_batch, s, a))(start, actions))
     np.testing.assert_allclose(flat[0], reference[0], atol=1e-4)
+
+
+RENDER = """
+import os, sys
+os.environ["MUJOCO_GL"] = "egl"
+from jaxsac.config import TrainConfig
+from jaxsac.render import render_state
+from jaxsac.run import driver, population
+cfg = TrainConfig(env="CartpoleBalance", episode_length=20, hidden_sizes=(8, 8), total_steps=100, log_every=100,
+                  batch_size=8, eval_episodes=1, num_envs=1)
+program, _, hparams, seeds = driver.build(cfg)
+state = program.init(*population.population_inputs(program, hparams, seeds))
+try:
+    render_state(program.loop, state, sys.argv[2])
+    raise SystemExit("a Playground env rendered to something other than a GIF")
+except ValueError as e:
+    print("refused:", e)
+try:
+    path, ret = render_state(program.loop, state, sys.argv[1])
+except ValueError as e:
+    print("no renderer:", e)
+else:
+    print("rendered", path, ret)
+"""
+
+
+@pytest.mark.slow
+def test_render_writes_a_gif_of_mujocos_renderer_or_says_why_not(tmp_path):
+    import mujoco  # noqa: F401  (only the child process renders)
+    from PIL import Image
+
+    gif = tmp_path / "episode.gif"
+    done = subprocess.run([sys.executable, "-c", RENDER, str(gif), str(tmp_path / "episode.html")],
+                          capture_output=True, text=True, env=cli_env(tmp_path), timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "refused: A Playground env renders to an animated GIF; use an --out ending in .gif" in done.stdout
+    probe = subprocess.run([sys.executable, "-c", "import os; os.environ['MUJOCO_GL'] = 'egl'\n"
+                            "import mujoco; mujoco.GLContext(8, 8).make_current()"], capture_output=True)
+    if probe.returncode != 0:  # no EGL here: the refusal is one line naming what is missing
+        (line,) = [s for s in done.stdout.splitlines() if s.startswith("no renderer:")]
+        assert "no MuJoCo renderer on this machine" in line and "EGL" in line
+        return
+    assert "rendered" in done.stdout, done.stdout
+    with Image.open(gif) as image:
+        # The reset state and 20 steps of 0.01 s, at most 30 frames per simulated second: every third.
+        assert image.format == "GIF" and image.n_frames == 7 and image.size == (320, 240)
+        image.seek(3)
+        frame = np.asarray(image.convert("RGB"), np.float32)
+        assert frame.std() > 5  # not a blank image
