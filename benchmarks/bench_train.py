@@ -13,6 +13,8 @@ deterministic episodes every `--eval-every` env steps (100,000) and at the end.
     python benchmarks/bench_train.py --impl floor jaxsac --num-envs 128 512 2048 4096   # env scaling
     python benchmarks/bench_train.py --impl jaxsac --num-seeds 1 8 32 64                # seed scaling
     python benchmarks/bench_train.py --impl jaxsac --profile /tmp/trace   # trace of one chunk
+    python benchmarks/bench_train.py --impl jaxsac brax --total-steps 25600 --chunk-steps 6400 \
+        --brax-evals 3 --eval-every 1000000 --eval-episodes 16 --profile /tmp/trace   # both, compared
 
 Wall-clock includes compilation; jaxsac's compile time is measured exactly (ahead-of-time
 `lower().compile()` of each program), Brax's is estimated as its first epoch minus the median
@@ -30,12 +32,27 @@ the first at step 0), and its `eval_s` is Brax's own `eval/epoch_eval_time`, whi
 evaluation's compile in its first evaluation; each point also keeps Brax's
 `training/walltime` (its prefill and epochs, their compile included, nothing else).
 `benchmarks/ttr.py` reads these curves.
+
+Profiles (`--profile DIR`): jaxsac's trace holds its first chunk past warm-up; Brax's holds its
+second training epoch (the first compiles): the trace starts in the progress call after the
+first epoch's evaluation and stops as Brax calls its next evaluation, so it holds that epoch's
+one `training_epoch` program and, around it, Brax's few small programs between two
+evaluations (two key splits, the metrics' mean, `env_steps` and the policy taken off the pmap
+for the evaluation; on the CPU 22 small programs beside the epoch's): a few dozen kernels in
+all, against thousands per iteration. Its per-iteration figures divide by the epoch's
+`training_step` iterations, the env steps between the two evaluations over num_envs (Brax's
+`num_training_steps_per_epoch`: ceil((total steps - prefill) / ((num_evals - 1) * num_envs)),
+the prefill ceil(learning_starts / num_envs) * num_envs steps), so Brax needs --brax-evals 3 or
+more. The device's XLA programs in each trace are listed in its `modules`. With both arms
+each trace has its own directory (DIR/jaxsac, DIR/brax) and the results file a
+`profile_comparison` (profile_summary.compare, jaxsac minus Brax per iteration).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import statistics
 import sys
 import time
@@ -47,7 +64,7 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 
 from benchmarks.common import environment, markdown_table, write_json  # noqa: E402
-from benchmarks.profile_summary import profile_of  # noqa: E402
+from benchmarks.profile_summary import compare, print_comparison, profile_of  # noqa: E402
 from jaxsac.config import ConfigError  # noqa: E402
 
 
@@ -272,17 +289,80 @@ def brax_num_evals(args) -> list[int]:
     return evals
 
 
+def brax_epoch_iterations(total_steps: int, num_envs: int, learning_starts: int, num_evals: int) -> int:
+    """`training_step` iterations in each of Brax's SAC epochs (its `num_training_steps_per_epoch`,
+    action_repeat 1): the steps after the prefill over num_evals - 1 epochs, rounded up."""
+    prefill = -(-learning_starts // num_envs) * num_envs
+    return -(-(total_steps - prefill) // (max(num_evals - 1, 1) * num_envs))
+
+
+class BraxEpochTrace:
+    """A jax.profiler trace of Brax's second training epoch alone: started by the progress call
+    after the first epoch's evaluation, stopped by the next call of Brax's evaluator (hooked in
+    `brax_evaluations_call`), so neither compile nor evaluation is in it."""
+
+    def __init__(self, trace_dir: str):
+        self.trace_dir, self.epochs, self.active = trace_dir, 0, False
+        self.steps: list[int] = []  # env steps at the traced epoch's start and end
+
+    def after_progress(self, step: int, metrics: dict) -> None:
+        if "training/sps" not in metrics:  # the evaluation at step 0, before any epoch
+            return
+        self.epochs += 1
+        if self.epochs in (1, 2):
+            self.steps.append(step)
+        if self.epochs == 1:
+            jax.profiler.start_trace(self.trace_dir)
+            self.active = True
+
+    def before_evaluation(self) -> None:
+        if self.active:
+            jax.profiler.stop_trace()
+            self.active = False
+
+    def iterations(self, num_envs: int) -> int:
+        return (self.steps[1] - self.steps[0]) // num_envs
+
+
+@contextlib.contextmanager
+def brax_evaluations_call(hook):
+    """Brax's evaluator calls `hook()` before each evaluation while inside."""
+    from brax.training import acting
+
+    original = acting.Evaluator.run_evaluation
+
+    def run_evaluation(self, *a, **k):
+        hook()
+        return original(self, *a, **k)
+
+    acting.Evaluator.run_evaluation = run_evaluation
+    try:
+        yield
+    finally:
+        acting.Evaluator.run_evaluation = original
+
+
+def check_brax_profile(args) -> None:
+    """Brax's traced epoch is its second: refused before anything runs with fewer."""
+    if args.profile and "brax" in args.impl and brax_num_evals(args)[0] < 3:
+        raise ConfigError("--profile traces Brax's second epoch (the first compiles): --brax-evals must be >= 3 "
+                          f"for the first of --brax-seeds, got {brax_num_evals(args)[0]}")
+
+
 def run_brax(args, seed: int, num_evals: int, on_eval=None) -> dict:
     """One Brax SAC run of `num_evals` evaluations; `on_eval(row)` gets the row so far after
-    each (`partial`), so a run stopped part-way leaves its curve."""
+    each (`partial`), so a run stopped part-way leaves its curve. With `args.profile`, a trace
+    of its second epoch (BraxEpochTrace), summarized per `training_step` iteration."""
     install_brax_shim()
     from brax.training.agents.sac import train as brax_sac
 
     env = brax_env(args)
     stamps = []  # (perf_counter, env steps, scalar metrics) at each progress call: after each evaluation
     prefill_steps = -(-args.learning_starts // args.num_envs) * args.num_envs
+    tracer = BraxEpochTrace(args.profile) if args.profile else None
 
-    with CompileClock() as clock:
+    with CompileClock() as clock, (brax_evaluations_call(tracer.before_evaluation) if tracer
+                                   else contextlib.nullcontext()):
         t0 = time.perf_counter()
 
         def progress(step, metrics):
@@ -291,20 +371,30 @@ def run_brax(args, seed: int, num_evals: int, on_eval=None) -> dict:
             if on_eval is not None:
                 on_eval({"impl": "brax", "seeds": 1, "seed": seed, "partial": True, "num_evals": num_evals,
                          **brax_timeline(stamps, t0, clock, prefill_steps)})
+            if tracer is not None:  # last: the trace holds Brax's program, not this callback
+                tracer.after_progress(int(step), metrics)
 
-        _, _, metrics = brax_sac.train(
-            environment=env, num_timesteps=args.total_steps, episode_length=1000, num_envs=args.num_envs,
-            learning_rate=args.lr, discounting=0.99, seed=seed, batch_size=args.batch_size,
-            num_evals=num_evals, normalize_observations=True, reward_scaling=1.0, tau=0.005,
-            min_replay_size=args.learning_starts, max_replay_size=args.buffer_size,
-            grad_updates_per_step=args.updates_per_iteration, deterministic_eval=True,
-            num_eval_envs=args.eval_episodes, progress_fn=progress,
-        )
+        try:
+            _, _, metrics = brax_sac.train(
+                environment=env, num_timesteps=args.total_steps, episode_length=1000, num_envs=args.num_envs,
+                learning_rate=args.lr, discounting=0.99, seed=seed, batch_size=args.batch_size,
+                num_evals=num_evals, normalize_observations=True, reward_scaling=1.0, tau=0.005,
+                min_replay_size=args.learning_starts, max_replay_size=args.buffer_size,
+                grad_updates_per_step=args.updates_per_iteration, deterministic_eval=True,
+                num_eval_envs=args.eval_episodes, progress_fn=progress,
+            )
+        finally:
+            if tracer is not None:
+                tracer.before_evaluation()  # a run stopped mid-epoch still ends its trace
         total_s = time.perf_counter() - t0
     walltimes = [m.get("training/walltime") for _, _, m in stamps if "training/walltime" in m]
     epochs = np.diff([0.0] + walltimes).tolist() if walltimes else []
     compile_est = (epochs[0] - statistics.median(epochs[1:])) if len(epochs) > 1 else None
     timeline = brax_timeline(stamps, t0, clock, prefill_steps)
+    profile = None
+    if tracer is not None:
+        # Brax's own step count across the epoch (brax_epoch_iterations(...) of them).
+        profile = profile_of(args.profile, tracer.iterations(args.num_envs))
     return {
         "impl": "brax", "seeds": 1, "seed": seed, "num_evals": num_evals,
         "env_steps": stamps[-1][1] if stamps else None, "total_s": total_s,
@@ -323,6 +413,9 @@ def run_brax(args, seed: int, num_evals: int, on_eval=None) -> dict:
         "env_steps_per_s": float(metrics.get("training/sps", np.nan)),
         "compile_measured_s": clock.within(t0, t0 + total_s),
         **timeline,
+        # The traced epoch (its index in epoch_training_s) runs slower: leave it out of epoch times.
+        "profiled_epoch": 1 if profile else None,
+        "profile": profile,
     }
 
 
@@ -445,7 +538,9 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--matmul-precision", default=None, choices=["default", "high", "highest"],
                    help="jax_default_matmul_precision for every implementation in the run")
     p.add_argument("--profile", default=None,
-                   help="jaxsac: write a jax.profiler trace of the first chunk past warm-up here, and summarize it")
+                   help="write a jax.profiler trace here and summarize it per iteration: jaxsac's first chunk past "
+                   "warm-up, Brax's second epoch (needs --brax-evals >= 3); with both, in DIR/jaxsac and "
+                   "DIR/brax, compared in `profile_comparison`")
     p.add_argument("--out", default=None)
     return p
 
@@ -469,13 +564,16 @@ def main(argv=None) -> int:
                                ["impl", "num_envs", "seeds", "env_steps", "total_s", "compile_s", "without_compile_s",
                                 "evals", "eval_s", "train_env_steps_per_s_per_agent", "eval_return_mean",
                                 "diverged_seeds", "buffer_overhead"])
+        comparison = profile_comparison(rows)
         write_json(args.out, {"benchmark": "train", "environment": env_info, "args": vars(args),
-                              "complete": complete, "rows": rows, "table": table})
+                              "complete": complete, "rows": rows, "table": table,
+                              **({"profile_comparison": comparison} if comparison else {})})
         return table
 
     try:
         if "brax" in args.impl:
             brax_num_evals(args)  # refused before anything runs
+            check_brax_profile(args)
         # The file is rewritten after every finished row, every jaxsac chunk and every Brax
         # evaluation: a run stopped part-way keeps those, and what its unfinished run got through.
         rows = run_all(args, on_row=lambda rows: save(rows, complete=False))
@@ -483,7 +581,21 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(save(rows, complete=True))
+    comparison = profile_comparison(rows)
+    if comparison:
+        print_comparison(comparison)
     return 0
+
+
+def profile_comparison(rows: list[dict]) -> dict | None:
+    """jaxsac's profile against Brax's per iteration (profile_summary.compare), where both arms were profiled."""
+    profiled = {}
+    for row in rows:
+        if row.get("profile") and not row.get("partial"):
+            profiled.setdefault(row["impl"], row["profile"])
+    if not {"jaxsac", "brax"} <= set(profiled):
+        return None
+    return compare(profiled["jaxsac"], profiled["brax"], labels=("jaxsac", "brax"))
 
 
 def run_all(args, on_row=None) -> list[dict]:
@@ -493,9 +605,13 @@ def run_all(args, on_row=None) -> list[dict]:
     jaxsac chunk and each Brax evaluation with that run's partial row last."""
     rows = []
     done = on_row or (lambda rows: None)
-    profile = args.profile  # one trace is enough: the first jaxsac run's
+    # One trace per arm is enough: the first jaxsac run's and the first Brax run's, each in its
+    # own directory when both are traced.
+    both = {"jaxsac", "brax"} <= set(args.impl)
+    traces = {impl: os.path.join(args.profile, impl) if both else args.profile
+              for impl in ("jaxsac", "brax")} if args.profile else {}
     for num_envs in args.num_envs:
-        one = argparse.Namespace(**{**vars(args), "num_envs": num_envs, "profile": profile})
+        one = argparse.Namespace(**{**vars(args), "num_envs": num_envs, "profile": None})
         if "floor" in args.impl:
             rows.append(run_floor(one))
             print(rows[-1], flush=True)
@@ -504,16 +620,17 @@ def run_all(args, on_row=None) -> list[dict]:
             for seeds in args.num_seeds:
                 # Saved after every chunk too: a run stopped part-way keeps its chunk times.
                 partial = lambda part: done([*rows, {"num_envs": num_envs, **part}])  # noqa: E731
-                rows.append({"num_envs": num_envs, **run_jaxsac(one, seeds, on_chunk=partial)})
-                profile = one.profile = None
+                traced = argparse.Namespace(**{**vars(one), "profile": traces.pop("jaxsac", None)})
+                rows.append({"num_envs": num_envs, **run_jaxsac(traced, seeds, on_chunk=partial)})
                 hidden = ("chunk_times_s", "curve", "eval_curve", "profile")
                 print({k: v for k, v in rows[-1].items() if k not in hidden}, flush=True)
                 done(rows)
         if "brax" in args.impl:
             for seed, num_evals in zip(args.brax_seeds, brax_num_evals(args)):
                 partial = lambda part: done([*rows, {"num_envs": num_envs, **part}])  # noqa: E731
-                rows.append({"num_envs": num_envs, **run_brax(one, seed, num_evals, on_eval=partial)})
-                print({k: v for k, v in rows[-1].items() if k not in ("eval_curve",)}, flush=True)
+                traced = argparse.Namespace(**{**vars(one), "profile": traces.pop("brax", None)})
+                rows.append({"num_envs": num_envs, **run_brax(traced, seed, num_evals, on_eval=partial)})
+                print({k: v for k, v in rows[-1].items() if k not in ("eval_curve", "profile")}, flush=True)
                 done(rows)
     return rows
 

@@ -10,6 +10,10 @@ longer (bench_train keeps the rows finished by then, and the compile and chunk t
 cut part-way, as a row marked `partial`). The stages:
 
 - profile: a jax.profiler trace of one training chunk, summarized (where the iteration goes).
+- profile_pair: jaxsac's chunk past warm-up (50 iterations) and Brax's SAC's second epoch (68
+  iterations) traced in one process, each summarized per iteration, and compared
+  (`profile_comparison`: kernels, command buffers, while/cond thunks, memcpys per iteration;
+  estimated 2.5-3.5 min on an H100, not measured).
 - ab: short halfcheetah runs (100k steps) that differ in one setting each: the default,
   CUDA-graph command buffers over loops and conditionals, the same in concurrent scheduling,
   autotuning off.
@@ -105,6 +109,10 @@ def stages() -> dict[str, list[Run]]:
         "profile": [Run("profile_halfcheetah", "bench_train",
                         ["--impl", "jaxsac", "--total-steps", "25600", "--chunk-steps", "6400", "--eval-episodes", "16",
                          "--profile", trace])],
+        "profile_pair": [Run("profile_pair_halfcheetah", "bench_train",
+                             ["--impl", "jaxsac", "brax", "--total-steps", "25600", "--chunk-steps", "6400",
+                              "--brax-evals", "3", "--eval-every", "1000000", "--eval-episodes", "16",
+                              "--profile", os.path.join(tempfile.gettempdir(), "jaxsac-brax-trace")])],
         "ab": [
             Run("ab_default", "bench_train", SHORT),
             Run("ab_command_buffers", "bench_train", SHORT, COMMAND_BUFFERS),

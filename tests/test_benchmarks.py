@@ -433,3 +433,132 @@ def test_suite_ttr_stages_run_every_brax_seed_of_r_once():
             assert (args.eval_every, args.eval_episodes, args.total_steps) == (100_000, 128, 1_000_000)
             seeds += list(zip(args.brax_seeds, bench_train.brax_num_evals(args)))
         assert sorted(seeds) == evals
+
+
+def _profile(iterations, device, host):
+    """A profile summary as `summarize` writes it: `device` and `host` map event names to
+    (count, total ms) over the whole trace, one timeline each."""
+    def timeline(events, is_device):
+        top = [{"name": n, "count": c, "total_ms": ms, "mean_us": 1e3 * ms / c} for n, (c, ms) in events.items()]
+        return {"plane": "/device:GPU:0" if is_device else "/host:CPU", "line": "Stream #1" if is_device else "python3",
+                "device": is_device, "events": sum(c for c, _ in events.values()), "busy_ms": 1.0, "span_ms": 2.0,
+                "top": sorted(top, key=lambda e: -e["total_ms"])}
+    events = sum(c for c, _ in device.values())
+    return {"xplane": "x.xplane.pb", "timelines": [timeline(device, True), timeline(host, False)],
+            "device_events": events, "per_iteration": {"iterations": iterations, "device_events": events / iterations,
+                                                       "device_busy_ms": 3.0, "device_span_ms": 4.0,
+                                                       "device_gaps_over_10us": 0.0}}
+
+
+def test_profile_comparison_counts_kernels_launches_and_copies_per_iteration_on_each_side():
+    # jaxsac: 10 iterations; Brax: 4. Per iteration jaxsac runs 3 + 2 fusion kernels and a
+    # predicate copy, Brax 3 + 1 and no copy.
+    a = _profile(10, {"loop_add_fusion_11": (30, 3.0), "loop_add_fusion_2": (20, 1.0), "MemcpyD2H": (10, 0.1)},
+                 {"command_buffer::execute": (50, 5.0), "while.63": (50, 4.0), "while.122": (150, 2.0),
+                  "cond.320": (10, 8.0), "cuMemcpyDtoHAsync": (10, 0.2), "conditional_x": (99, 0.1)})
+    b = _profile(4, {"loop_add_fusion_7": (12, 1.2), "gemm_fusion_dot_3": (4, 0.8)},
+                 {"command_buffer::execute": (8, 1.0), "while.9": (20, 3.0)})
+    c = profile_summary.compare(a, b, labels=("jaxsac", "brax"), top=10)
+    per = c["per_iteration"]
+    assert c["labels"] == ["jaxsac", "brax"] and c["iterations"] == {"jaxsac": 10, "brax": 4}
+    assert per["device_events"] == {"jaxsac": 6.0, "brax": 4.0, "difference": 2.0}
+    assert per["device_kernels"] == {"jaxsac": 5.0, "brax": 4.0, "difference": 1.0}
+    assert per["device_d2h"] == {"jaxsac": 1.0, "brax": 0.0, "difference": 1.0}
+    assert per["device_busy_ms"]["difference"] == 0.0
+    assert per["device_kernel_ms"]["jaxsac"] == pytest.approx(0.4) and per["device_kernel_ms"]["brax"] == pytest.approx(0.5)
+    host = per["host"]
+    assert host["command_buffer::execute"] == {"jaxsac": 5.0, "brax": 2.0, "difference": 3.0}
+    assert host["while.*"] == {"jaxsac": 20.0, "brax": 5.0, "difference": 15.0}
+    assert host["cond.*"] == {"jaxsac": 1.0, "brax": 0.0, "difference": 1.0}  # conditional_x is no cond thunk
+    assert host["memcpy_d2h"]["jaxsac"] == 1.0 and host["memcpy"]["brax"] == 0.0
+    assert c["host_while"] == {"jaxsac": {"while.122": 15.0, "while.63": 5.0}, "brax": {"while.9": 5.0}}
+    kernels = {k["name"]: k for k in c["kernels"]}
+    assert kernels["loop_add_fusion_11"]["jaxsac"] == 3.0 and kernels["loop_add_fusion_11"]["brax"] == 0.0
+    assert kernels["gemm_fusion_dot_3"]["difference"] == -1.0
+    # Families merge XLA's numbered fusions: 5 add fusions per iteration against 3.
+    families = {f["name"]: f for f in c["kernel_families"]}
+    assert (families["loop_add_fusion"]["jaxsac"], families["loop_add_fusion"]["brax"]) == (5.0, 3.0)
+    assert families["loop_add_fusion"]["difference"] == 2.0 and families["gemm_fusion_dot"]["brax"] == 1.0
+    assert profile_summary.family("input_reduce_fusion") == "input_reduce_fusion"
+    assert c["truncated"] == {"jaxsac": [], "brax": []}
+    # A top list that left events out is named.
+    a["timelines"][0]["events"] += 7
+    assert profile_summary.compare(a, b)["truncated"]["jaxsac"] == ["/device:GPU:0 | Stream #1"]
+
+
+def test_profile_summary_compares_two_files_or_one_results_file_with_two_profiled_rows(tmp_path, capsys):
+    a = _profile(10, {"k_1": (10, 1.0)}, {"while.1": (20, 1.0)})
+    b = _profile(5, {"k_2": (10, 1.0)}, {"while.2": (5, 1.0)})
+    (tmp_path / "a.json").write_text(json.dumps(a))
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    results = tmp_path / "train.json"
+    results.write_text(json.dumps({"rows": [{"impl": "jaxsac", "profile": a}, {"impl": "floor"},
+                                            {"impl": "brax", "profile": b}]}))
+    out = tmp_path / "cmp.json"
+    for files in ([str(tmp_path / "a.json"), str(tmp_path / "b.json")], [str(results)]):
+        assert profile_summary.main(["--compare", *files, "--out", str(out)]) == 0
+        c = json.loads(out.read_text())
+        assert c["per_iteration"]["host"]["while.*"]["difference"] == 1.0  # 2 per iteration against 1
+        assert c["per_iteration"]["device_kernels"]["difference"] == -1.0
+    assert c["labels"] == ["jaxsac", "brax"] and "host while.*" in capsys.readouterr().out
+    lone = tmp_path / "lone.json"
+    lone.write_text(json.dumps({"rows": [{"impl": "jaxsac", "profile": a}]}))
+    for argv in (["--compare", str(lone)], ["--compare", str(tmp_path / "missing.json"), str(lone)],
+                 [str(tmp_path), "--compare", str(lone)], []):
+        assert profile_summary.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error:") and "\n" not in err
+
+
+def test_bench_train_refuses_a_brax_profile_without_an_epoch_past_the_compiled_one(capsys):
+    assert bench_train.main(["--impl", "brax", "--profile", "/tmp/unused-trace", "--brax-evals", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--brax-evals must be >= 3" in err and "\n" not in err
+
+
+def test_brax_epoch_iterations_follow_brax_sac_and_the_suite_pair_traces_past_warm_up():
+    from benchmarks import suite
+
+    # Brax's halfcheetah notebook run: 1M steps, 8,192 prefill, 11 evaluations.
+    assert bench_train.brax_epoch_iterations(1_000_000, 128, 8192, 11) == 775
+    assert bench_train.brax_epoch_iterations(1024, 16, 256, 3) == 24
+    (run,) = suite.stages()["profile_pair"]
+    args = bench_train.parser().parse_args(suite.command(run, "h100")[2:])
+    assert set(args.impl) == {"jaxsac", "brax"} and args.profile and bench_train.brax_num_evals(args) == [3]
+    (num_envs,) = args.num_envs
+    iterations = bench_train.brax_epoch_iterations(args.total_steps, num_envs, args.learning_starts, 3)
+    # Brax's two epochs end exactly at total steps; jaxsac's traced chunk starts past warm-up.
+    assert iterations == 68 and 8192 + 2 * iterations * num_envs == args.total_steps
+    chunks = args.total_steps // args.chunk_steps
+    traced = -(-args.learning_starts // args.chunk_steps)
+    assert traced < chunks and traced * args.chunk_steps >= args.learning_starts
+
+
+@pytest.mark.slow
+def test_bench_train_profiles_brax_second_epoch_beside_jaxsac_and_compares_them(tmp_path):
+    out, trace = tmp_path / "pair.json", tmp_path / "trace"
+    # Brax's `fast` env (both arms have it): 1,024 steps of 16 envs, 256 of prefill, 3 evaluations:
+    # two Brax epochs of 24 iterations; jaxsac's chunks of 16 iterations, the second traced.
+    assert bench_train.main(["--impl", "jaxsac", "brax", "--env", "fast", "--total-steps", "1024", "--num-envs", "16",
+                             "--batch-size", "32", "--updates-per-iteration", "1", "--learning-starts", "256",
+                             "--buffer-size", "2048", "--eval-episodes", "2", "--eval-every", "100000",
+                             "--brax-evals", "3", "--chunk-steps", "256", "--hidden", "8", "8",
+                             "--profile", str(trace), "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    jax_row, brax_row = result["rows"]
+    assert jax_row["profile"]["xplane"].startswith(str(trace / "jaxsac"))
+    assert brax_row["profile"]["xplane"].startswith(str(trace / "brax"))
+    assert jax_row["profiled_chunk"] == 1 and brax_row["profiled_epoch"] == 1
+    profile = brax_row["profile"]
+    assert profile["per_iteration"]["iterations"] == 24
+    assert set(profile["per_iteration"]) >= {"device_events", "device_busy_ms", "device_span_ms"}
+    host = [t for t in profile["timelines"] if not t["device"]]
+    assert host and all(t["top"] for t in host)
+    names = {e["name"] for t in host for e in t["top"]}
+    # The second epoch's program and no evaluation: the trace stops as Brax calls its evaluator.
+    assert any("training_epoch_with_timing" in n for n in names)
+    assert not any(n.startswith("$acting.py") for n in names)
+    comparison = result["profile_comparison"]
+    assert comparison["iterations"] == {"jaxsac": 16, "brax": 24}
+    while_loops = comparison["per_iteration"]["host"]["while.*"]
+    assert while_loops["jaxsac"] > 0 and while_loops["brax"] > 0  # XLA's CPU thunks name them too
