@@ -119,11 +119,11 @@ def validate_sac(cfg: SACConfig) -> None:
     from jaxsac import agents  # the registry: a variant registered by the user is valid too
 
     if cfg.algo not in agents.names():
-        raise ConfigError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(agents.names())}")
+        raise ConfigError(f"algo must be one of {', '.join(agents.names())}, got {cfg.algo!r}")
     if cfg.log_std_param not in LOG_STD_PARAMS:
-        raise ConfigError(f"unknown log_std_param {cfg.log_std_param!r}; choose one of {', '.join(LOG_STD_PARAMS)}")
+        raise ConfigError(f"log_std_param must be one of {', '.join(LOG_STD_PARAMS)}, got {cfg.log_std_param!r}")
     if cfg.activation not in ACTIVATIONS:
-        raise ConfigError(f"unknown activation {cfg.activation!r}; choose one of {', '.join(sorted(ACTIVATIONS))}")
+        raise ConfigError(f"activation must be one of {', '.join(sorted(ACTIVATIONS))}, got {cfg.activation!r}")
     if not cfg.hidden_sizes or any(int(h) <= 0 for h in cfg.hidden_sizes):
         raise ConfigError(f"hidden_sizes must be non-empty positive widths, got {cfg.hidden_sizes}")
     if cfg.num_critics < 1:

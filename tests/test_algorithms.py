@@ -102,7 +102,7 @@ def test_the_target_entropy_is_given_or_scales_with_the_action_dimensions():
 @pytest.mark.parametrize(
     "changes, message",
     [
-        ({"algo": "v3"}, "unknown algo 'v3'; choose one of v1, v2"),
+        ({"algo": "v3"}, "algo must be one of v1, v2, got 'v3'"),
         ({"policy_lr": 0.0}, "policy_lr must be > 0, got 0.0"),
         ({"q_lr": -1e-3}, "q_lr must be > 0"),
         ({"gamma": 1.5}, r"gamma must be in \[0, 1\], got 1.5"),

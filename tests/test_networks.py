@@ -51,7 +51,7 @@ def test_softplus_log_std_has_a_floor_and_a_gradient_everywhere():
     clip = Policy(action_size=4, hidden_sizes=(8,), log_std_min=np.log(1e-3))
     clip_grad = jax.grad(lambda b: jnp.sum(log_std_of(b, clip)[:2]))(bias)
     assert float(clip_grad[0]) == 0 and float(clip_grad[1]) > 0
-    with pytest.raises(ConfigError, match="unknown log_std_param 'exp'"):
+    with pytest.raises(ConfigError, match="log_std_param must be one of clip, softplus, got 'exp'"):
         SACConfig(log_std_param="exp")
     assert clip.log_std_param == "clip" and SACConfig().log_std_param == "clip"
     with pytest.raises(ValueError, match="unknown log_std_param 'exp'"):  # the module alone, too
@@ -109,5 +109,5 @@ def test_value_network_and_configurable_activation():
 def test_unknown_activation_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown activation 'swishy'; choose one of"):
         get_activation("swishy")
-    with pytest.raises(ConfigError, match="unknown activation"):
+    with pytest.raises(ConfigError, match="activation must be one of"):
         SACConfig(activation="swishy")

@@ -212,7 +212,7 @@ def test_observation_normalization_tracks_the_data():
         ({"learning_starts": -1}, "learning_starts must be >= 0"),
         ({"updates_per_iteration": 0}, "updates_per_iteration must be > 0"),
         ({"num_seeds": 1.5}, "num_seeds must be an integer"),
-        ({"algo": "v3"}, "unknown algo 'v3'; choose one of v1, v2"),
+        ({"algo": "v3"}, "algo must be one of v1, v2, got 'v3'"),
     ],
 )
 def test_train_config_errors(changes, message):
