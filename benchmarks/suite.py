@@ -45,6 +45,10 @@ cut part-way, as a row marked `partial`). The stages:
   files.
 - ttr_b_once: ttr_b's seeds 1 and 2 both evaluated once, at the end (about 380 s on an H100),
   for a call with too little time left for ttr_b; Brax's times to R are then upper bounds.
+- population_64: Brax's seed 0 (one evaluation), then jaxsac's 64 agents of the same full run in
+  a process of its own; with `--timeout 380` Brax finishes (about 190 s on an H100) and jaxsac
+  leaves a partial row of about 8 chunks, whose steady chunk time projects its 1M-step
+  wall-clock for the per-agent ratio against Brax's (item 4 of the time-to-return issue).
 - fast_a: the fast recipe's candidates (FAST_CANDIDATES), each 3 agents vmapped, 1M steps,
   evaluated as in ttr_a; `benchmarks/ttr.py` with the ttr files picks the fastest to R.
   Estimated on an H100 from the floors and update rates: 150-210 s each, about 560 s in all.
@@ -152,6 +156,12 @@ def stages() -> dict[str, list[Run]]:
         # ttr_b where a call has under ~450 s: R's two other seeds, each evaluated once at the end.
         "ttr_b_once": [Run("ttr_halfcheetah_b_once", "bench_train",
                            ["--impl", "brax", "--brax-seeds", "1", "2", "--brax-evals", "1", *TTR])],
+        # 64 agents' full run does not fit one process of 10 minutes (about 890 s on an H200):
+        # run with --timeout 380, its partial row's chunk times project the rest.
+        "population_64": [Run("population_64_brax_seed0", "bench_train",
+                              ["--impl", "brax", "--brax-seeds", "0", "--brax-evals", "1", *ONCE]),
+                          Run("population_64_jaxsac", "bench_train",
+                              ["--impl", "jaxsac", "--num-seeds", "64", "--eval-episodes", "16", *ONCE])],
         "fast_a": [Run(f"ttr_halfcheetah_fast_{name}", "bench_train",
                        ["--impl", "jaxsac", "--num-seeds", "3", *argv, *TTR]) for name, argv in FAST_CANDIDATES],
         "pg_jax_floor": [
