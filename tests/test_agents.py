@@ -80,6 +80,9 @@ def make_toy(cfg, observation_size, action_size, axis_name=None):
 @pytest.fixture(scope="module", autouse=True)
 def registered():
     agents.register("toy", make_toy)
+    yield
+    # Other test modules in this process see only the library's own variants.
+    core._REGISTRY.pop("toy", None)
 
 
 @pytest.mark.slow
