@@ -67,9 +67,8 @@ import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 
-from benchmarks.bench_train import (  # noqa: E402
-    CompileClock, brax_timeline, buffer_ideal_bytes, divergence, install_brax_shim, training_rate,
-)
+from benchmarks import bench_train  # noqa: E402
+from benchmarks.bench_train import CompileClock, brax_timeline, install_brax_shim, training_rate  # noqa: E402
 from benchmarks.common import card_name, environment, markdown_table, write_json  # noqa: E402
 from jaxsac.config import ConfigError  # noqa: E402
 from jaxsac.envs import playground  # noqa: E402
@@ -116,8 +115,9 @@ def load_env(name: str, impl: str):
         raise ConfigError(f"Playground could not load {name!r} with impl {impl!r}: {' '.join(str(e).split())}") from None
 
 
-def env_info(env) -> dict:
-    config = getattr(env, "_config", None)
+def env_info(env=None, name: str | None = None) -> dict:
+    """The timing and size settings of a loaded Playground env's config, or of env `name`'s default one."""
+    config = getattr(env, "_config", None) if env is not None else playground.registry().get_default_config(name)
     keys = ("ctrl_dt", "sim_dt", "episode_length", "action_repeat", "naconmax", "njmax")
     return {k: config.get(k) for k in keys if config is not None and k in config}
 
@@ -235,74 +235,23 @@ def jaxsac_config(args, impl: str, seeds: int):
 
 
 def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
-    """One jaxsac run of `seeds` vmapped agents (as bench_train's, on the Playground env)."""
-    from jaxsac.run import driver
-    from jaxsac.run.population import population_inputs
-
+    """One jaxsac run of `seeds` vmapped agents: bench_train's, on the Playground env. Its row's
+    `impl` is the physics (bench_train's names the arm, here `arm`)."""
     cfg = jaxsac_config(args, impl, seeds)
+    head = {"arm": "jaxsac", "impl": impl, "env": args.env, "card": card_name(), "preset": PRESET,
+            "eval_episodes": cfg.eval_episodes, "deterministic_eval": True}
+    partial = None if on_chunk is None else (lambda part: on_chunk({**part, **head}))
     with CompileClock() as clock:
-        t0 = time.perf_counter()
         try:
-            program, _, hparams, seed_list = driver.build(cfg)
+            row = bench_train.run_jaxsac(argparse.Namespace(), seeds, on_chunk=partial, cfg=cfg)
+        except ConfigError:
+            raise
         except ValueError as e:
             raise ConfigError(" ".join(str(e).split())) from None
-        setup_s = time.perf_counter() - t0
-        compiled = program.compile(program.abstract_state(hparams[0]))
-        run_chunk, evaluate = compiled["chunk"][0], compiled["eval"][0]
-        inputs = population_inputs(program, hparams, seed_list)
-        t = time.perf_counter()
-        init = jax.jit(program.init).lower(*inputs).compile()
-        compiled["init"] = (init, time.perf_counter() - t)
-        program_compile_s = {name: seconds for name, (_, seconds) in compiled.items()}
-        compile_s = time.perf_counter() - t0 - setup_s
-        state = init(*inputs)
-        jax.block_until_ready(state)
-        trainer = program.loop
-        head = {"arm": "jaxsac", "impl": impl, "env": args.env, "seeds": seeds, "card": card_name(),
-                "num_envs": cfg.num_envs, "preset": PRESET, "setup_s": setup_s, "compile_s": compile_s,
-                "program_compile_s": program_compile_s, "eval_every": cfg.eval_every,
-                "eval_episodes": cfg.eval_episodes, "deterministic_eval": True}
-        chunk_times, curve, eval_curve = [], [], []
-        evaluated_s, last_bucket, metrics = 0.0, 0, {}
-        for i in range(trainer.num_chunks):
-            t = time.perf_counter()
-            state, metrics = run_chunk(state)
-            jax.block_until_ready(metrics)
-            chunk_times.append(time.perf_counter() - t)
-            metrics = {k: np.asarray(v)[:seeds, 0] for k, v in jax.device_get(metrics).items()}
-            curve.append({k: np.asarray(metrics[k]).tolist() for k in
-                          ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy", "invalid_steps")
-                          if k in metrics})
-            done = int(np.asarray(metrics["env_steps"]).reshape(-1)[0])
-            print("jaxsac chunk", i + 1, "/", trainer.num_chunks, done, f"{chunk_times[-1]:.2f}s", flush=True)
-            if done // cfg.eval_every > last_bucket or i == trainer.num_chunks - 1:
-                last_bucket = done // cfg.eval_every
-                t = time.perf_counter()
-                ev = jax.device_get(evaluate(state))
-                now = time.perf_counter()
-                evaluated_s += now - t
-                returns = np.asarray(ev["eval_return_mean"], np.float64)[:seeds].tolist()
-                eval_curve.append({"env_steps": done, "eval_returns": returns, "eval_return": float(np.mean(returns)),
-                                   "wall_s": now - t0, "eval_s": now - t, "train_wall_s": now - t0 - evaluated_s})
-                print("jaxsac eval", done, np.round(returns, 1).tolist(), f"{now - t0:.1f}s", flush=True)
-            if on_chunk is not None:
-                on_chunk({**head, "partial": True, "chunks_done": i + 1, "chunks": trainer.num_chunks,
-                          "chunk_times_s": chunk_times, "curve": curve, "eval_curve": eval_curve,
-                          **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds)})
-        total_s = time.perf_counter() - t0
-    returns = eval_curve[-1]["eval_returns"]
-    train_wall_s = total_s - evaluated_s
-    buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
     return {
-        **head, "env_info": env_info(trainer.env.raw.env), "env_steps": trainer.total_steps,
-        "total_s": total_s, "compile_measured_s": clock.within(t0, t0 + total_s),
-        "train_s": sum(chunk_times), "eval_s": evaluated_s, "evals": len(eval_curve), "train_wall_s": train_wall_s,
-        "env_steps_per_s": trainer.total_steps * seeds / train_wall_s,
-        **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds),
-        "eval_return_mean": float(np.mean(returns)), "eval_returns": returns, "eval_curve": eval_curve,
-        "chunk_times_s": chunk_times, "curve": curve, **divergence(curve, cfg.learning_starts),
-        "final_q_loss": np.asarray(metrics["q_loss"]).tolist(),
-        "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": buffer_ideal_bytes(state),
+        **row, **head, "env_info": env_info(name=args.env), "compile_measured_s": clock.within(),
+        # Env steps of all agents over the wall-clock without evaluations, compile included.
+        "env_steps_per_s": row["env_steps"] * seeds / row["train_wall_s"],
         "config": {k: getattr(cfg, k) for k in ("num_envs", "batch_size", "updates_per_iteration", "policy_lr",
                                                 "q_lr", "alpha_lr", "gamma", "tau", "hidden_sizes", "q_layer_norm",
                                                 "normalize_obs", "buffer_size", "learning_starts", "log_every",

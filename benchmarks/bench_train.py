@@ -129,15 +129,16 @@ def divergence(curve: list[dict], learning_starts: int) -> dict:
     return {"peak_q_loss": peak.tolist(), "diverged_seeds": int(np.sum(peak > DIVERGED_Q_LOSS))}
 
 
-def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
-    """One jaxsac run, evaluated at the first chunk end past every multiple of `args.eval_every`
+def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
+    """One jaxsac run, evaluated at the first chunk end past every multiple of `cfg.eval_every`
     env steps and after the last chunk. `on_chunk(row)` gets the row so far after every chunk
     (`partial`: the compile and chunk times, the curves), so a run stopped part-way still
-    leaves those."""
+    leaves those. `cfg`: the run's TrainConfig (default: this benchmark's, from `args`)."""
     from jaxsac.run import driver
     from jaxsac.run.population import population_inputs
 
-    cfg = jaxsac_config(args, seeds)
+    cfg = jaxsac_config(args, seeds) if cfg is None else cfg
+    profile = getattr(args, "profile", None)
     t0 = time.perf_counter()
     program, _, hparams, seed_list = driver.build(cfg)
     tc = time.perf_counter()
@@ -158,23 +159,23 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
     evaluated_s = 0.0  # seconds of every evaluation so far
     last_bucket = 0
     # The traced chunk is the first that starts past warm-up, where every iteration updates.
-    profiled = min(trainer.num_chunks - 1, -(-cfg.learning_starts // trainer.steps_per_chunk)) if args.profile else None
+    profiled = min(trainer.num_chunks - 1, -(-cfg.learning_starts // trainer.steps_per_chunk)) if profile else None
     for i in range(trainer.num_chunks):
         t = time.perf_counter()
-        with jax.profiler.trace(args.profile) if i == profiled else contextlib.nullcontext():
+        with jax.profiler.trace(profile) if i == profiled else contextlib.nullcontext():
             state, metrics = run_chunk(state)
             jax.block_until_ready(metrics)
         chunk_times.append(time.perf_counter() - t)
         metrics = {k: np.asarray(v)[:seeds, 0] for k, v in jax.device_get(metrics).items()}  # replica 0 of each agent
         # A few scalars per chunk, so a run that does not learn shows where it went wrong.
         curve.append({k: np.asarray(metrics[k]).tolist() for k in
-                      ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy")
+                      ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy", "invalid_steps")
                       if k in metrics})
         print("chunk", {k: np.round(np.mean(v), 4).item() for k, v in curve[-1].items()},
               f"{chunk_times[-1]:.1f}s", flush=True)
         done = int(np.asarray(metrics["env_steps"]).reshape(-1)[0])
-        if done // args.eval_every > last_bucket or i == trainer.num_chunks - 1:
-            last_bucket = done // args.eval_every
+        if done // cfg.eval_every > last_bucket or i == trainer.num_chunks - 1:
+            last_bucket = done // cfg.eval_every
             t = time.perf_counter()
             ev = jax.device_get(evaluate(state))
             now = time.perf_counter()
@@ -186,7 +187,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
         if on_chunk is not None:
             on_chunk({"impl": "jaxsac", "seeds": seeds, "partial": True, "chunks_done": i + 1,
                       "chunks": trainer.num_chunks, "compile_s": compile_s, "program_compile_s": program_compile_s,
-                      "chunk_times_s": chunk_times, "curve": curve, "eval_every": args.eval_every,
+                      "chunk_times_s": chunk_times, "curve": curve, "eval_every": cfg.eval_every,
                       "eval_curve": eval_curve, "profiled_chunk": profiled, **divergence(curve, cfg.learning_starts),
                       **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds)})
     total_s = time.perf_counter() - t0
@@ -199,19 +200,19 @@ def run_jaxsac(args, seeds: int, on_chunk=None) -> dict:
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
         # eval_s: every evaluation's seconds together (`evals` of them; the last is the final one).
-        "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times),
+        "setup_s": tc - t0, "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times),
         "eval_s": evaluated_s, "evals": len(eval_curve),
-        "without_compile_s": total_s - compile_s,
+        "without_compile_s": total_s - compile_s, "train_wall_s": total_s - evaluated_s,
         "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
         **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds),
         "eval_return_mean": float(np.mean(returns)), "eval_returns": returns,
-        "eval_every": args.eval_every, "eval_curve": eval_curve,
+        "eval_every": cfg.eval_every, "eval_curve": eval_curve,
         "chunk_times_s": chunk_times, "curve": curve, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,
         "buffer_overhead": buffer_bytes / ideal - 1.0,
         # The traced chunk runs slower: leave it out when comparing chunk times.
         "profiled_chunk": profiled,
         "final_q_loss": np.asarray(metrics["q_loss"]).tolist(), **divergence(curve, cfg.learning_starts),
-        "profile": profile_of(args.profile, trainer.iterations_per_chunk) if args.profile else None,
+        "profile": profile_of(profile, trainer.iterations_per_chunk) if profile else None,
     }
 
 

@@ -107,6 +107,23 @@ class Run(NamedTuple):
     xla_flags: str = ""
 
 
+def playground_stages(physics: str) -> dict[str, list[Run]]:
+    """The pg_<physics>_* stages: Playground's CheetahRun on MJX-JAX ("jax") or MuJoCo Warp ("warp")."""
+    env = ["--env", "CheetahRun", "--physics", physics]
+    floor = ["--arm", "floor", *env, "--floor-steps", "200", "--floor-variants"]
+    full = [*env, "--total-steps", "1000000", *TTR]
+    return {
+        f"pg_{physics}_floor": [
+            Run(f"pg_floor_cheetahrun_{physics}", "bench_playground", [*floor, "raw", "--num-envs", "128", "1024", "4096"]),
+            Run(f"pg_floor_wrapped_cheetahrun_{physics}", "bench_playground",
+                [*floor, "brax_wrapped", "jaxsac_env", "--num-envs", "128"])],
+        f"pg_{physics}_a": [Run(f"pg_cheetahrun_{physics}_a", "bench_playground",
+                                ["--arm", "jaxsac", "brax", *full, "--num-seeds", "3", "--brax-seeds", "0"])],
+        f"pg_{physics}_b": [Run(f"pg_cheetahrun_{physics}_b", "bench_playground",
+                                ["--arm", "brax", *full, "--brax-seeds", "1", "2"])],
+    }
+
+
 def stages() -> dict[str, list[Run]]:
     trace = os.path.join(tempfile.gettempdir(), "jaxsac-trace")
     return {
@@ -164,32 +181,7 @@ def stages() -> dict[str, list[Run]]:
                               ["--impl", "jaxsac", "--num-seeds", "64", "--eval-episodes", "16", *ONCE])],
         "fast_a": [Run(f"ttr_halfcheetah_fast_{name}", "bench_train",
                        ["--impl", "jaxsac", "--num-seeds", "3", *argv, *TTR]) for name, argv in FAST_CANDIDATES],
-        "pg_jax_floor": [
-            Run("pg_floor_cheetahrun_jax", "bench_playground",
-                ["--arm", "floor", "--env", "CheetahRun", "--physics", "jax", "--num-envs", "128", "1024", "4096",
-                 "--floor-steps", "200", "--floor-variants", "raw"]),
-            Run("pg_floor_wrapped_cheetahrun_jax", "bench_playground",
-                ["--arm", "floor", "--env", "CheetahRun", "--physics", "jax", "--num-envs", "128",
-                 "--floor-steps", "200", "--floor-variants", "brax_wrapped", "jaxsac_env"])],
-        "pg_jax_a": [Run("pg_cheetahrun_jax_a", "bench_playground",
-                         ["--arm", "jaxsac", "brax", "--env", "CheetahRun", "--physics", "jax", "--num-seeds", "3",
-                          "--brax-seeds", "0", "--total-steps", "1000000", *TTR])],
-        "pg_jax_b": [Run("pg_cheetahrun_jax_b", "bench_playground",
-                         ["--arm", "brax", "--env", "CheetahRun", "--physics", "jax", "--brax-seeds", "1", "2",
-                          "--total-steps", "1000000", *TTR])],
-        "pg_warp_floor": [
-            Run("pg_floor_cheetahrun_warp", "bench_playground",
-                ["--arm", "floor", "--env", "CheetahRun", "--physics", "warp", "--num-envs", "128", "1024", "4096",
-                 "--floor-steps", "200", "--floor-variants", "raw"]),
-            Run("pg_floor_wrapped_cheetahrun_warp", "bench_playground",
-                ["--arm", "floor", "--env", "CheetahRun", "--physics", "warp", "--num-envs", "128",
-                 "--floor-steps", "200", "--floor-variants", "brax_wrapped", "jaxsac_env"])],
-        "pg_warp_a": [Run("pg_cheetahrun_warp_a", "bench_playground",
-                          ["--arm", "jaxsac", "brax", "--env", "CheetahRun", "--physics", "warp", "--num-seeds", "3",
-                           "--brax-seeds", "0", "--total-steps", "1000000", *TTR])],
-        "pg_warp_b": [Run("pg_cheetahrun_warp_b", "bench_playground",
-                          ["--arm", "brax", "--env", "CheetahRun", "--physics", "warp", "--brax-seeds", "1", "2",
-                           "--total-steps", "1000000", *TTR])],
+        **{name: runs for physics in ("jax", "warp") for name, runs in playground_stages(physics).items()},
     }
 
 
