@@ -175,3 +175,22 @@ def assert_trees_bitwise_equal(a: dict, b: dict) -> int:
         # Bitwise, so that NaN payloads and -0.0 count too.
         assert x.tobytes() == y.tobytes(), f"{path} differs"
     return len(paths)
+
+
+def constant_action_rollout(env, steps: int):
+    """A jitted `run(keys, step_offsets, actions) -> (s0, (results, obs, step_counts))`: the envs
+    reset from `keys`, their step counts shifted by `step_offsets`, then `steps` steps of `env`
+    (an AutoResetEnv), each env with its own constant action."""
+
+    @jax.jit
+    def run(keys, step_offsets, actions):
+        s0 = jax.vmap(env.reset)(keys)
+        s0 = s0.replace(step_count=s0.step_count + step_offsets)
+
+        def body(s, _):
+            s, r = jax.vmap(env.step)(s, actions)
+            return s, (r, s.obs, s.step_count)
+
+        return s0, jax.lax.scan(body, s0, None, length=steps)[1]
+
+    return run

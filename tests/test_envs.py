@@ -14,9 +14,9 @@ from gymnasium.envs.classic_control import pendulum as gym_pendulum
 from scipy import stats
 
 import jaxsac.envs as envs
+from _runs import constant_action_rollout
 from jaxsac.envs import brax_env
-from jaxsac.envs.base import EnvState, RawEnv
-from jaxsac.envs.base import AutoResetEnv
+from jaxsac.envs.base import AutoResetEnv, EnvState, RawEnv
 
 # brax announces it is unmaintained and uses MuJoCo fields MJX has deprecated: noise here.
 pytestmark = [
@@ -310,19 +310,8 @@ def _brax_rollout(backend):
     """(env, jitted rollout); the rollout resets `keys`, offsets step counts, then steps
     each env with its own constant action. Cached so each backend compiles once."""
     env = envs.make(BRAX_ENV, backend=backend, episode_length=BRAX_LIMIT)
-
-    @jax.jit
-    def run(keys, step_offset, actions):
-        s0 = jax.vmap(env.reset)(keys)
-        s0 = s0.replace(step_count=s0.step_count + step_offset)
-
-        def body(s, _):
-            s, r = jax.vmap(env.step)(s, actions)
-            return s, (r, s.obs, s.step_count)
-
-        return jax.lax.scan(body, s0, None, length=BRAX_T)[1]
-
-    return env, run
+    rollout = constant_action_rollout(env, BRAX_T)
+    return env, lambda keys, step_offset, actions: rollout(keys, step_offset, actions)[1]
 
 
 @pytest.fixture(scope="module")

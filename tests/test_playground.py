@@ -23,7 +23,7 @@ import pytest
 
 pytest.importorskip("mujoco_playground")
 
-from _runs import TINY, assert_trees_bitwise_equal, cli_env, restore_tree  # noqa: E402
+from _runs import TINY, assert_trees_bitwise_equal, cli_env, constant_action_rollout, restore_tree  # noqa: E402
 from jaxsac import envs, presets  # noqa: E402
 from jaxsac.cli import main  # noqa: E402
 from jaxsac.config import TrainConfig  # noqa: E402
@@ -153,18 +153,7 @@ def rollout():
     offsets = jnp.array([0, 0, 0, -1000, 0, 0], jnp.int32)
     actions = jnp.array([[0.3], [5.0], [1.0], [0.3], [jnp.nan], [0.3]])
 
-    @jax.jit
-    def run(keys, offsets, actions):
-        s0 = jax.vmap(env.reset)(keys)
-        s0 = s0.replace(step_count=s0.step_count + offsets)
-
-        def body(s, _):
-            s, r = jax.vmap(env.step)(s, actions)
-            return s, (r, s.obs, s.step_count)
-
-        return s0, jax.lax.scan(body, s0, None, length=T)[1]
-
-    s0, (results, obs, counts) = jax.device_get(run(keys, offsets, actions))
+    s0, (results, obs, counts) = jax.device_get(constant_action_rollout(env, T)(keys, offsets, actions))
     return env, s0, results, obs, counts
 
 
