@@ -367,8 +367,8 @@ def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs) -> 
         summary = f"; eval return {means.mean():.1f}" + (
             f" (mean over {means.size} agents, min {means.min():.1f}, max {means.max():.1f})" if means.size > 1 else "")
     if result.diverged:
-        summary += f"; warning: {len(result.diverged)} agent{'s' * (len(result.diverged) > 1)} diverged " \
-                   f"({next(iter(result.diverged.values()))})"
+        first = next(iter(result.diverged.values()))
+        summary += f"; warning: {driver.agents_text(len(result.diverged))} diverged ({first})"
     if len(result.members) > 1:
         from jaxsac.sweep import SUMMARY_MD
         with open(os.path.join(out, SUMMARY_MD)) as f:

@@ -38,7 +38,8 @@ class Agent:
     policy_params: Callable[[Any], Params]
 
     def init_from(self, key: PRNGKey, cfg, dtype=jnp.float32):
-            return self.init(key, {k: jnp.asarray(v, dtype) for k, v in self.hparams(cfg).items()})
+        """`init` with the hyperparameters of `cfg`."""
+        return self.init(key, {k: jnp.asarray(v, dtype) for k, v in self.hparams(cfg).items()})
 
 
 # name -> make(cfg, observation_size, action_size, axis_name) -> Agent
