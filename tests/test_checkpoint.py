@@ -270,6 +270,23 @@ def test_restoring_damaged_data_prints_only_jaxsacs_own_line(small, tmp_path, pa
                        r"\(choose one with --step\)\n", proc.stderr), proc.stderr
 
 
+def test_stray_read_reports_are_dropped_and_others_kept():
+    # asyncio's report of a read that failed inside tensorstore (no Python frames) after the
+    # restore gave up, as a 2-core machine printed it; any other asyncio report still prints.
+    import logging
+    def record(message, error):
+        return logging.LogRecord("asyncio", logging.ERROR, __file__, 1, message, None, (type(error), error, None))
+    stray = ValueError('OUT_OF_RANGE: Error opening "cast" driver: Error reading "00036/.zarray" '
+                       '[tensorstore_spec=\'{"driver":"zarr"}\']')
+    assert not checkpoint._not_a_stray_read(record(f"Future exception was never retrieved\nfuture: <Future {stray!r}>", stray))
+    assert not checkpoint._not_a_stray_read(record("Task exception was never retrieved\nfuture: <Task finished coro=<read() "
+                                                   "defined at site-packages/orbax/checkpoint/serialization.py:1>>",
+                                                   ValueError("read")))
+    other = ValueError("a user's own coroutine failed")
+    assert checkpoint._not_a_stray_read(record(f"Future exception was never retrieved\nfuture: <Future {other!r}>", other))
+    assert checkpoint._not_a_stray_read(record("Unclosed client session", None))
+
+
 @pytest.mark.slow
 def test_resume_past_a_damaged_checkpoint_prints_only_its_warning(small, tmp_path):
     # The resume reads the damaged checkpoint (past its checksums), sets it aside, and resumes

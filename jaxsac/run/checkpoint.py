@@ -133,7 +133,8 @@ def _not_a_stray_read(record: logging.LogRecord) -> bool:
     if not text.startswith(("Task exception was never retrieved", "Future exception was never retrieved")):
         return True
     frames = traceback.extract_tb(record.exc_info[2]) if record.exc_info and record.exc_info[2] else []
-    return not ("orbax" in text or any("orbax" in f.filename for f in frames))
+    # A read that fails inside tensorstore has no Python frames; its message names tensorstore.
+    return not any(mark in text for mark in ("orbax", "tensorstore")) and not any("orbax" in f.filename for f in frames)
 
 
 def _drop_stray_reads() -> None:
