@@ -93,7 +93,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     return {
         "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds, "unroll": unroll,
         "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
-        "us_per_update": 1e6 * t_med / updates, "compile_s": compile_s,
+        "samples_per_s": batch * updates * seeds / t_med, "us_per_update": 1e6 * t_med / updates, "compile_s": compile_s,
         "times_s": times, "profile": summary,
     }
 
@@ -142,7 +142,7 @@ def bench_torch(algo_name: str, batch: int, updates: int, repeats: int, hidden, 
     return {
         "impl": "torch-compile" if compiled else "torch-eager", "algo": algo_name, "batch": batch, "seeds": 1,
         "updates_per_s": updates / t_med, "agent_updates_per_s": updates / t_med,
-        "us_per_update": 1e6 * t_med / updates, "compile_s": warmup_s, "times_s": times,
+        "samples_per_s": batch * updates / t_med, "us_per_update": 1e6 * t_med / updates, "compile_s": warmup_s, "times_s": times,
     }
 
 
@@ -195,8 +195,8 @@ def main(argv=None) -> int:
                     and r["batch"] == row["batch"] and "updates_per_s" in r), None)
         if ref and "updates_per_s" in row:
             row["vs_torch_eager"] = row["agent_updates_per_s"] / ref["updates_per_s"]
-    cols = ["impl", "algo", "batch", "seeds", "unroll", "updates_per_s", "agent_updates_per_s", "us_per_update",
-            "vs_torch_eager", "compile_s"]
+    cols = ["impl", "algo", "batch", "seeds", "unroll", "updates_per_s", "agent_updates_per_s", "samples_per_s",
+            "us_per_update", "vs_torch_eager", "compile_s"]
     table = markdown_table(rows, cols)
     print(table)
     write_json(args.out, {"benchmark": "update", "environment": environment(), "rows": rows, "table": table})
