@@ -562,3 +562,39 @@ def test_bench_train_profiles_brax_second_epoch_beside_jaxsac_and_compares_them(
     assert comparison["iterations"] == {"jaxsac": 16, "brax": 24}
     while_loops = comparison["per_iteration"]["host"]["while.*"]
     assert while_loops["jaxsac"] > 0 and while_loops["brax"] > 0  # XLA's CPU thunks name them too
+
+
+_NESTED = """
+import jax, jax.numpy as jnp
+def f(x, key):
+    def outer(c, _):
+        inner = lambda d, _: (jnp.sin(d) * 2 + 1, None)
+        c, _ = jax.lax.scan(inner, c, None, length=7)
+        return c + jnp.cos(c) + jax.random.normal(key, c.shape), None
+    x, _ = jax.lax.scan(outer, x, None, length=5)
+    return jax.lax.cond(x.sum() > 0, lambda y: y * 3, lambda y: jnp.exp(jnp.tanh(y) + 1) * y, x)
+jax.jit(f).lower(jnp.ones(1000), jax.random.key(0)).compile()
+"""
+
+
+def test_hlo_loops_counts_nested_loop_iterations_and_leaves_out_threefry(tmp_path, capsys):
+    import os
+    import subprocess
+    import sys
+    from benchmarks import hlo_loops
+    env = {**os.environ, "XLA_FLAGS": f"--xla_dump_to={tmp_path} --xla_dump_hlo_as_text", "JAX_PLATFORMS": "cpu"}
+    subprocess.run([sys.executable, "-c", _NESTED], env=env, check=True)
+    row = hlo_loops.summary(hlo_loops.pick(str(tmp_path), "jit_f"), per=5)
+    # 5 outer iterations, each with 7 inner ones: 40 per run, 8 per outer iteration.
+    assert row["loop_iterations"] == 8 and row["loops_without_known_trip_count"] == 0
+    assert [(loop["depth"], loop["trip_count"]) for loop in row["loops"]] == [(0, 5), (1, 7)]
+    assert row["loops"][0]["body_iterations"] == 7
+    # The CPU's rolled threefry rounds (5 per random draw) are not counted as the program's loops,
+    # unless asked (per outer iteration here: 1, the draw of a loop-invariant key is hoisted).
+    assert row["rng_loop_iterations_left_out"] * 5 >= 5
+    kept = hlo_loops.summary(hlo_loops.pick(str(tmp_path), "jit_f"), per=5, keep_rng=True)
+    assert kept["loop_iterations"] == 8 + row["rng_loop_iterations_left_out"]
+    # Instructions were read (the conditional counts its larger branch once).
+    assert row["instructions"] > 0
+    assert hlo_loops.main([str(tmp_path), "--module", "nothing-like-this"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
