@@ -129,6 +129,26 @@ def divergence(curve: list[dict], learning_starts: int) -> dict:
     return {"peak_q_loss": peak.tolist(), "diverged_seeds": int(np.sum(peak > DIVERGED_Q_LOSS))}
 
 
+@contextlib.contextmanager
+def selects_for_conditionals():
+    """The A/B arm `--no-conditionals`: programs built here map even one agent with `jax.vmap`,
+    under which each `lax.cond` of the chunk (the env reset, the warm-up's no-update) becomes a
+    select that runs both branches. The same arithmetic, without the conditionals' device-to-host
+    predicate copies and host waits."""
+    from jaxsac.run import population
+
+    one_unmapped = population._over
+
+    def mapped(fn, n, axis_name=None, in_axes=0):
+        return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name) if n == 1 else one_unmapped(fn, n, axis_name, in_axes)
+
+    population._over = mapped
+    try:
+        yield
+    finally:
+        population._over = one_unmapped
+
+
 def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     """One jaxsac run, evaluated at the first chunk end past every multiple of `cfg.eval_every`
     env steps and after the last chunk. `on_chunk(row)` gets the row so far after every chunk
@@ -140,7 +160,8 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     cfg = jaxsac_config(args, seeds) if cfg is None else cfg
     profile = getattr(args, "profile", None)
     t0 = time.perf_counter()
-    program, _, hparams, seed_list = driver.build(cfg)
+    with selects_for_conditionals() if getattr(args, "no_conditionals", False) else contextlib.nullcontext():
+        program, _, hparams, seed_list = driver.build(cfg)
     tc = time.perf_counter()
     # The chunk and evaluation as a run compiles them (side by side in threads on a GPU), then init.
     compiled = program.compile(program.abstract_state(hparams[0]))
@@ -195,7 +216,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
     ideal = buffer_ideal_bytes(state)
     return {
-        "impl": "jaxsac", "seeds": seeds,
+        "impl": "jaxsac", "seeds": seeds, "conditionals": not getattr(args, "no_conditionals", False),
         "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
@@ -531,6 +552,8 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
                    help="jaxsac: hidden layer widths, default the preset's (256 256, Brax's); for toy runs")
     p.add_argument("--log-std-min", type=float, default=None, help="jaxsac: lower log-std bound, default log 0.001")
     p.add_argument("--q-layer-norm", action="store_true", help="jaxsac: LayerNorm in the Q networks (Brax's: none)")
+    p.add_argument("--no-conditionals", action="store_true",
+                   help="jaxsac: one agent under vmap too, so the chunk's conditionals become selects (an A/B)")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,
                    help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form, "
                    "the default)")

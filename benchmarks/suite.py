@@ -26,6 +26,7 @@ cut part-way, as a row marked `partial`). The stages:
   diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
+- ab_conditionals: the one-agent chunk with its two conditionals, and with selects instead (`--no-conditionals`).
 - update_large: one agent's v2 and v1 updates at batch 256, 8,192 and 32,768 (samples/s), with eager PyTorch.
 - update_ab: updates/s with XLA's Triton matrix products off (cuBLAS), at 1 and 32 agents.
 - floor: the env alone at 128 and 4,096 envs (one and 32 agents' worth), 200-step rollouts.
@@ -135,6 +136,9 @@ def stages() -> dict[str, list[Run]]:
                              ["--impl", "jaxsac", "brax", "--total-steps", "25600", "--chunk-steps", "6400",
                               "--brax-evals", "3", "--eval-every", "1000000", "--eval-episodes", "16",
                               "--profile", os.path.join(tempfile.gettempdir(), "jaxsac-brax-trace")])],
+        # The chunk's two conditionals (env reset, warm-up) against selects: one agent, 100k steps.
+        "ab_conditionals": [Run("ab_conditionals_kept", "bench_train", SHORT),
+                            Run("ab_conditionals_none", "bench_train", [*SHORT, "--no-conditionals"])],
         "ab": [
             Run("ab_default", "bench_train", SHORT),
             Run("ab_command_buffers", "bench_train", SHORT, COMMAND_BUFFERS),
