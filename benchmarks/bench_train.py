@@ -108,7 +108,7 @@ def jaxsac_config(args, seeds: int):
     )
     given = dict(alpha_lr=args.alpha_lr, target_entropy=args.target_entropy, log_std_min=args.log_std_min,
                  log_std_param=args.log_std_param, hidden_sizes=tuple(args.hidden) if args.hidden else None,
-                 q_layer_norm=args.q_layer_norm or None)
+                 q_layer_norm=args.q_layer_norm or None, matmul_dtype=getattr(args, "matmul_dtype", None))
     values.update({name: value for name, value in given.items() if value is not None})
     return TrainConfig(**values)
 
@@ -552,6 +552,8 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
                    help="jaxsac: hidden layer widths, default the preset's (256 256, Brax's); for toy runs")
     p.add_argument("--log-std-min", type=float, default=None, help="jaxsac: lower log-std bound, default log 0.001")
     p.add_argument("--q-layer-norm", action="store_true", help="jaxsac: LayerNorm in the Q networks (Brax's: none)")
+    p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"], default=None,
+                   help="jaxsac: input type of the hidden layers' matrix products (default float32)")
     p.add_argument("--no-conditionals", action="store_true",
                    help="jaxsac: one agent under vmap too, so the chunk's conditionals become selects (an A/B)")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,

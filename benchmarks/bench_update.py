@@ -44,11 +44,11 @@ def random_batches(key, seeds: int, batch: int) -> Transition:
 
 
 def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int, hidden, unroll: int = 1,
-              profile: str | None = None, hlo: str | None = None) -> dict:
+              profile: str | None = None, hlo: str | None = None, matmul_dtype: str = "float32") -> dict:
     """One configuration's updates/s. `profile`: also trace one timed scan there and summarize it
     per update; `hlo`: write the program's text there as traced (`.lowered.txt`) and as compiled
     (`.hlo.txt`, the kernels XLA made of it)."""
-    cfg = SACConfig(algo=algo_name, hidden_sizes=hidden)
+    cfg = SACConfig(algo=algo_name, hidden_sizes=hidden, matmul_dtype=matmul_dtype)
     agent = agents.make(cfg, OBS, ACT)
     states = jax.vmap(lambda k: agent.init_from(k, cfg))(jax.random.split(jax.random.key(0), seeds))
     data = random_batches(jax.random.key(1), seeds, batch)
@@ -67,7 +67,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     lowered = run.lower(states, data, jax.random.key(2))
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t
-    name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}"
+    name = f"update_{algo_name}_b{batch}_s{seeds}_u{unroll}" + ("" if matmul_dtype == "float32" else f"_{matmul_dtype}")
     if hlo:
         os.makedirs(hlo, exist_ok=True)
         for suffix, program in ((".lowered.txt", lowered), (".hlo.txt", compiled)):
@@ -91,7 +91,7 @@ def bench_jax(algo_name: str, batch: int, seeds: int, updates: int, repeats: int
     final_loss = float(np.asarray(once())[-1].mean())
     assert np.isfinite(final_loss), "non-finite loss in benchmark"
     return {
-        "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds, "unroll": unroll,
+        "impl": "jaxsac", "algo": algo_name, "batch": batch, "seeds": seeds, "unroll": unroll, "matmul_dtype": matmul_dtype,
         "updates_per_s": updates / t_med, "agent_updates_per_s": updates * seeds / t_med,
         "samples_per_s": batch * updates * seeds / t_med, "us_per_update": 1e6 * t_med / updates, "compile_s": compile_s,
         "times_s": times, "profile": summary,
@@ -155,6 +155,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--updates", type=int, default=2000, help="updates per timed scan")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--unroll", nargs="+", type=int, default=[1], help="unroll factors of the update scan")
+    p.add_argument("--matmul-dtypes", nargs="+", choices=["float32", "bfloat16"], default=["float32"],
+                   help="jaxsac: input types of the hidden layers' matrix products")
     p.add_argument("--torch-updates", type=int, default=300)
     p.add_argument("--torch", choices=["none", "eager", "both"], default="both")
     p.add_argument("--profile", default=None, help="write a jax.profiler trace of each jaxsac configuration "
@@ -180,9 +182,10 @@ def main(argv=None) -> int:
         for batch in args.batches:
             for seeds in args.seeds:
                 for unroll in args.unroll:
-                    rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll,
-                                          args.profile, args.hlo))
-                    print({k: v for k, v in rows[-1].items() if k not in ("times_s", "profile")}, flush=True)
+                    for dtype in args.matmul_dtypes:
+                        rows.append(bench_jax(algo, batch, seeds, args.updates, args.repeats, hidden, unroll,
+                                              args.profile, args.hlo, dtype))
+                        print({k: v for k, v in rows[-1].items() if k not in ("times_s", "profile")}, flush=True)
             for compiled in {"none": [], "eager": [False], "both": [False, True]}[args.torch]:
                 try:
                     rows.append(bench_torch(algo, batch, args.torch_updates, args.repeats, hidden, compiled))
@@ -195,7 +198,7 @@ def main(argv=None) -> int:
                     and r["batch"] == row["batch"] and "updates_per_s" in r), None)
         if ref and "updates_per_s" in row:
             row["vs_torch_eager"] = row["agent_updates_per_s"] / ref["updates_per_s"]
-    cols = ["impl", "algo", "batch", "seeds", "unroll", "updates_per_s", "agent_updates_per_s", "samples_per_s",
+    cols = ["impl", "algo", "batch", "seeds", "unroll", "matmul_dtype", "updates_per_s", "agent_updates_per_s", "samples_per_s",
             "us_per_update", "vs_torch_eager", "compile_s"]
     table = markdown_table(rows, cols)
     print(table)

@@ -27,7 +27,8 @@ cut part-way, as a row marked `partial`). The stages:
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
 - ab_conditionals: the one-agent chunk with its two conditionals, and with selects instead (`--no-conditionals`).
-- update_large: one agent's v2 and v1 updates at batch 256, 8,192 and 32,768 (samples/s), with eager PyTorch.
+- update_large: one agent's v2 and v1 updates at batch 256, 8,192 and 32,768 (samples/s), float32 and
+  bfloat16 matrix products, with eager PyTorch.
 - update_ab: updates/s with XLA's Triton matrix products off (cuBLAS), at 1 and 32 agents.
 - floor: the env alone at 128 and 4,096 envs (one and 32 agents' worth), 200-step rollouts.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
@@ -161,7 +162,8 @@ def stages() -> dict[str, list[Run]]:
         # Large batches, one agent (samples/s = batch x updates/s), against eager PyTorch.
         "update_large": [Run("update_large", "bench_update",
                              ["--algos", "v2", "v1", "--batches", "256", "8192", "32768", "--seeds", "1",
-                              "--updates", "500", "--torch", "eager", "--torch-updates", "100"])],
+                              "--updates", "500", "--matmul-dtypes", "float32", "bfloat16",
+                              "--torch", "eager", "--torch-updates", "100"])],
         "update_ab": [
             Run("update_cublas", "bench_update", UPDATE_AB, "--xla_gpu_enable_triton_gemm=false"),
         ],

@@ -7,7 +7,7 @@ import math
 from typing import Literal, Optional
 
 from jaxsac.envs.playground import IMPLS
-from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS
+from jaxsac.networks import ACTIVATIONS, LOG_STD_PARAMS, MATMUL_DTYPES
 
 FLOAT32_MAX = 3.4028234663852886e38
 UINT32_MAX = 2**32 - 1
@@ -53,6 +53,10 @@ class SACConfig:
     q_layer_norm: bool = False
     """LayerNorm after each hidden layer's activation in the Q networks, as Brax's
     q_network_layer_norm (MuJoCo Playground's tuned SAC config turns it on)."""
+    matmul_dtype: str = "float32"
+    """Input type of the hidden layers' matrix products: float32, or bfloat16 (inputs and weights
+    rounded to bfloat16, products accumulated in float32; parameters, output heads, losses and
+    optimizer stay float32)."""
     policy_lr: float = 3e-4
     """Adam learning rate of the policy."""
     q_lr: float = 3e-4
@@ -111,7 +115,7 @@ def validate_sac(cfg: SACConfig) -> None:
         value = getattr(cfg, name)
         if value is not None and not (math.isfinite(value) and abs(value) <= FLOAT32_MAX):
             raise ConfigError(f"{name} must be finite and within float32 range (|x| <= 3.4e38), got {value}")
-    _require_type(cfg, ("algo", "activation", "log_std_param"), lambda v: isinstance(v, str), "a string")
+    _require_type(cfg, ("algo", "activation", "log_std_param", "matmul_dtype"), lambda v: isinstance(v, str), "a string")
     _require_type(cfg, ("hidden_sizes",), lambda v: isinstance(v, (tuple, list)) and all(map(_is_int, v)),
                   "a sequence of integers")
     _require_type(cfg, ("num_critics",), _is_int, "an integer")
@@ -122,6 +126,8 @@ def validate_sac(cfg: SACConfig) -> None:
         raise ConfigError(f"algo must be one of {', '.join(agents.names())}, got {cfg.algo!r}")
     if cfg.log_std_param not in LOG_STD_PARAMS:
         raise ConfigError(f"log_std_param must be one of {', '.join(LOG_STD_PARAMS)}, got {cfg.log_std_param!r}")
+    if cfg.matmul_dtype not in MATMUL_DTYPES:
+        raise ConfigError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {cfg.matmul_dtype!r}")
     if cfg.activation not in ACTIVATIONS:
         raise ConfigError(f"activation must be one of {', '.join(sorted(ACTIVATIONS))}, got {cfg.activation!r}")
     if not cfg.hidden_sizes or any(int(h) <= 0 for h in cfg.hidden_sizes):

@@ -6,7 +6,7 @@ uniform in +-`init_w` (3e-3).
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Callable, Optional, Sequence
 
 import flax.linen as nn
 import jax
@@ -17,6 +17,8 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 
 # How the policy's std head becomes a std (`Policy.log_std_param`).
 LOG_STD_PARAMS = ("clip", "softplus")
+# Input types of the hidden layers' matrix products (`TorchDense.matmul_dtype`).
+MATMUL_DTYPES = ("float32", "bfloat16")
 
 
 def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
@@ -34,16 +36,21 @@ def uniform_init(scale: float):
 
 
 class TorchDense(nn.Module):
-    """Dense layer with PyTorch's default init: kernel and bias uniform in +-1/sqrt(fan_in)."""
+    """Dense layer with PyTorch's default init: kernel and bias uniform in +-1/sqrt(fan_in).
+    `matmul_dtype` "bfloat16": the product's inputs rounded to bfloat16, accumulated in float32."""
 
     features: int
+    matmul_dtype: Optional[str] = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         bound = 1.0 / float(x.shape[-1]) ** 0.5
         kernel = self.param("kernel", uniform_init(bound), (x.shape[-1], self.features))
         bias = self.param("bias", uniform_init(bound), (self.features,))
-        return x @ kernel + bias
+        if self.matmul_dtype in (None, "float32"):
+            return x @ kernel + bias
+        dt = jnp.dtype(self.matmul_dtype)
+        return jnp.matmul(x.astype(dt), kernel.astype(dt), preferred_element_type=jnp.float32) + bias
 
 
 class MLPTorso(nn.Module):
@@ -53,12 +60,13 @@ class MLPTorso(nn.Module):
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
     layer_norm: bool = False
+    matmul_dtype: Optional[str] = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = get_activation(self.activation)
         for i, width in enumerate(self.hidden_sizes):
-            x = act(TorchDense(width, name=f"hidden_{i}")(x))
+            x = act(TorchDense(width, self.matmul_dtype, name=f"hidden_{i}")(x))
             if self.layer_norm:
                 x = nn.LayerNorm(name=f"layer_norm_{i}")(x)
         return x
@@ -80,10 +88,11 @@ class Policy(nn.Module):
     log_std_max: float = 2.0
     log_std_param: str = "clip"
     init_w: float = 3e-3
+    matmul_dtype: Optional[str] = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        h = MLPTorso(self.hidden_sizes, self.activation, name="torso")(obs)
+        h = MLPTorso(self.hidden_sizes, self.activation, matmul_dtype=self.matmul_dtype, name="torso")(obs)
         mean = _head(self.action_size, self.init_w, "mean")(h)
         log_std = _head(self.action_size, self.init_w, "log_std")(h)
         if self.log_std_param == "softplus":
@@ -99,11 +108,12 @@ class _QNetwork(nn.Module):
     activation: str
     init_w: float
     layer_norm: bool = False
+    matmul_dtype: Optional[str] = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        h = MLPTorso(self.hidden_sizes, self.activation, self.layer_norm, name="torso")(x)
+        h = MLPTorso(self.hidden_sizes, self.activation, self.layer_norm, self.matmul_dtype, name="torso")(x)
         return _head(1, self.init_w, "out")(h)[..., 0]
 
 
@@ -116,12 +126,14 @@ class QEnsemble(nn.Module):
     num_critics: int = 2
     init_w: float = 3e-3
     layer_norm: bool = False
+    matmul_dtype: Optional[str] = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         ensemble = nn.vmap(_QNetwork, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None,
                            out_axes=0, axis_size=self.num_critics)
-        return ensemble(self.hidden_sizes, self.activation, self.init_w, self.layer_norm, name="critics")(obs, action)
+        return ensemble(self.hidden_sizes, self.activation, self.init_w, self.layer_norm, self.matmul_dtype,
+                        name="critics")(obs, action)
 
 
 class VNetwork(nn.Module):
@@ -130,8 +142,9 @@ class VNetwork(nn.Module):
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
     init_w: float = 3e-3
+    matmul_dtype: Optional[str] = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        h = MLPTorso(self.hidden_sizes, self.activation, name="torso")(obs)
+        h = MLPTorso(self.hidden_sizes, self.activation, matmul_dtype=self.matmul_dtype, name="torso")(obs)
         return _head(1, self.init_w, "out")(h)[..., 0]

@@ -228,6 +228,7 @@ def test_help_lists_every_flag_with_a_help_text(capsys):
         (["--preset", "cheetah-fast"], r"unknown preset 'cheetah-fast'; choose one of pendulum-v1, pendulum-v2, v1-paper, v2-paper, brax-halfcheetah"),
         (["--algo", "v3"], r"--algo must be one of v1, v2, got 'v3'"),
         (["--log-std-param", "exp"], r"--log-std-param must be one of clip, softplus, got 'exp'"),
+        (["--matmul-dtype", "float16"], r"--matmul-dtype must be one of float32, bfloat16, got 'float16'"),
         (["--total-steps", "0"], r"^jaxsac: error: --total-steps must be > 0, got 0"),
         (["--num-envs", "-4"], r"--num-envs must be > 0, got -4"),
         (["--batch-size", "0"], r"--batch-size must be > 0, got 0"),

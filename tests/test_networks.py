@@ -111,3 +111,38 @@ def test_unknown_activation_is_a_clear_error():
         get_activation("swishy")
     with pytest.raises(ConfigError, match="activation must be one of"):
         SACConfig(activation="swishy")
+
+
+def test_bfloat16_matmuls_round_the_inputs_and_accumulate_in_float32():
+    from jaxsac.networks import TorchDense
+    x = jax.random.normal(jax.random.key(0), (64, 17))
+    dense = TorchDense(256, "bfloat16")
+    params = dense.init(jax.random.key(1), x)
+    out = dense.apply(params, x)
+    kernel, bias = params["params"]["kernel"], params["params"]["bias"]
+    rounded = lambda a: a.astype(jnp.bfloat16).astype(jnp.float32)  # noqa: E731
+    assert out.dtype == jnp.float32 and kernel.dtype == jnp.float32
+    exact = jnp.matmul(rounded(x), rounded(kernel), precision="highest") + bias
+    np.testing.assert_allclose(out, exact, rtol=1e-5, atol=1e-6)
+    full = TorchDense(256, "float32").apply(params, x)
+    assert not np.allclose(out, full, rtol=1e-6, atol=0) and np.allclose(out, full, rtol=0.05, atol=0.02)
+    # The default is the float32 layer itself, bit for bit.
+    np.testing.assert_array_equal(full, TorchDense(256).apply(params, x))
+
+
+def test_a_bfloat16_update_stays_close_to_the_float32_one():
+    from jaxsac import agents
+    from jaxsac.types import Transition
+    k = jax.random.split(jax.random.key(2), 5)
+    batch = Transition(obs=jax.random.normal(k[0], (256, 17)), action=jax.random.uniform(k[1], (256, 6), minval=-1),
+                       reward=jax.random.normal(k[2], (256,)), next_obs=jax.random.normal(k[3], (256, 17)),
+                       terminated=jnp.zeros((256,)))
+    metrics = {}
+    for dtype in ("float32", "bfloat16"):
+        cfg = SACConfig(algo="v2", hidden_sizes=(64, 64), matmul_dtype=dtype, q_layer_norm=True)
+        agent = agents.make(cfg, 17, 6)
+        state = agent.init_from(jax.random.key(3), cfg)
+        state, metrics[dtype] = jax.jit(agent.update)(state, batch, k[4])
+        assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree.leaves(state))
+    for name in ("q_loss", "policy_loss"):
+        assert metrics["bfloat16"][name] == pytest.approx(float(metrics["float32"][name]), rel=0.05, abs=1e-3)

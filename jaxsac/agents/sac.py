@@ -15,10 +15,11 @@ SHARED_HPARAMS = ("policy_lr", "q_lr", "gamma", "tau", "reward_scale", "alpha")
 
 def networks(cfg, action_size: int, with_v: bool) -> SACNetworks:
     hidden = tuple(int(h) for h in cfg.hidden_sizes)
-    policy = Policy(action_size=action_size, hidden_sizes=hidden, activation=cfg.activation,
-                    log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max, log_std_param=cfg.log_std_param)
-    q = QEnsemble(hidden, cfg.activation, cfg.num_critics, layer_norm=cfg.q_layer_norm)
-    v = VNetwork(hidden_sizes=hidden, activation=cfg.activation) if with_v else None
+    mm = cfg.matmul_dtype
+    policy = Policy(action_size=action_size, hidden_sizes=hidden, activation=cfg.activation, log_std_min=cfg.log_std_min,
+                    log_std_max=cfg.log_std_max, log_std_param=cfg.log_std_param, matmul_dtype=mm)
+    q = QEnsemble(hidden, cfg.activation, cfg.num_critics, layer_norm=cfg.q_layer_norm, matmul_dtype=mm)
+    v = VNetwork(hidden_sizes=hidden, activation=cfg.activation, matmul_dtype=mm) if with_v else None
     return SACNetworks(policy=policy, q=q, v=v)
 
 
