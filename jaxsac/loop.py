@@ -121,14 +121,17 @@ def buffer_capacity(cfg) -> int:
     return max(min(cfg.buffer_size, iterations * chunks * cfg.num_envs), cfg.batch_size, cfg.num_envs)
 
 
-def make_loop(cfg, env, agent, axis_name: Optional[str] = None) -> Loop:
-    """`cfg`: one replica's share of the run; `axis_name`: the replicas' axis (episode counts are summed)."""
+def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tuple[str, ...] = ()) -> Loop:
+    """`cfg`: one replica's share of the run; `axis_name`: the replicas' axis (episode counts are
+    summed); `mapped_axes`: the named vmap axes the chunk runs under (agents, replicas), over which
+    the env reset's decision is shared so that it stays a conditional (`AutoResetEnv.step_batch`)."""
     iterations_per_chunk, num_chunks = chunking(cfg)
     num_envs, action_size, updates = cfg.num_envs, env.action_size, cfg.updates_per_iteration
     obs_spec = jax.ShapeDtypeStruct((env.observation_size,), jnp.float32)
     scalar = jax.ShapeDtypeStruct((), jnp.float32)
     example = Transition(obs_spec, jax.ShapeDtypeStruct((action_size,), jnp.float32), scalar, obs_spec, scalar)
     psum = (lambda x: x) if axis_name is None else (lambda x: jax.lax.psum(x, axis_name))
+    any_done = (lambda ended: jax.lax.psum(ended.astype(jnp.int32), mapped_axes) > 0) if mapped_axes else None
 
     def normalize(stats: RunningStats, obs):
         return stats.normalize(obs) if cfg.normalize_obs else obs
@@ -168,7 +171,7 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None) -> Loop:
         policy_action = agent.act(agent.policy_params(ts.agent), normalize(ts.obs_stats, obs), key_act)
         random_action = jax.random.uniform(key_random, (num_envs, action_size), jnp.float32, -1.0, 1.0)
         action = jnp.where(ts.env_steps < cfg.learning_starts, random_action, policy_action)
-        env_state, step = env.step_batch(ts.env_state, action)
+        env_state, step = env.step_batch(ts.env_state, action, any_done)
         # Truncated transitions keep terminated = 0 and their true next_obs: they bootstrap.
         buffer = ts.buffer.add(Transition(obs, action, step.reward, step.next_obs, step.terminated))
         stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats

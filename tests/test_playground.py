@@ -406,11 +406,12 @@ def test_train_checkpoints_and_resumes_exactly(tmp_path, capfd):
 @pytest.mark.skipif(not playground.warp_installed(), reason="warp-lang is not installed")
 def test_warp_steps_a_population_as_it_steps_the_same_envs_one_batch():
     """MuJoCo Warp runs on the CPU too: a population's step (a vmap over agents of each agent's
-    batched step, resets included) equals one flat batch of the same envs, to the bit, and the
-    physics agrees with MJX-JAX's."""
+    batched step, resets in a conditional whose decision the agents share, as the loop runs it)
+    equals one flat batch of the same envs, to the bit, and the physics agrees with MJX-JAX's."""
     env = envs.make(ENV, impl="warp", episode_length=LIMIT)
-    assert env.impl == "warp" and env.raw.resets_in_cond is False
+    assert env.impl == "warp"
     agents, per_agent = 2, 2
+    shared = lambda ended: jax.lax.psum(ended.astype(jnp.int32), "agents") > 0  # noqa: E731
     keys = jax.random.split(jax.random.key(3), agents * per_agent)
     actions = jnp.linspace(-1.0, 1.0, agents * per_agent).reshape(-1, 1)
 
@@ -424,8 +425,10 @@ def test_warp_steps_a_population_as_it_steps_the_same_envs_one_batch():
     flat0 = jax.jit(jax.vmap(env.reset))(keys)
     flat = jax.device_get(jax.jit(lambda s, a: rollout(env.step_batch, s, a))(flat0, actions))
     nest = lambda x: x.reshape(agents, per_agent, *x.shape[1:])  # noqa: E731
-    pop = jax.device_get(jax.jit(lambda s, a: rollout(jax.vmap(env.step_batch), s, a))(
-        jax.tree.map(nest, flat0), nest(actions)))
+    step = jax.vmap(lambda s, a: env.step_batch(s, a, shared), axis_name="agents")
+    program = jax.jit(lambda s, a: rollout(step, s, a))
+    assert "stablehlo.case" in program.lower(jax.tree.map(nest, flat0), nest(actions)).as_text()
+    pop = jax.device_get(program(jax.tree.map(nest, flat0), nest(actions)))
     assert flat[1].sum() == 2 * agents * per_agent  # two time limits each within T steps
     np.testing.assert_array_equal(pop[0].reshape(flat[0].shape), flat[0])
     # The same start states stepped by MJX-JAX.

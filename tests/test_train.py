@@ -71,6 +71,20 @@ def test_seed_k_of_a_population_equals_a_single_run_with_seed_k(algo):
     assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
 
 
+@pytest.mark.slow
+def test_a_populations_env_reset_stays_a_conditional_that_the_agents_share():
+    # Under the agents' vmap a reset decided per agent would become a select that resets every
+    # env on every step (Playground's CheetahRun reset is 200 physics steps); the agents share
+    # the decision, so the compiled chunk keeps the reset as a conditional. The warm-up's
+    # no-update branch is per agent and becomes a select.
+    cfg = TrainConfig(num_seeds=2, num_envs=2, **TINY)
+    for size, replicas in ((2, 1), (1, 2), (1, 1)):
+        program = population.make_program(cfg, size=size, replicas=replicas)
+        like = program.abstract_state(program.loop.agent.hparams(cfg))
+        text = program.run_chunk.lower(like).compile().as_text()
+        assert text.count("conditional(") == (1 if size * replicas > 1 else 2), (size, replicas)
+
+
 def _rolled_out_by_hand(loop, ts, num):
     """The returns of `num` evaluation episodes stepped with autoreset, each summed up to its
     env's first end; and where each ended."""

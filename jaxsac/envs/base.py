@@ -53,9 +53,6 @@ class RawEnv(abc.ABC):
     action_low: np.ndarray
     action_high: np.ndarray
     default_episode_length: int
-    # False where the reset cannot run inside a lax.cond that a vmap batches (MuJoCo Warp's
-    # custom_vmap physics): `step_batch` then resets on every step.
-    resets_in_cond: bool = True
 
     @abc.abstractmethod
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
@@ -163,12 +160,15 @@ class AutoResetEnv:
         # Resetting unconditionally and selecting keeps the step branch-free, which vmap needs.
         return self._reset_where_done(stepped, result.done, reset_key), result
 
-    def step_batch(self, states: EnvState, actions: jax.Array) -> tuple[EnvState, StepResult]:
-        """`jax.vmap(step)`, but the resets run only on iterations where some env finished (a
-        `lax.cond`; a reset costs about a physics step and most steps end no episode). Under a
-        further vmap the cond becomes a select; a raw env without `resets_in_cond` resets always."""
+    def step_batch(self, states: EnvState, actions: jax.Array, any_done=None) -> tuple[EnvState, StepResult]:
+        """`jax.vmap(step)`, but the resets run only on steps where some env finished (a `lax.cond`:
+        a reset can cost far more than a step, Playground's CheetahRun's is 200 physics steps).
+        Under a further vmap pass `any_done`, which makes this batch's "some env ended" the
+        decision of all the batches mapped beside it (a collective over the vmap's axis): with a
+        predicate that differs per batch the cond becomes a select that resets every step, and
+        MuJoCo Warp's physics cannot be batched that way at all."""
         stepped, result, reset_keys = jax.vmap(self._advance)(states, actions)
         restart = lambda: jax.vmap(self._reset_where_done)(stepped, result.done, reset_keys)  # noqa: E731
-        if not self.raw.resets_in_cond:
-            return restart(), result  # the same results: envs whose episode did not end are kept
-        return jax.lax.cond(jnp.any(result.done > 0), restart, lambda: stepped), result
+        ended = jnp.any(result.done > 0)
+        # Envs whose episode did not end keep their state either way.
+        return jax.lax.cond(ended if any_done is None else any_done(ended), restart, lambda: stepped), result

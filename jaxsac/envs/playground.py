@@ -201,8 +201,6 @@ class PlaygroundEnv(RawEnv):
                 raise ValueError(reason)
         self.name = name
         self.impl = resolve_impl(impl)
-        # MuJoCo Warp's physics is a custom_vmap, which JAX cannot batch inside a lax.cond.
-        self.resets_in_cond = self.impl != "warp"
         if self.impl == "warp":
             registry()  # Warp's logging turned down before it starts
             _init_warp()

@@ -134,8 +134,8 @@ def replica_config(cfg, replicas: int):
 
 
 def _over(fn: Callable, n: int, axis_name: Optional[str] = None, in_axes=0) -> Callable:
-    """`fn` mapped over a leading axis of size n; one runs unmapped (under vmap every `lax.cond`
-    of the chunk would become a select that runs both branches)."""
+    """`fn` mapped over a leading axis of size n; one runs unmapped (under vmap a `lax.cond` whose
+    predicate differs per agent becomes a select that runs both branches)."""
     if n != 1:
         return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)
 
@@ -197,7 +197,8 @@ def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int 
         env = envs.make(cfg.env, backend=cfg.backend, impl=cfg.impl, episode_length=cfg.episode_length)
     local = replica_config(cfg, replicas)
     axis = DATA if replicas > 1 else None
-    loop = make_loop(local, env, agents.make(cfg, env.observation_size, env.action_size, axis), axis)
+    mapped = tuple(name for name, n in ((AGENTS, size), (DATA, replicas)) if n > 1)
+    loop = make_loop(local, env, agents.make(cfg, env.observation_size, env.action_size, axis), axis, mapped)
     sharding, sharding_1d = NamedSharding(mesh, PartitionSpec(AGENTS, DATA)), NamedSharding(mesh, PartitionSpec(AGENTS))
 
     def init_agent(seed, hparams):
@@ -214,7 +215,8 @@ def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int 
     return Program(
         loop=loop, mesh=mesh, size=size, replicas=replicas, sharding=sharding,
         init=jax.jit(_over(init_agent, size), in_shardings=(sharding_1d, sharding_1d), out_shardings=sharding),
-        run_chunk=jax.jit(_over(chunk_agent, size), in_shardings=(sharding,), out_shardings=sharding, donate_argnums=0),
+        run_chunk=jax.jit(_over(chunk_agent, size, AGENTS), in_shardings=(sharding,), out_shardings=sharding,
+                          donate_argnums=0),
         evaluate=jax.jit(_over(eval_agent, size), in_shardings=(sharding,), out_shardings=sharding_1d))
 
 
