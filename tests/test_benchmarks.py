@@ -629,3 +629,18 @@ def test_no_conditionals_arm_compiles_selects_and_learns_the_same(tmp_path):
     # The same arithmetic, mapped over an axis of one: equal up to float rounding.
     assert rows[1]["eval_returns"] == pytest.approx(rows[0]["eval_returns"], rel=1e-4)
     assert rows[1]["curve"][-1]["q_loss"] == pytest.approx(rows[0]["curve"][-1]["q_loss"], rel=1e-3)
+
+
+@pytest.mark.slow
+def test_bench_reset_times_the_shared_and_the_per_agent_reset_decision(tmp_path, capsys):
+    from benchmarks import bench_reset
+    out = tmp_path / "reset.json"
+    assert bench_reset.main(["--env", "Pendulum-v1", "--agents", "2", "--num-envs", "2", "--iterations", "3",
+                             "--repeats", "1", "--out", str(out)]) == 0
+    shared, per_agent = json.loads(out.read_text())["rows"]
+    # Shared: the reset stays a conditional; per agent it is a select (no conditional left).
+    assert (shared["conditionals"], per_agent["conditionals"]) == (1, 0)
+    assert per_agent["vs_shared"] > 0 and len(shared["chunk_times_s"]) == 2
+    from jaxsac.run import population
+    assert population.make_loop.__module__ == "jaxsac.loop"  # the library's own loop is back
+    assert bench_reset.main(["--agents", "1"]) == 2 and capsys.readouterr().err.startswith("error: --agents")
