@@ -49,7 +49,7 @@ def time_arm(cfg, agents: int, shared: bool, repeats: int) -> dict:
             "ms_per_iteration": 1e3 * per_iteration, "chunk_times_s": times}
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="CheetahRun")
     p.add_argument("--impl", default=None, help="Playground's physics: jax or warp")
@@ -58,7 +58,11 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=4, help="env steps per timed chunk")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--out", default=None)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     if min(args.agents, args.num_envs, args.iterations, args.repeats) < 1 or args.agents < 2:
         print("error: --agents must be >= 2, and --num-envs, --iterations, --repeats >= 1", file=sys.stderr)
         return 2

@@ -64,6 +64,8 @@ cut part-way, as a row marked `partial`). The stages:
 - pg_warp_a: pg_jax_a on Warp (~ as MJX-JAX, less XLA compile, plus any cold Warp kernel compile).
 - pg_warp_b: pg_jax_b on Warp. (Estimates: H100, not measured; compile as on the 2-core CPU, about
   1.5 min per Brax run, and 2-4 ms per step of 128 envs; run with --timeout 540.)
+- pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
+  decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
 """
 
 from __future__ import annotations
@@ -193,6 +195,9 @@ def stages() -> dict[str, list[Run]]:
         "fast_a": [Run(f"ttr_halfcheetah_fast_{name}", "bench_train",
                        ["--impl", "jaxsac", "--num-seeds", "3", *argv, *TTR]) for name, argv in FAST_CANDIDATES],
         **{name: runs for physics in ("jax", "warp") for name, runs in playground_stages(physics).items()},
+        "pg_reset": [Run(f"reset_cheetahrun_{physics}", "bench_reset",
+                         ["--env", "CheetahRun", "--impl", physics, "--agents", "2", "--num-envs", "128",
+                          "--iterations", "20"]) for physics in ("jax", "warp")],
     }
 
 
