@@ -196,7 +196,7 @@ def summary(module: Module, per: float = 1.0, top: int = 12, keep_rng: bool = Fa
     }
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("dump", nargs="?", help="an XLA dump directory")
     p.add_argument("--module", default="", help="the largest module whose file name contains this")
@@ -206,6 +206,11 @@ def main(argv=None) -> int:
     p.add_argument("--pair", nargs=6, metavar=("DIR_A", "MODULE_A", "PER_A", "DIR_B", "MODULE_B", "PER_B"),
                    help="two modules side by side, each per its own divisor")
     p.add_argument("--out", default=None)
+    return p
+
+
+def main(argv=None) -> int:
+    p = parser()
     args = p.parse_args(argv)
     try:
         if args.pair:

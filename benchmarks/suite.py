@@ -27,6 +27,8 @@ cut part-way, as a row marked `partial`). The stages:
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
 - ab_conditionals: the one-agent chunk with its two conditionals, and with selects instead (`--no-conditionals`).
+- hlo_pair: jaxsac's and Brax's programs as the GPU compiles them, dumped, and `hlo_loops.py`'s
+  census of both per iteration (loop-body executions, instructions by kind; about 3 min).
 - update_large: one agent's v2 and v1 updates at batch 256, 8,192 and 32,768 (samples/s), float32 and
   bfloat16 matrix products, with eager PyTorch.
 - update_ab: updates/s with XLA's Triton matrix products off (cuBLAS), at 1 and 32 agents.
@@ -129,6 +131,9 @@ def playground_stages(physics: str) -> dict[str, list[Run]]:
     }
 
 
+HLO_DUMP = os.path.join(tempfile.gettempdir(), "jaxsac-hlo-dump")
+
+
 def stages() -> dict[str, list[Run]]:
     trace = os.path.join(tempfile.gettempdir(), "jaxsac-trace")
     return {
@@ -142,6 +147,14 @@ def stages() -> dict[str, list[Run]]:
         # The chunk's two conditionals (env reset, warm-up) against selects: one agent, 100k steps.
         "ab_conditionals": [Run("ab_conditionals_kept", "bench_train", SHORT),
                             Run("ab_conditionals_none", "bench_train", [*SHORT, "--no-conditionals"])],
+        # Both programs compiled for the GPU and dumped, then their loops and instructions per
+        # iteration side by side (jaxsac: 6,400 / 128 = 50 iterations per chunk; Brax: its epoch's
+        # ceil((25,600 - 8,192) / (2 x 128)) = 68).
+        "hlo_pair": [Run("hlo_dump_pair", "bench_train",
+                         ["--impl", "jaxsac", "brax", "--total-steps", "25600", "--chunk-steps", "6400",
+                          "--brax-evals", "3", "--eval-every", "1000000", "--eval-episodes", "16"],
+                         f"--xla_dump_to={HLO_DUMP} --xla_dump_hlo_as_text"),
+                     Run("hlo_loops_pair", "hlo_loops", ["--pair", HLO_DUMP, "jit_one", "50", HLO_DUMP, "jit__fun", "68"])],
         "ab": [
             Run("ab_default", "bench_train", SHORT),
             Run("ab_command_buffers", "bench_train", SHORT, COMMAND_BUFFERS),
