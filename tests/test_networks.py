@@ -130,6 +130,7 @@ def test_bfloat16_matmuls_round_the_inputs_and_accumulate_in_float32():
     np.testing.assert_array_equal(full, TorchDense(256).apply(params, x))
 
 
+@pytest.mark.slow
 def test_a_bfloat16_update_stays_close_to_the_float32_one():
     from jaxsac import agents
     from jaxsac.types import Transition
