@@ -108,7 +108,7 @@ def jaxsac_config(args, seeds: int):
     )
     given = dict(alpha_lr=args.alpha_lr, target_entropy=args.target_entropy, log_std_min=args.log_std_min,
                  log_std_param=args.log_std_param, hidden_sizes=tuple(args.hidden) if args.hidden else None,
-                 q_layer_norm=args.q_layer_norm or None, matmul_dtype=getattr(args, "matmul_dtype", None))
+                 q_layer_norm=args.q_layer_norm or None, matmul_dtype=args.matmul_dtype)
     values.update({name: value for name, value in given.items() if value is not None})
     return TrainConfig(**values)
 

@@ -183,9 +183,8 @@ def pick(directory: str, pattern: str) -> Module:
 
 
 def summary(module: Module, per: float = 1.0, top: int = 12, keep_rng: bool = False) -> dict:
-    c = count(module, keep_rng=keep_rng)
     tree: list = []
-    count(module, tree=tree, keep_rng=keep_rng)
+    c = count(module, tree=tree, keep_rng=keep_rng)
     return {
         "module": module.name, "file": os.path.basename(module.path), "per": per,
         "loop_iterations": c.iterations / per, "instructions": c.instructions / per,

@@ -6,7 +6,7 @@ uniform in +-`init_w` (3e-3).
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional, Sequence
+from typing import Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -40,14 +40,14 @@ class TorchDense(nn.Module):
     `matmul_dtype` "bfloat16": the product's inputs rounded to bfloat16, accumulated in float32."""
 
     features: int
-    matmul_dtype: Optional[str] = None
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         bound = 1.0 / float(x.shape[-1]) ** 0.5
         kernel = self.param("kernel", uniform_init(bound), (x.shape[-1], self.features))
         bias = self.param("bias", uniform_init(bound), (self.features,))
-        if self.matmul_dtype in (None, "float32"):
+        if self.matmul_dtype == "float32":
             return x @ kernel + bias
         dt = jnp.dtype(self.matmul_dtype)
         return jnp.matmul(x.astype(dt), kernel.astype(dt), preferred_element_type=jnp.float32) + bias
@@ -60,7 +60,7 @@ class MLPTorso(nn.Module):
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
     layer_norm: bool = False
-    matmul_dtype: Optional[str] = None
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -88,7 +88,7 @@ class Policy(nn.Module):
     log_std_max: float = 2.0
     log_std_param: str = "clip"
     init_w: float = 3e-3
-    matmul_dtype: Optional[str] = None
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -108,7 +108,7 @@ class _QNetwork(nn.Module):
     activation: str
     init_w: float
     layer_norm: bool = False
-    matmul_dtype: Optional[str] = None
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -126,7 +126,7 @@ class QEnsemble(nn.Module):
     num_critics: int = 2
     init_w: float = 3e-3
     layer_norm: bool = False
-    matmul_dtype: Optional[str] = None
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -142,7 +142,7 @@ class VNetwork(nn.Module):
     hidden_sizes: Sequence[int] = (256, 256)
     activation: str = "relu"
     init_w: float = 3e-3
-    matmul_dtype: Optional[str] = None
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
