@@ -30,7 +30,7 @@ cut part-way, as a row marked `partial`). The stages:
 - hlo_pair: jaxsac's and Brax's programs as the GPU compiles them, dumped, and `hlo_loops.py`'s
   census of both per iteration (loop-body executions, instructions by kind; about 3 min).
 - update_large: one agent's v2 and v1 updates at batch 256, 8,192 and 32,768 (samples/s), float32 and
-  bfloat16 matrix products, with eager PyTorch.
+  bfloat16 matrix products, with eager PyTorch; update_large_v2 is its v2 rows alone.
 - update_ab: updates/s with XLA's Triton matrix products off (cuBLAS), at 1 and 32 agents.
 - floor: the env alone at 128 and 4,096 envs (one and 32 agents' worth), 200-step rollouts.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
@@ -179,6 +179,11 @@ def stages() -> dict[str, list[Run]]:
                              ["--algos", "v2", "v1", "--batches", "256", "8192", "32768", "--seeds", "1",
                               "--updates", "500", "--matmul-dtypes", "float32", "bfloat16",
                               "--torch", "eager", "--torch-updates", "100"])],
+        # update_large's v2 rows alone (about a third of its compiles), for a call with little time.
+        "update_large_v2": [Run("update_large_v2", "bench_update",
+                                ["--algos", "v2", "--batches", "256", "8192", "32768", "--seeds", "1",
+                                 "--updates", "500", "--matmul-dtypes", "float32", "bfloat16",
+                                 "--torch", "eager", "--torch-updates", "100"])],
         "update_ab": [
             Run("update_cublas", "bench_update", UPDATE_AB, "--xla_gpu_enable_triton_gemm=false"),
         ],
