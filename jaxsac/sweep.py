@@ -37,6 +37,10 @@ def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members:
         for name, values in grid.items():
             if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
                 raise ConfigError(f"grid values of {name} must be a non-empty list, got {values!r}")
+            if name not in (*sweepable, "lr"):
+                raise _unsweepable(base, name, (*sweepable, "lr"))
+            if any(isinstance(v, str) for v in values):
+                raise ConfigError(f"grid values of {name} must be numbers, got {','.join(map(str, values))!r}")
         members = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())]
     if members is None:
         return [{}]
@@ -49,14 +53,7 @@ def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members:
             raise ConfigError(f"member {i} must be an object of name: value, got {member!r}")
         for name, value in member.items():
             if name not in allowed:
-                if name in TRACED_BY_SOME:  # another variant (or this one, configured otherwise) traces it
-                    fixed = base.algo == "v2" and not base.learn_alpha and name != "v_lr"
-                    kind = f"algo {base.algo}{' without a learned temperature' if fixed else ''} does not use it"
-                elif hasattr(base, name):
-                    kind = "it is static (shapes, counts, the algorithm and the env are compiled in)"
-                else:
-                    kind = "it is not a hyperparameter"
-                raise ConfigError(f"cannot sweep {name}: {kind}; algo {base.algo} can sweep {', '.join(allowed)}")
+                raise _unsweepable(base, name, allowed)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"member {i}: {name} must be a finite number, got {value!r}")
         clean = {k: float(v) for k, v in member.items()}
@@ -78,11 +75,27 @@ def parse_grid(entries: Sequence[str]) -> Optional[dict]:
             raise ConfigError(f"grid entries are NAME=V1,V2,..., got {entry!r}")
         if name in grid:
             raise ConfigError(f"grid axis {name} is given twice")
-        try:
-            grid[name] = [float(v) for v in values.split(",") if v.strip()]
-        except ValueError:
-            raise ConfigError(f"grid values of {name} must be numbers, got {values!r}") from None
+        # Numbers where they parse; `expand` refuses the rest once it knows whether the name is sweepable.
+        grid[name] = [_number(v.strip()) for v in values.split(",") if v.strip()]
     return grid or None
+
+
+def _number(text: str):
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def _unsweepable(base, name: str, allowed: Sequence[str]) -> ConfigError:
+    if name in TRACED_BY_SOME:  # another variant (or this one, configured otherwise) traces it
+        fixed = base.algo == "v2" and not base.learn_alpha and name != "v_lr"
+        kind = f"algo {base.algo}{' without a learned temperature' if fixed else ''} does not use it"
+    elif hasattr(base, name):
+        kind = "it is static (shapes, counts, the algorithm and the env are compiled in)"
+    else:
+        kind = "it is not a hyperparameter"
+    return ConfigError(f"cannot sweep {name}: {kind}; algo {base.algo} can sweep {', '.join(allowed)}")
 
 
 def parse_members(text: Optional[str]) -> Optional[list]:
