@@ -3,6 +3,7 @@
     python benchmarks/suite.py --list                      # the stages and their commands
     python benchmarks/suite.py profile ab seeds --tag h100 # run stages in order
     python benchmarks/suite.py all --dry-run               # print every command, run none
+    python benchmarks/suite.py fast_a:2 --tag h100         # a stage's second run alone
 
 Every run is its own process (XLA flags are read once per process), writes its JSON to
 benchmarks/results/<name>_<tag>.json, and is stopped after --timeout seconds if it runs
@@ -245,10 +246,15 @@ def main(argv=None) -> int:
                 print("  " + describe(run, args.tag))
         return 0
     chosen = list(table) if args.stages == ["all"] else args.stages
+    # STAGE:K names the stage's K-th run alone (from 1), so that one call can take part of a stage.
+    for name in chosen:
+        stage, _, k = name.partition(":")
+        if stage in table and k.isdigit() and 1 <= int(k) <= len(table[stage]):
+            table[name] = [table[stage][int(k) - 1]]
     unknown = [s for s in chosen if s not in table]
     if unknown or not chosen:
-        print(f"error: unknown stage {unknown[0]!r}; stages: {', '.join(table)}, all" if unknown
-              else f"error: name at least one stage: {', '.join(table)}, all", file=sys.stderr)
+        print(f"error: unknown stage {unknown[0]!r} (STAGE or STAGE:K, K from 1); stages: {', '.join(stages())}, all"
+              if unknown else f"error: name at least one stage: {', '.join(table)}, all", file=sys.stderr)
         return 2
     if args.timeout is not None and args.timeout <= 0:
         print(f"error: --timeout must be > 0, got {args.timeout}", file=sys.stderr)

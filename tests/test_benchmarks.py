@@ -247,9 +247,13 @@ def test_suite_stages_are_valid_benchmark_commands(capsys):
     assert suite.main(["all", "--dry-run", "--tag", "h100"]) == 0
     printed = capsys.readouterr().out
     assert printed.count("== ") == len(runs) and "XLA_FLAGS=" in printed and "autotune_level=0" in printed
+    assert suite.main(["fast_a:2", "--dry-run", "--tag", "h100"]) == 0  # a stage's second run alone
+    printed = capsys.readouterr().out
+    assert printed.count("== ") == 1 and suite.describe(suite.stages()["fast_a"][1], "h100") in printed
 
 
-@pytest.mark.parametrize("argv", [["nope"], [], ["ab", "--timeout", "0"], ["ab", "--tag", "a/b"]])
+@pytest.mark.parametrize("argv", [["nope"], [], ["ab", "--timeout", "0"], ["ab", "--tag", "a/b"], ["fast_a:0"],
+                                  ["fast_a:9"], ["fast_a:x"]])
 def test_suite_refuses_bad_input_in_one_line(argv, capsys):
     from benchmarks import suite
 
