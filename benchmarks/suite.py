@@ -51,6 +51,10 @@ cut part-way, as a row marked `partial`). The stages:
   files.
 - ttr_b_once: ttr_b's seeds 1 and 2 both evaluated once, at the end (about 380 s on an H100),
   for a call with too little time left for ttr_b; Brax's times to R are then upper bounds.
+- ttr_brax_1, ttr_brax_02: the Brax side split for short calls: seed 1 evaluated every 100k steps
+  (about 320 s on an H100), then seeds 0 and 2 once at the end (about 380 s); with a fast_a run
+  in the first call, that call alone is a side-by-side time to return (R from one seed until
+  the second call gives the other two).
 - population_64: Brax's seed 0 (one evaluation), then jaxsac's 64 agents of the same full run in
   a process of its own; with `--timeout 380` Brax finishes (about 190 s on an H100) and jaxsac
   leaves a partial row of about 8 chunks, whose steady chunk time projects its 1M-step
@@ -205,6 +209,12 @@ def stages() -> dict[str, list[Run]]:
         # ttr_b where a call has under ~450 s: R's two other seeds, each evaluated once at the end.
         "ttr_b_once": [Run("ttr_halfcheetah_b_once", "bench_train",
                            ["--impl", "brax", "--brax-seeds", "1", "2", "--brax-evals", "1", *TTR])],
+        # ttr_b split for calls of little time: Brax's seed 1 evaluated every 100k (its curve, for
+        # Brax's time to R), and seeds 0 and 2 once at the end (with seed 1, R's three seeds).
+        "ttr_brax_1": [Run("ttr_halfcheetah_brax_1", "bench_train",
+                           ["--impl", "brax", "--brax-seeds", "1", "--brax-evals", "11", *TTR])],
+        "ttr_brax_02": [Run("ttr_halfcheetah_brax_02", "bench_train",
+                            ["--impl", "brax", "--brax-seeds", "0", "2", "--brax-evals", "1", *TTR])],
         # 64 agents' full run does not fit one process of 10 minutes (about 890 s on an H200):
         # run with --timeout 380, its partial row's chunk times project the rest.
         "population_64": [Run("population_64_brax_seed0", "bench_train",
