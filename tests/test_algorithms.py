@@ -29,6 +29,7 @@ def batch(seed, n=64):
 
 
 @pytest.mark.parametrize("algo_name", ["v1", "v2"])
+@pytest.mark.slow
 def test_update_does_not_retrace_on_new_data(algo_name):
     traces = []
     cfg = SACConfig(algo=algo_name, hidden_sizes=(16, 16))

@@ -38,6 +38,7 @@ def test_bench_update_rows_and_torch_ratio(tmp_path):
     assert [r["impl"] for r in rows if r["impl"] != "jaxsac"] == ["torch-eager"]
 
 
+@pytest.mark.slow
 def test_bench_update_profiles_kernels_per_update_and_writes_the_compiled_program(tmp_path):
     out = tmp_path / "update.json"
     assert bench_update.main(["--algos", "v1", "--batches", "16", "--seeds", "1", "--hidden", "8",
@@ -113,6 +114,7 @@ def test_compile_clock_counts_overlapping_compile_events_once():
     assert len(clock.intervals) == 5
 
 
+@pytest.mark.slow
 def test_bench_train_records_jaxsac_eval_returns_against_wall_clock(tmp_path):
     out = tmp_path / "train.json"
     # 500-step chunks (125 iterations of 4 envs), an evaluation every 1,000 steps: 3 of them.

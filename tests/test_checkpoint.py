@@ -123,6 +123,7 @@ def test_ctrl_c_finishes_the_chunk_saves_and_exits_zero(tmp_path, env):
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(tree.agent.policy_params))
 
 
+@pytest.mark.slow
 def test_a_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys, monkeypatch):
     run = tmp_path / "run"
     saved = {}
@@ -253,6 +254,7 @@ def _zero_state_blobs(step) -> None:
 
 @pytest.mark.parametrize("past_checksums", [pytest.param(False, marks=pytest.mark.slow), True],
                          ids=["seen-by-checksums", "past-checksums"])
+@pytest.mark.slow
 def test_restoring_damaged_data_prints_only_jaxsacs_own_line(small, tmp_path, past_checksums):
     # Damage the checksums see is refused before orbax reads a byte. Damage they cannot see
     # (checksums written over bad data) fails inside orbax, whose failed restore leaves reads of

@@ -357,6 +357,7 @@ def _between_bounds_and_needs(cfg: TrainConfig, episodes: int) -> tuple[int, dic
     return lower, needs
 
 
+@pytest.mark.slow
 def test_a_run_whose_programs_do_not_fit_is_refused_before_anything_is_written(trained, tmp_path, monkeypatch, capsys):
     from jaxsac.run import checkpoint, driver, memory, rundir
 

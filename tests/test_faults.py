@@ -47,6 +47,7 @@ def _holds_lock(run, pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_a_second_resume_of_a_held_run_is_refused_and_changes_no_byte(trained, tmp_path, env, capsys):
     run = shutil.copytree(trained, tmp_path / "run")
     # A resume with a long way to go: it takes the run's lock before it reads anything.
@@ -73,6 +74,7 @@ def test_a_second_resume_of_a_held_run_is_refused_and_changes_no_byte(trained, t
 
 
 @pytest.mark.parametrize("item", ["state", "buffer"])
+@pytest.mark.slow
 def test_a_flipped_byte_is_caught_set_aside_and_the_run_resumes_from_the_older_checkpoint(trained, tmp_path, capsys,
                                                                                          item):
     run = shutil.copytree(trained, tmp_path / "run")

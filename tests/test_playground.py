@@ -127,6 +127,7 @@ sys.exit(main(["train", "--env", "CartpoleBalance", "--impl", "warp", "--out", s
 """
 
 
+@pytest.mark.slow
 def test_without_warp_only_jaxsacs_own_lines_reach_the_user(tmp_path):
     # Playground and MJX print "Failed to import warp" on import when warp is missing.
     proc = subprocess.run([sys.executable, "-c", _NO_WARP, str(tmp_path / "run")], capture_output=True, text=True,
@@ -300,6 +301,7 @@ def test_a_non_finite_observation_or_reward_is_invalid_for_every_env():
 # ----------------------------------------------------------------------- LayerNorm critics, preset
 
 
+@pytest.mark.slow
 def test_q_layer_norm_matches_brax_q_network_layer_norm():
     from brax.training import networks as brax_networks
 

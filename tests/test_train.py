@@ -105,6 +105,7 @@ def _rolled_out_by_hand(loop, ts, num):
     return (alive * reward).sum(axis=0), done
 
 
+@pytest.mark.slow
 def test_evaluation_counts_each_episode_up_to_its_first_end():
     # The evaluation steps without resets; the same episodes stepped with autoreset and summed
     # up to each env's first end give the same returns (the pole falls at different steps).
