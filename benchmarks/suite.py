@@ -36,6 +36,8 @@ cut part-way, as a row marked `partial`). The stages:
 - floor: the env alone at 128 and 4,096 envs (one and 32 agents' worth), 200-step rollouts.
 - side: jaxsac (3 vmapped seeds) and Brax's SAC (seeds 0, 1, 2), full run, side by side, each
   evaluating once at the end (Brax's default five evaluations are work jaxsac's run skips).
+- sps_pair: jaxsac and Brax's SAC at Brax's configuration, 300k steps each in one process, for
+  the training env steps/s ratio (compile and evaluation taken out of both; about 200 s).
 - num_envs: the env alone and jaxsac at 4096 down to 128 envs, 1M steps (the shortest runs
   first, so a run stopped part-way keeps the most rows).
 - seed_sweep: jaxsac with 1, 8 and 32 agents, then 64 in a process of its own, 100k-step runs
@@ -197,6 +199,11 @@ def stages() -> dict[str, list[Run]]:
         "side": [Run("train_halfcheetah_side_by_side_3seeds", "bench_train",
                      ["--impl", "floor", "jaxsac", "brax", "--num-seeds", "3", "--brax-seeds", "0", "1", "2",
                       "--brax-evals", "1", *ONCE])],
+        # Training env steps/s at Brax's configuration, ours against Brax's, one process: 300k
+        # steps each (Brax's three epochs give its compile apart from its rate; about 200 s).
+        "sps_pair": [Run("train_halfcheetah_sps_pair", "bench_train",
+                         ["--impl", "jaxsac", "brax", "--total-steps", "300000", "--chunk-steps", "50000",
+                          "--brax-evals", "3", "--eval-every", "1000000", "--eval-episodes", "16"])],
         "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
                          ["--impl", "floor", "jaxsac", "--num-envs", "4096", "2048", "512", "128", "--floor-steps", "200",
                           *ONCE])],
