@@ -203,7 +203,7 @@ def stages() -> dict[str, list[Run]]:
         # steps each (Brax's three epochs give its compile apart from its rate; about 200 s).
         "sps_pair": [Run("train_halfcheetah_sps_pair", "bench_train",
                          ["--impl", "jaxsac", "brax", "--total-steps", "300000", "--chunk-steps", "50000",
-                          "--brax-evals", "3", "--eval-every", "1000000", "--eval-episodes", "16"])],
+                          "--brax-evals", "3", "--eval-episodes", "16", *ONCE])],
         "num_envs": [Run("train_halfcheetah_num_envs", "bench_train",
                          ["--impl", "floor", "jaxsac", "--num-envs", "4096", "2048", "512", "128", "--floor-steps", "200",
                           *ONCE])],
