@@ -163,13 +163,15 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     with selects_for_conditionals() if getattr(args, "no_conditionals", False) else contextlib.nullcontext():
         program, _, hparams, seed_list = driver.build(cfg)
     tc = time.perf_counter()
-    # The chunk and evaluation as a run compiles them (side by side in threads on a GPU), then init.
-    compiled = program.compile(program.abstract_state(hparams[0]))
-    run_chunk, evaluate = compiled["chunk"][0], compiled["eval"][0]
+    # The chunk, evaluation and init as a run compiles them (side by side in threads on a GPU);
+    # `--init-after`: init as one program after the others, as runs did before 2026-12-20.
+    init_after = getattr(args, "init_after", False)
+    compiled = program.compile(program.abstract_state(hparams[0]), None if init_after else hparams[0])
     inputs = population_inputs(program, hparams, seed_list)
-    t = time.perf_counter()
-    init = jax.jit(program.init).lower(*inputs).compile()
-    compiled["init"] = (init, time.perf_counter() - t)
+    if init_after:
+        t = time.perf_counter()
+        compiled["init"] = (jax.jit(program.init).lower(*inputs).compile(), time.perf_counter() - t)
+    run_chunk, evaluate, init = compiled["chunk"][0], compiled["eval"][0], compiled["init"][0]
     # Each program's own compile time (overlapping ones when compiled in threads).
     program_compile_s = {name: seconds for name, (_, seconds) in compiled.items()}
     compile_s = time.perf_counter() - tc
@@ -217,6 +219,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     ideal = buffer_ideal_bytes(state)
     return {
         "impl": "jaxsac", "seeds": seeds, "conditionals": not getattr(args, "no_conditionals", False),
+        "init_after": init_after,
         "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
@@ -556,6 +559,8 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
                    help="jaxsac: input type of the hidden layers' matrix products (default float32)")
     p.add_argument("--no-conditionals", action="store_true",
                    help="jaxsac: one agent under vmap too, so the chunk's conditionals become selects (an A/B)")
+    p.add_argument("--init-after", action="store_true",
+                   help="jaxsac: compile init as one program after the chunk and evaluation, not beside them (an A/B)")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,
                    help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form, "
                    "the default)")

@@ -28,6 +28,7 @@ cut part-way, as a row marked `partial`). The stages:
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
 - ab_conditionals: the one-agent chunk with its two conditionals, and with selects instead (`--no-conditionals`).
+- compile_init: a run's compile with init beside the chunk and evaluation, and after them (`--init-after`).
 - hlo_pair: jaxsac's and Brax's programs as the GPU compiles them, dumped, and `hlo_loops.py`'s
   census of both per iteration (loop-body executions, instructions by kind; about 3 min).
 - update_large: one agent's v2 and v1 updates at batch 256, 8,192 and 32,768 (samples/s), float32 and
@@ -92,6 +93,7 @@ COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM
 CONCURRENT = COMMAND_BUFFERS + " --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 SHORT = ["--impl", "jaxsac", "--total-steps", "100000", "--chunk-steps", "50000", "--eval-episodes", "16",
          ]
+COMPILE_ONLY = ["--impl", "jaxsac", "--total-steps", "50000", "--chunk-steps", "50000", "--eval-episodes", "16"]
 UPDATE_AB = ["--algos", "v1", "v2", "--batches", "256", "512", "--seeds", "1", "32", "--updates", "1000",
              "--torch", "none"]
 DIVERGENCE = ["--impl", "jaxsac", "--num-seeds", "32", "--total-steps", "300000", "--chunk-steps", "50000",
@@ -154,6 +156,10 @@ def stages() -> dict[str, list[Run]]:
         # The chunk's two conditionals (env reset, warm-up) against selects: one agent, 100k steps.
         "ab_conditionals": [Run("ab_conditionals_kept", "bench_train", SHORT),
                             Run("ab_conditionals_none", "bench_train", [*SHORT, "--no-conditionals"])],
+        # Init compiled beside the chunk and evaluation (the library's) against after them, one
+        # chunk of one agent, each arm twice in alternation (compile time only differs).
+        "compile_init": [Run(f"compile_init_{arm}_{i}", "bench_train", [*COMPILE_ONLY, *flags])
+                         for i in (1, 2) for arm, flags in (("after", ["--init-after"]), ("beside", []))],
         # Both programs compiled for the GPU and dumped, then their loops and instructions per
         # iteration side by side (jaxsac: 6,400 / 128 = 50 iterations per chunk; Brax: its epoch's
         # ceil((25,600 - 8,192) / (2 x 128)) = 68).

@@ -123,6 +123,27 @@ def test_meshes_and_population_sizes():
     assert like.buffer.data.obs.sharding.spec == jax.sharding.PartitionSpec("agents", "data")
 
 
+def test_programs_compiled_side_by_side_equal_those_compiled_in_turn(monkeypatch):
+    # Threads compile a run's programs side by side where there are cores to spare (a GPU host);
+    # this 2-core CPU compiles them in turn. Both give the same programs, init included.
+    cfg = TrainConfig(hidden_sizes=(8,), total_steps=100, log_every=100, learning_starts=10, batch_size=8)
+    program = population.make_program(cfg, size=2)
+    hp = program.loop.agent.hparams(cfg)
+    like, inputs = program.abstract_state(hp), population.population_inputs(program, [hp, hp], [0, 1])
+    in_turn = program.compile(like, hp)
+    monkeypatch.setattr(population.os, "cpu_count", lambda: 8)
+    side_by_side = program.compile(like, hp)
+    assert set(in_turn) == set(side_by_side) == {"chunk", "eval", "init"}
+    assert program.compile(like).keys() == {"chunk", "eval"}  # a resumed run needs no init
+    states = [population.to_host(c["init"][0](*inputs)) for c in (in_turn, side_by_side)]
+    for a, b, c in zip(*map(jax.tree.leaves, (*states, population.to_host(program.init(*inputs))))):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    runs = [population.to_host(c["chunk"][0](c["init"][0](*inputs))) for c in (in_turn, side_by_side)]
+    for a, b in zip(*map(jax.tree.leaves, runs)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_replica_config_splits_the_run_over_replicas():
     cfg = TrainConfig(num_envs=4, batch_size=256, buffer_size=100_001, learning_starts=1001, log_every=1000,
                       total_steps=20_000)

@@ -184,15 +184,18 @@ def check_eval_memory(program: Program, flag: str, limit=None) -> None:
                    limit or memory.available(devices=program.mesh.local_devices))
 
 
-def compile_within_memory(program: Program, like, state_bytes: int, restored: bool, show: bool):
-    """The chunk and evaluation compiled; a ConfigError where one cannot fit beside the state."""
+def compile_within_memory(program: Program, like, state_bytes: int, hparams: Optional[dict], show: bool):
+    """The chunk, evaluation and (given the `hparams` of a run that starts afresh) init compiled; a
+    ConfigError where the chunk or evaluation cannot fit beside the state."""
     cfg, agents_ = program.loop.config, agents_text(program.size)
     with rundir.compiling(f"compiling SAC {cfg.algo} on {cfg.env} ({agents_})", show):
-        compiled = program.compile(like)
+        compiled = program.compile(like, hparams)
     per_device = state_bytes // program.mesh.size
+    restored = hparams is None
 
     def check():
-        largest = memory.largest_need({k: p for k, (p, _) in compiled.items()}, {k: per_device for k in compiled})
+        programs = {k: compiled[k][0] for k in ("chunk", "eval")}
+        largest = memory.largest_need(programs, dict.fromkeys(programs, per_device))
         if largest is not None:
             name, need = largest
             what = (f"evaluating {cfg.eval_episodes:,} episodes at once x {agents_}" if name == "eval"
@@ -202,7 +205,7 @@ def compile_within_memory(program: Program, like, state_bytes: int, restored: bo
                            memory.available(held=per_device if restored else 0, devices=program.mesh.local_devices))
 
     agree(check)
-    return compiled["chunk"][0], compiled["eval"][0]
+    return compiled["chunk"][0], compiled["eval"][0], compiled["init"][0] if "init" in compiled else None
 
 
 def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] = None, resume: bool = False,
@@ -281,14 +284,16 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         else:
             print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {total:,} env steps x {agents_}"
                   + (f"; run directory {out}" if out else ""), file=sys.stderr, flush=True)
+    init = program.init
     if done < total:
-        run_chunk, evaluate = compile_within_memory(program, like, state_bytes, state is not None, show)
+        run_chunk, evaluate, init = compile_within_memory(program, like, state_bytes, hparams[0] if state is None else None,
+                                                          show)
     else:
         run_chunk, evaluate = program.run_chunk, program.evaluate
     if writes:
         rundir.write_record(out, cfg, members, replicas)
     if state is None:
-        state = program.init(*population_inputs(program, hparams, seeds))
+        state = init(*population_inputs(program, hparams, seeds))
     if done >= total:
         return Result(cfg, members, program, state, history, already_done=True)
     log = rundir.MetricsLog(out, num_members, saved) if writes else None

@@ -144,6 +144,7 @@ def _over(fn: Callable, n: int, axis_name: Optional[str] = None, in_axes=0) -> C
         args = [a if ax is None else jax.tree.map(lambda x: x[0], a) for a, ax in zip(args, axes)]
         return jax.tree.map(lambda x: x[None], fn(*args))
 
+    one.__name__ = getattr(fn, "__name__", "one")  # compile logs and profiles name the program
     return one
 
 
@@ -161,21 +162,26 @@ class Program(NamedTuple):
     def total_steps(self) -> int:
         return self.loop.total_steps * self.replicas
 
+    def abstract_inputs(self, hparams: dict):
+        seeds = jax.ShapeDtypeStruct((self.size,), jnp.uint32, sharding=self.sharding_1d)
+        return seeds, {k: jax.ShapeDtypeStruct((self.size,), jnp.float32, sharding=self.sharding_1d) for k in hparams}
+
     def abstract_state(self, hparams: dict):
         """The state's shapes and shardings, without allocating it."""
-        seeds = jax.ShapeDtypeStruct((self.size,), jnp.uint32, sharding=self.sharding_1d)
-        hp = {k: jax.ShapeDtypeStruct((self.size,), jnp.float32, sharding=self.sharding_1d) for k in hparams}
-        shapes = jax.eval_shape(self.init, seeds, hp)
+        shapes = jax.eval_shape(self.init, *self.abstract_inputs(hparams))
         return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes)
 
     @property
     def sharding_1d(self) -> NamedSharding:
         return NamedSharding(self.mesh, PartitionSpec(AGENTS))
 
-    def compile(self, like) -> dict[str, tuple[Any, float]]:
-        """The chunk and evaluation compiled for the abstract state `like`: name -> (program, seconds);
-        side by side in threads (XLA compiles outside the GIL) anywhere but on a small CPU."""
+    def compile(self, like, hparams: Optional[dict] = None) -> dict[str, tuple[Any, float]]:
+        """The chunk and evaluation compiled for the abstract state `like` (and given `hparams`, init):
+        name -> (program, seconds); side by side in threads (XLA compiles outside the GIL) anywhere
+        but on a small CPU."""
         jobs = {"chunk": lambda: self.run_chunk.lower(like).compile(), "eval": lambda: self.evaluate.lower(like).compile()}
+        if hparams is not None:
+            jobs["init"] = lambda: self.init.lower(*self.abstract_inputs(hparams)).compile()
 
         def timed(job):
             t = time.perf_counter()
