@@ -192,20 +192,11 @@ def _as_flags(message: str, argv: Sequence[str]) -> str:
 
 
 def _config_values(path: str) -> dict:
-    from jaxsac.run.rundir import RunDirError, read_record
+    from jaxsac.run import driver, rundir
     run_dir = os.path.dirname(os.path.abspath(path))
     if os.path.basename(path) != "config.json" or not os.path.isdir(run_dir):
         raise UsageError(f"--config takes a run directory's config.json, got {path}")
-    try:
-        values = dict(read_record(run_dir)["config"])
-    except RunDirError as error:
-        raise UsageError(str(error)) from None
-    if isinstance(values.get("hidden_sizes"), list):
-        values["hidden_sizes"] = tuple(values["hidden_sizes"])
-    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(TrainConfig)})
-    if unknown:
-        raise UsageError(f"{path}: unknown config field {unknown[0]!r}")
-    return values
+    return dataclasses.asdict(driver.load_config(rundir.read_record(run_dir)))
 
 
 def _default_out(cfg: TrainConfig) -> str:

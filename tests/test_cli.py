@@ -189,6 +189,13 @@ def test_config_file_reruns_a_saved_config(tmp_path, capsys):
     fails(capsys, ["train", "--config", path], r"written by an older jaxsac \(run directory format 1\); this version "
           r"reads format 2")
     fails(capsys, ["train", "--config", tmp_path / "x.json"], r"--config takes a run directory's config.json, got")
+    # A field this version does not know, or a value it refuses: one line naming it.
+    for change, message in [({"warp_speed": 9}, r"has an unknown field 'warp_speed'$"),
+                            ({"gamma": 1.5}, r"is not valid: gamma must be in \[0, 1\], got 1\.5$")]:
+        bad = _record(cfg)
+        bad["config"].update(change)
+        path.write_text(json.dumps(bad))
+        fails(capsys, ["train", "--config", path], "^jaxsac: error: the config.json of this run " + message)
     assert sorted(os.listdir(tmp_path)) == ["run"] and os.listdir(tmp_path / "run") == ["config.json"]
 
 

@@ -104,10 +104,14 @@ def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: in
 
 
 def load_config(record: dict):
+    """The TrainConfig of a run record (`rundir.read_record`); a RunDirError where it is not one."""
     from jaxsac.config import TrainConfig
     values = dict(record["config"])
     if isinstance(values.get("hidden_sizes"), list):
         values["hidden_sizes"] = tuple(values["hidden_sizes"])
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(TrainConfig)})
+    if unknown:
+        raise rundir.RunDirError(f"the config.json of this run has an unknown field {unknown[0]!r}")
     try:
         return TrainConfig(**values)
     except (ConfigError, TypeError) as error:
