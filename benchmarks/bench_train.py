@@ -170,7 +170,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     inputs = population_inputs(program, hparams, seed_list)
     if init_after:
         t = time.perf_counter()
-        compiled["init"] = (jax.jit(program.init).lower(*inputs).compile(), time.perf_counter() - t)
+        compiled["init"] = (program.init.lower(*inputs).compile(), time.perf_counter() - t)
     run_chunk, evaluate, init = compiled["chunk"][0], compiled["eval"][0], compiled["init"][0]
     # Each program's own compile time (overlapping ones when compiled in threads).
     program_compile_s = {name: seconds for name, (_, seconds) in compiled.items()}

@@ -288,12 +288,11 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         else:
             print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {total:,} env steps x {agents_}"
                   + (f"; run directory {out}" if out else ""), file=sys.stderr, flush=True)
-    init = program.init
-    if done < total:
-        run_chunk, evaluate, init = compile_within_memory(program, like, state_bytes, hparams[0] if state is None else None,
-                                                          show)
+    if done < total:  # a restored state needs no init compiled
+        fresh = hparams[0] if state is None else None
+        run_chunk, evaluate, init = compile_within_memory(program, like, state_bytes, fresh, show)
     else:
-        run_chunk, evaluate = program.run_chunk, program.evaluate
+        run_chunk, evaluate, init = program.run_chunk, program.evaluate, program.init
     if writes:
         rundir.write_record(out, cfg, members, replicas)
     if state is None:
