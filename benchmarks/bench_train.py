@@ -129,26 +129,6 @@ def divergence(curve: list[dict], learning_starts: int) -> dict:
     return {"peak_q_loss": peak.tolist(), "diverged_seeds": int(np.sum(peak > DIVERGED_Q_LOSS))}
 
 
-@contextlib.contextmanager
-def selects_for_conditionals():
-    """The A/B arm `--no-conditionals`: programs built here map even one agent with `jax.vmap`,
-    under which each `lax.cond` of the chunk (the env reset, the warm-up's no-update) becomes a
-    select that runs both branches. The same arithmetic, without the conditionals' device-to-host
-    predicate copies and host waits."""
-    from jaxsac.run import population
-
-    one_unmapped = population._over
-
-    def mapped(fn, n, axis_name=None, in_axes=0):
-        return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name) if n == 1 else one_unmapped(fn, n, axis_name, in_axes)
-
-    population._over = mapped
-    try:
-        yield
-    finally:
-        population._over = one_unmapped
-
-
 def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     """One jaxsac run, evaluated at the first chunk end past every multiple of `cfg.eval_every`
     env steps and after the last chunk. `on_chunk(row)` gets the row so far after every chunk
@@ -160,8 +140,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     cfg = jaxsac_config(args, seeds) if cfg is None else cfg
     profile = getattr(args, "profile", None)
     t0 = time.perf_counter()
-    with selects_for_conditionals() if getattr(args, "no_conditionals", False) else contextlib.nullcontext():
-        program, _, hparams, seed_list = driver.build(cfg)
+    program, _, hparams, seed_list = driver.build(cfg)
     tc = time.perf_counter()
     # The chunk, evaluation and init as a run compiles them (side by side in threads on a GPU);
     # `--init-after`: init as one program after the others, as runs did before 2026-12-20.
@@ -218,8 +197,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
     ideal = buffer_ideal_bytes(state)
     return {
-        "impl": "jaxsac", "seeds": seeds, "conditionals": not getattr(args, "no_conditionals", False),
-        "init_after": init_after,
+        "impl": "jaxsac", "seeds": seeds, "init_after": init_after,
         "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
@@ -557,8 +535,6 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--q-layer-norm", action="store_true", help="jaxsac: LayerNorm in the Q networks (Brax's: none)")
     p.add_argument("--matmul-dtype", choices=["float32", "bfloat16"], default=None,
                    help="jaxsac: input type of the hidden layers' matrix products (default float32)")
-    p.add_argument("--no-conditionals", action="store_true",
-                   help="jaxsac: one agent under vmap too, so the chunk's conditionals become selects (an A/B)")
     p.add_argument("--init-after", action="store_true",
                    help="jaxsac: compile init as one program after the chunk and evaluation, not beside them (an A/B)")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,

@@ -27,7 +27,6 @@ cut part-way, as a row marked `partial`). The stages:
   diverge under each.
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
-- ab_conditionals: the one-agent chunk with its two conditionals, and with selects instead (`--no-conditionals`).
 - compile_init: a run's compile with init beside the chunk and evaluation, and after them (`--init-after`).
 - hlo_pair: jaxsac's and Brax's programs as the GPU compiles them, dumped, and `hlo_loops.py`'s
   census of both per iteration (loop-body executions, instructions by kind; about 3 min).
@@ -153,9 +152,6 @@ def stages() -> dict[str, list[Run]]:
                              ["--impl", "jaxsac", "brax", "--total-steps", "25600", "--chunk-steps", "6400",
                               "--brax-evals", "3", "--eval-every", "1000000", "--eval-episodes", "16",
                               "--profile", os.path.join(tempfile.gettempdir(), "jaxsac-brax-trace")])],
-        # The chunk's two conditionals (env reset, warm-up) against selects: one agent, 100k steps.
-        "ab_conditionals": [Run("ab_conditionals_kept", "bench_train", SHORT),
-                            Run("ab_conditionals_none", "bench_train", [*SHORT, "--no-conditionals"])],
         # Init compiled beside the chunk and evaluation (the library's) against after them, one
         # chunk of one agent, each arm twice in alternation (compile time only differs).
         "compile_init": [Run(f"compile_init_{arm}_{i}", "bench_train", [*COMPILE_ONLY, *flags])

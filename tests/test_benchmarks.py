@@ -609,37 +609,6 @@ def test_hlo_loops_counts_nested_loop_iterations_and_leaves_out_threefry(tmp_pat
 
 
 @pytest.mark.slow
-def test_no_conditionals_arm_compiles_selects_and_learns_the_same(tmp_path):
-    from jaxsac.config import TrainConfig
-    from jaxsac.run import driver, population
-    cfg = TrainConfig(env="Pendulum-v1", episode_length=50, hidden_sizes=(8, 8), total_steps=200, log_every=100,
-                      batch_size=8, learning_starts=50, eval_episodes=1)
-
-    def chunk_text():
-        program, _, hparams, _ = driver.build(cfg)
-        return program.run_chunk.lower(program.abstract_state(hparams[0])).compile().as_text()
-
-    library_own = population._over
-    assert "conditional(" in chunk_text()
-    with bench_train.selects_for_conditionals():
-        assert "conditional(" not in chunk_text()
-    assert population._over is library_own
-    rows = []
-    for extra in ([], ["--no-conditionals"]):
-        out = tmp_path / f"ab{len(rows)}.json"
-        assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "4",
-                                 "--total-steps", "1000", "--chunk-steps", "500", "--eval-every", "1000",
-                                 "--learning-starts", "500", "--batch-size", "32", "--buffer-size", "2000",
-                                 "--updates-per-iteration", "2", "--eval-episodes", "2", "--hidden", "16", "16",
-                                 *extra, "--out", str(out)]) == 0
-        rows.append(json.loads(out.read_text())["rows"][0])
-    assert [r["conditionals"] for r in rows] == [True, False]
-    # The same arithmetic, mapped over an axis of one: equal up to float rounding.
-    assert rows[1]["eval_returns"] == pytest.approx(rows[0]["eval_returns"], rel=1e-4)
-    assert rows[1]["curve"][-1]["q_loss"] == pytest.approx(rows[0]["curve"][-1]["q_loss"], rel=1e-3)
-
-
-@pytest.mark.slow
 def test_bench_reset_times_the_shared_and_the_per_agent_reset_decision(tmp_path, capsys):
     from benchmarks import bench_reset
     out = tmp_path / "reset.json"
