@@ -233,11 +233,9 @@ def stop_on_interrupt():
 
 
 def _quiet_imports() -> None:
-    """Brax warns on import that it is unmaintained (the README says so) and mujoco prints a notice
-    when its warp backend is missing: neither is ours."""
+    """Brax and its dependencies warn that they are unmaintained (the README says so): not ours.
+    Brax itself is imported only by a run on one of its envs, quietly (`jaxsac.envs`)."""
     warnings.filterwarnings("ignore", message=".*(no longer|not actively) (being )?maintained.*")
-    with contextlib.redirect_stdout(io.StringIO()):
-        import brax.envs  # noqa: F401
 
 
 def _setup_devices(args: TrainArgs) -> None:

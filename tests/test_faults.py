@@ -194,7 +194,6 @@ def test_zero_length_checkpoint_files_give_one_line_and_nothing_of_orbax(trained
 def test_an_out_that_is_a_file_or_under_one_fails_at_once(tmp_path, capsys):
     afile = tmp_path / "afile.txt"
     afile.write_text("notes\n")
-    cli._quiet_imports()  # what a first command pays once (brax's import), not the check's time
     for out, message in ((afile, rf"--out {re.escape(str(afile))} is a file; give a directory$"),
                          (afile / "run", rf"Not a directory \({re.escape(str(afile / 'run'))}\)$")):
         start = time.perf_counter()
