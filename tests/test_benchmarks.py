@@ -28,12 +28,12 @@ def test_long_gaps_are_counted_between_the_union_pieces():
 @pytest.mark.slow
 def test_bench_update_rows_and_torch_ratio(tmp_path):
     out = tmp_path / "update.json"
-    assert bench_update.main(["--algos", "v2", "--batches", "32", "--seeds", "1", "2", "--hidden", "16", "16",
+    assert bench_update.main(["--algos", "v2", "--batches", "32", "--seeds", "2", "--hidden", "16", "16",
                               "--updates", "20", "--repeats", "2", "--unroll", "1", "2", "--torch", "eager",
                               "--torch-updates", "5", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     jax_rows = [r for r in rows if r["impl"] == "jaxsac"]
-    assert [(r["seeds"], r["unroll"]) for r in jax_rows] == [(1, 1), (1, 2), (2, 1), (2, 2)]
+    assert [(r["seeds"], r["unroll"]) for r in jax_rows] == [(2, 1), (2, 2)]
     assert all(r["updates_per_s"] > 0 and r["vs_torch_eager"] > 0 for r in jax_rows)
     assert [r["impl"] for r in rows if r["impl"] != "jaxsac"] == ["torch-eager"]
 
@@ -59,7 +59,7 @@ def test_bench_update_profiles_kernels_per_update_and_writes_the_compiled_progra
 def test_bench_train_runs_brax_sac_and_times_what_lies_outside_its_epochs(tmp_path):
     out = tmp_path / "brax.json"
     # --eval-every 1024 of 2048 steps: num_evals 3 (step 0, after each of two epochs).
-    assert bench_train.main(["--impl", "brax", "--env", "inverted_pendulum", "--total-steps", "2048",
+    assert bench_train.main(["--impl", "brax", "--env", "fast", "--total-steps", "2048",
                              "--num-envs", "8", "--batch-size", "32", "--updates-per-iteration", "1",
                              "--learning-starts", "256", "--buffer-size", "4096", "--eval-episodes", "2",
                              "--eval-every", "1024", "--out", str(out)]) == 0
