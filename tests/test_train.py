@@ -59,16 +59,17 @@ def test_solves_pendulum_within_20k_steps(algo, extra):
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["v1", "v2"])
 def test_seed_k_of_a_population_equals_a_single_run_with_seed_k(algo):
-    pop = train(TrainConfig(algo=algo, num_seeds=3, seed=0, **TINY))
-    # The three single runs are one program (the seed is an input): it compiles once.
-    singles = [train(TrainConfig(algo=algo, seed=k, **TINY)) for k in range(3)]
+    # Two seeds: the population program of the sweep tests' two-seed runs (one compile for both).
+    pop = train(TrainConfig(algo=algo, num_seeds=2, seed=0, **TINY))
+    # The single runs are one program (the seed is an input): it compiles once.
+    singles = [train(TrainConfig(algo=algo, seed=k, **TINY)) for k in range(2)]
     for k, single in enumerate(singles):
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
                      networks(pop.agent(0, k)), networks(single.agent()))
         np.testing.assert_allclose(pop.history[-1]["q_loss"][k], single.history[-1]["q_loss"][0], rtol=1e-5)
         np.testing.assert_allclose(pop.final_eval[0, k], single.final_eval[0, 0], rtol=1e-5, atol=1e-3)
-    kernels = [pop.agent(0, k).policy_params["params"]["mean"]["kernel"] for k in range(3)]
-    assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
+    kernels = [pop.agent(0, k).policy_params["params"]["mean"]["kernel"] for k in range(2)]
+    assert not np.allclose(kernels[0], kernels[1])
 
 
 @pytest.mark.slow
@@ -148,8 +149,9 @@ def _abstract(tree):
 
 @pytest.mark.slow
 def test_truncated_transitions_keep_their_last_obs_and_bootstrap():
-    # A Brax env with a short time limit and random actions only (no learning).
-    cfg = TrainConfig(env="inverted_pendulum", backend="generalized", episode_length=4, num_envs=3,
+    # A short time limit and random actions only (no learning). Pendulum, whose episodes only
+    # end by the limit (Brax's and Playground's truncations: tests/test_envs.py, test_playground.py).
+    cfg = TrainConfig(env="Pendulum-v1", episode_length=4, num_envs=3,
                       hidden_sizes=(8, 8), total_steps=60, log_every=60, learning_starts=10_000,
                       batch_size=8, eval_every=60, eval_episodes=1)
     program = population.make_program(cfg)
@@ -158,24 +160,15 @@ def test_truncated_transitions_keep_their_last_obs_and_bootstrap():
     steps = 20  # rows were written iteration by iteration, num_envs at a time
     obs = data.obs.reshape(steps, 3, -1)
     next_obs = data.next_obs.reshape(steps, 3, -1)
-    term = data.terminated.reshape(steps, 3)
-    # Rebuild the episode clock of each env from the terminations.
-    truncated_rows = terminated_rows = continuing = 0
+    # A time limit is never a termination; every 4th step of an env ends its episode, and the
+    # next row starts from a reset obs, not from the next_obs stored with the last step.
+    assert not data.terminated.any()
     for e in range(3):
-        t_in_episode = 0
         for t in range(steps - 1):
-            t_in_episode += 1
-            ended_by_limit = t_in_episode == 4 and term[t, e] == 0
-            if term[t, e] == 1 or ended_by_limit:
-                # The next row starts a new episode: its obs is a reset obs, not our next_obs.
-                assert not np.allclose(next_obs[t, e], obs[t + 1, e])
-                terminated_rows += term[t, e] == 1
-                truncated_rows += ended_by_limit
-                t_in_episode = 0
+            if t % 4 == 3:
+                assert not np.allclose(next_obs[t, e], obs[t + 1, e]), (t, e)
             else:
                 np.testing.assert_array_equal(next_obs[t, e], obs[t + 1, e])
-                continuing += 1
-    assert truncated_rows >= 3 and continuing > 10
     # Bootstrapping: the critic target of a truncated row uses V(next_obs); a terminated row's doesn't.
     env = program.loop.env
     v1 = cfg.replace(algo="v1")
