@@ -163,7 +163,7 @@ def stages() -> dict[str, list[Run]]:
                          ["--impl", "jaxsac", "brax", "--total-steps", "25600", "--chunk-steps", "6400",
                           "--brax-evals", "3", "--eval-every", "1000000", "--eval-episodes", "16"],
                          f"--xla_dump_to={HLO_DUMP} --xla_dump_hlo_as_text"),
-                     Run("hlo_loops_pair", "hlo_loops", ["--pair", HLO_DUMP, "jit_one", "50", HLO_DUMP, "jit__fun", "68"])],
+                     Run("hlo_loops_pair", "hlo_loops", ["--pair", HLO_DUMP, "jit_run_chunk", "50", HLO_DUMP, "jit__fun", "68"])],
         "ab": [
             Run("ab_default", "bench_train", SHORT),
             Run("ab_command_buffers", "bench_train", SHORT, COMMAND_BUFFERS),
