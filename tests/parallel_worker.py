@@ -126,7 +126,6 @@ def data_parallel_tiny(result_path: str, tmp: str) -> dict:
 
     cfg = TrainConfig(algo="v1", num_seeds=2, num_envs=2, **TINY)
     out = {"devices": len(jax.devices())}
-    plain = train(cfg, mesh=population.make_mesh(1))
     mesh1, mesh2 = population.make_mesh(1, replicas=2), population.make_mesh(2, replicas=2)
     out["dp1_mesh"], out["dp2_mesh"] = _mesh_shape(mesh1), _mesh_shape(mesh2)
     dp1 = train(cfg, mesh=mesh1, replicas=2)
@@ -146,9 +145,8 @@ def data_parallel_tiny(result_path: str, tmp: str) -> dict:
     out["dp2_shard_shapes"] = [list(s.data.shape) for s in obs.addressable_shards]
     host = population.to_host(obs)
     out["dp2_buffers_differ"] = not np.array_equal(host[:, 0], host[:, 1])
-    for name, result in (("dp2", dp2), ("plain", plain)):
-        out[f"{name}_env_steps"] = result.history[-1]["env_steps"]
-        out[f"{name}_grad_steps"] = result.history[-1]["grad_steps"]
+    out["dp2_env_steps"] = dp2.history[-1]["env_steps"]
+    out["dp2_grad_steps"] = dp2.history[-1]["grad_steps"]
     out["dp2_q_loss_finite"] = bool(np.all(np.isfinite(dp2.history[-1]["q_loss"])))
     return out
 

@@ -271,9 +271,10 @@ def test_data_parallel_replicas_stay_identical(tmp_path):
     assert out["dp2_buffer_shape"] == [2, 2, 200, 3] and out["dp2_env_obs_shape"] == [2, 2, 1, 3]
     assert out["dp2_buffer_spec"] == "P('agents', 'data')" and out["dp2_shard_shapes"] == [[2, 1, 200, 3]] * 2
     assert out["dp2_buffers_differ"]
-    # As many env and gradient steps as the run without replicas.
-    assert out["dp2_env_steps"] == out["plain_env_steps"] == 400
-    assert out["dp2_grad_steps"] == out["plain_grad_steps"] == 151
+    # As many env and gradient steps as the run without replicas: 400 steps of 2 envs, an update
+    # per iteration from step 100 on (the loop's counts, tests/test_train.py).
+    assert out["dp2_env_steps"] == 400
+    assert out["dp2_grad_steps"] == (400 - 100) // 2 + 1
     assert out["dp2_q_loss_finite"]
 
 
