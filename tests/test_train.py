@@ -78,9 +78,10 @@ def test_a_populations_env_reset_stays_a_conditional_that_the_agents_share():
     # env on every step (Playground's CheetahRun reset is 200 physics steps); the agents share
     # the decision, so the compiled chunk keeps the reset as a conditional. The warm-up's
     # no-update branch is per agent and becomes a select.
-    cfg = TrainConfig(num_seeds=2, num_envs=2, **TINY)
+    # Replicas split the envs (2); the other two are the programs of the seed-k test above.
+    cfg = TrainConfig(algo="v1", num_seeds=2, **TINY)
     for size, replicas in ((2, 1), (1, 2), (1, 1)):
-        program = population.make_program(cfg, size=size, replicas=replicas)
+        program = population.make_program(cfg.replace(num_envs=replicas), size=size, replicas=replicas)
         like = program.abstract_state(program.loop.agent.hparams(cfg))
         text = program.run_chunk.lower(like).compile().as_text()
         assert text.count("conditional(") == (1 if size * replicas > 1 else 2), (size, replicas)
