@@ -156,7 +156,8 @@ def test_every_traced_hyperparameter_is_applied_per_member():
     other = {"alpha": 2.0, "policy_lr": 1e-4}
     result = train(base, [every, other])
     assert result.members == [every, other]
-    _assert_same_agents(result, 0, train(driver.member_config(base, every).replace(num_seeds=4)), 4)
+    # Member 0's first two seeds against a run of them alone (two seeds: a program other tests share).
+    _assert_same_agents(result, 0, train(driver.member_config(base, every).replace(num_seeds=2)), 2)
     f32 = lambda *xs: tuple(float(np.float32(x)) for x in xs)  # noqa: E731
     for k in range(4):
         hp, hp_other = result.agent(0, k).hparams, result.agent(1, k).hparams
