@@ -232,12 +232,6 @@ def stop_on_interrupt():
             signal.signal(signal.SIGINT, previous)
 
 
-def _quiet_imports() -> None:
-    """Brax and its dependencies warn that they are unmaintained (the README says so): not ours.
-    Brax itself is imported only by a run on one of its envs, quietly (`jaxsac.envs`)."""
-    warnings.filterwarnings("ignore", message=".*(no longer|not actively) (being )?maintained.*")
-
-
 def _setup_devices(args: TrainArgs) -> None:
     import jax
 
@@ -277,7 +271,6 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     if cfg.env in PENDULUM_NAMES and cfg.backend is not None:
         raise UsageError(f"--backend is for Brax envs; {cfg.env} has none (got {cfg.backend!r})")
     _setup_devices(args)
-    _quiet_imports()
     out = args.out or _default_out(cfg)
     for name in ("policy_lr", "q_lr", "v_lr", "alpha_lr", "target_entropy", "target_entropy_per_action", "alpha"):
         if _given(argv, name) and name not in sweepable:
@@ -322,7 +315,6 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
         if cfg.total_steps < saved.total_steps:
             raise UsageError(f"--total-steps can only grow on resume (saved {saved.total_steps}, given {cfg.total_steps})")
         _setup_devices(args)
-        _quiet_imports()
         members = record["members"] if record["members"] != [{}] else None
         return _run(cfg, members, run_dir, True, args.replace(replicas=record["replicas"]))
 
@@ -385,7 +377,6 @@ def _check_out(out: str, run_dirs: Sequence[str]) -> None:
 
 def _restore(run_dir: str, step: Optional[int], episodes: Optional[int] = None):
     from jaxsac.run import checkpoint, driver
-    _quiet_imports()
     try:
         return driver.restore_run(run_dir, step, eval_episodes=episodes)
     except checkpoint.DamagedCheckpoint as error:
@@ -474,6 +465,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from jaxsac.run.driver import RunStopped
     from jaxsac.run.rundir import RunDirError
     argv = list(sys.argv[1:] if argv is None else argv)
+    # Brax and its dependencies warn that they are unmaintained (the README says so): not ours.
+    # Brax itself is imported only by a run on one of its envs, quietly (`jaxsac.envs`).
+    warnings.filterwarnings("ignore", message=".*(no longer|not actively) (being )?maintained.*")
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE, end="", file=sys.stdout if argv else sys.stderr)
         return 0 if argv else 2

@@ -17,7 +17,6 @@ import pytest
 
 from _runs import (SMALL, assert_trees_bitwise_equal, cli_env, data_file, fails, flip_byte, jaxsac_cmd, resign,
                    restore_tree, run_cli, snapshot, step_dir, trained_copy)
-from jaxsac import cli
 from jaxsac.cli import main
 from jaxsac.run import checkpoint, rundir
 
