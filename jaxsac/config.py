@@ -18,10 +18,11 @@ class ConfigError(ValueError):
     """A configuration value is invalid; the message is one line naming the field."""
 
 
-def _positive(name: str, value, *, allow_zero: bool = False) -> None:
-    ok = value >= 0 if allow_zero else value > 0
-    if not ok:
-        raise ConfigError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value}")
+def _check(cfg, names, ok, what: str) -> None:
+    """ConfigError "NAME must be WHAT, got VALUE" for the first of `names` whose value is not `ok`."""
+    for name in names:
+        if not ok(getattr(cfg, name)):
+            raise ConfigError(f"{name} must be {what}, got {getattr(cfg, name)!r}")
 
 
 def _is_int(value) -> bool:
@@ -30,12 +31,6 @@ def _is_int(value) -> bool:
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _require_type(cfg, names, ok, what: str) -> None:
-    for name in names:
-        if not ok(getattr(cfg, name)):
-            raise ConfigError(f"{name} must be {what}, got {getattr(cfg, name)!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,40 +101,27 @@ _SAC_NUMBERS = ("policy_lr", "q_lr", "v_lr", "alpha_lr", "gamma", "tau", "alpha"
 
 
 def validate_sac(cfg: SACConfig) -> None:
-    # Types first, so a config read from JSON with a string or list in the wrong place fails
-    # with the field's name rather than deep inside a comparison.
-    _require_type(cfg, _SAC_NUMBERS, _is_number, "a number")
-    _require_type(cfg, ("target_entropy",), lambda v: v is None or _is_number(v), "a number or None")
-    # The update computes in float32: a value that is not a finite float32 turns the run NaN.
-    for name in (*_SAC_NUMBERS, "target_entropy"):
-        value = getattr(cfg, name)
-        if value is not None and not (math.isfinite(value) and abs(value) <= FLOAT32_MAX):
-            raise ConfigError(f"{name} must be finite and within float32 range (|x| <= 3.4e38), got {value}")
-    _require_type(cfg, ("algo", "activation", "log_std_param", "matmul_dtype"), lambda v: isinstance(v, str), "a string")
-    _require_type(cfg, ("hidden_sizes",), lambda v: isinstance(v, (tuple, list)) and all(map(_is_int, v)),
-                  "a sequence of integers")
-    _require_type(cfg, ("num_critics",), _is_int, "an integer")
-    _require_type(cfg, ("learn_alpha", "q_layer_norm"), lambda v: isinstance(v, bool), "true or false")
     from jaxsac import agents  # the registry: a variant registered by the user is valid too
 
-    if cfg.algo not in agents.names():
-        raise ConfigError(f"algo must be one of {', '.join(agents.names())}, got {cfg.algo!r}")
-    if cfg.log_std_param not in LOG_STD_PARAMS:
-        raise ConfigError(f"log_std_param must be one of {', '.join(LOG_STD_PARAMS)}, got {cfg.log_std_param!r}")
-    if cfg.matmul_dtype not in MATMUL_DTYPES:
-        raise ConfigError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {cfg.matmul_dtype!r}")
-    if cfg.activation not in ACTIVATIONS:
-        raise ConfigError(f"activation must be one of {', '.join(sorted(ACTIVATIONS))}, got {cfg.activation!r}")
-    if not cfg.hidden_sizes or any(int(h) <= 0 for h in cfg.hidden_sizes):
-        raise ConfigError(f"hidden_sizes must be non-empty positive widths, got {cfg.hidden_sizes}")
-    if cfg.num_critics < 1:
-        raise ConfigError(f"num_critics must be >= 1, got {cfg.num_critics}")
-    for name in ("policy_lr", "q_lr", "v_lr", "alpha_lr", "alpha", "reward_scale"):
-        _positive(name, getattr(cfg, name))
-    if not 0.0 <= cfg.gamma <= 1.0:
-        raise ConfigError(f"gamma must be in [0, 1], got {cfg.gamma}")
-    if not 0.0 < cfg.tau <= 1.0:
-        raise ConfigError(f"tau must be in (0, 1], got {cfg.tau}")
+    # Types first, so that a config read from JSON with a string in the wrong place fails with the
+    # field's name; then values (the update computes in float32: a value beyond it turns a run NaN).
+    _check(cfg, _SAC_NUMBERS, _is_number, "a number")
+    _check(cfg, ("target_entropy",), lambda v: v is None or _is_number(v), "a number or None")
+    _check(cfg, (*_SAC_NUMBERS, "target_entropy"), lambda v: v is None or (math.isfinite(v) and abs(v) <= FLOAT32_MAX),
+           "finite and within float32 range (|x| <= 3.4e38)")
+    _check(cfg, ("algo", "activation", "log_std_param", "matmul_dtype"), lambda v: isinstance(v, str), "a string")
+    _check(cfg, ("hidden_sizes",), lambda v: isinstance(v, (tuple, list)) and all(map(_is_int, v)),
+           "a sequence of integers")
+    _check(cfg, ("num_critics",), _is_int, "an integer")
+    _check(cfg, ("learn_alpha", "q_layer_norm"), lambda v: isinstance(v, bool), "true or false")
+    for name, choices in (("algo", agents.names()), ("log_std_param", LOG_STD_PARAMS),
+                          ("matmul_dtype", MATMUL_DTYPES), ("activation", sorted(ACTIVATIONS))):
+        _check(cfg, (name,), lambda v: v in choices, "one of " + ", ".join(choices))
+    _check(cfg, ("hidden_sizes",), lambda v: len(v) > 0 and all(h > 0 for h in v), "non-empty positive widths")
+    _check(cfg, ("num_critics",), lambda v: v >= 1, ">= 1")
+    _check(cfg, ("policy_lr", "q_lr", "v_lr", "alpha_lr", "alpha", "reward_scale"), lambda v: v > 0, "> 0")
+    _check(cfg, ("gamma",), lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+    _check(cfg, ("tau",), lambda v: 0.0 < v <= 1.0, "in (0, 1]")
     if cfg.log_std_min >= cfg.log_std_max:
         raise ConfigError(f"log_std_min must be < log_std_max, got {cfg.log_std_min} >= {cfg.log_std_max}")
 
@@ -195,29 +177,28 @@ class TrainConfig(SACConfig):
         validate_train(self)
 
 
+_COUNTS = ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration",
+           "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints")
+
+
 def validate_train(cfg: TrainConfig) -> None:
-    _require_type(cfg, ("env",), lambda v: isinstance(v, str), "a string")
-    _require_type(cfg, ("backend",), lambda v: v is None or isinstance(v, str), "a string")
+    _check(cfg, ("env",), lambda v: isinstance(v, str), "a string")
+    _check(cfg, ("backend",), lambda v: v is None or isinstance(v, str), "a string")
     if cfg.impl is not None and cfg.impl not in IMPLS:
         raise ConfigError(f"unknown impl {cfg.impl!r}; choose one of {', '.join(IMPLS)}")
-    if not _is_int(cfg.seed) or cfg.seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed!r}")
-    _require_type(cfg, ("episode_length",), lambda v: v is None or _is_int(v), "an integer")
-    _require_type(cfg, ("normalize_obs", "checkpoint_buffer"), lambda v: isinstance(v, bool), "true or false")
-    for name in ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration",
-                 "eval_every", "eval_episodes", "log_every", "learning_starts", "checkpoint_every", "keep_checkpoints"):
-        _require_type(cfg, (name,), _is_int, "an integer")
-        _positive(name, getattr(cfg, name), allow_zero=name == "learning_starts")
+    _check(cfg, ("seed",), lambda v: _is_int(v) and v >= 0, "a non-negative integer")
+    _check(cfg, ("episode_length",), lambda v: v is None or _is_int(v), "an integer")
+    _check(cfg, ("normalize_obs", "checkpoint_buffer"), lambda v: isinstance(v, bool), "true or false")
+    _check(cfg, (*_COUNTS, "learning_starts"), _is_int, "an integer")
+    _check(cfg, _COUNTS, lambda v: v > 0, "> 0")
+    _check(cfg, ("learning_starts",), lambda v: v >= 0, ">= 0")
+    _check(cfg, ("episode_length",), lambda v: v is None or v > 0, "> 0")
     # Seeds become uint32 keys on the device, episode lengths and env step counters int32.
     if cfg.seed + cfg.num_seeds - 1 > UINT32_MAX:
         raise ConfigError(f"seed + num_seeds - 1 must be <= 2**32 - 1, got seed {cfg.seed} with {cfg.num_seeds} seeds")
-    if cfg.episode_length is not None and cfg.episode_length > INT32_MAX:
-        raise ConfigError(f"episode_length must be <= 2**31 - 1, got {cfg.episode_length}")
+    _check(cfg, ("episode_length",), lambda v: v is None or v <= INT32_MAX, "<= 2**31 - 1")
     if cfg.total_steps > 2**31 - 1 - cfg.log_every - cfg.num_envs:
         raise ConfigError(f"total_steps must be below 2**31 - log_every - num_envs, got {cfg.total_steps}")
-    if cfg.episode_length is not None and cfg.episode_length <= 0:
-        raise ConfigError(f"episode_length must be > 0, got {cfg.episode_length}")
-    if cfg.batch_size > cfg.buffer_size:
-        raise ConfigError(f"batch_size ({cfg.batch_size}) is larger than buffer_size ({cfg.buffer_size})")
-    if cfg.num_envs > cfg.buffer_size:
-        raise ConfigError(f"num_envs ({cfg.num_envs}) is larger than buffer_size ({cfg.buffer_size})")
+    for name in ("batch_size", "num_envs"):
+        if getattr(cfg, name) > cfg.buffer_size:
+            raise ConfigError(f"{name} ({getattr(cfg, name)}) is larger than buffer_size ({cfg.buffer_size})")
