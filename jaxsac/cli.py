@@ -288,11 +288,9 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
     run_dir = pre.resume
     if pre.preset is not None or pre.config is not None:
         raise UsageError("--resume continues with the run's own config.json; drop --preset/--config")
-    if os.path.isfile(os.path.join(run_dir, rundir.CONFIG_FILE)):  # a run: no lock file left in other directories
-        lock = rundir.locked(run_dir)  # before anything of the run is read
-    else:
-        lock = contextlib.nullcontext()
-    with lock:
+    # Locked before anything of the run is read; a directory that is no run gets no lock file.
+    is_run = os.path.isfile(os.path.join(run_dir, rundir.CONFIG_FILE))
+    with rundir.locked(run_dir) if is_run else contextlib.nullcontext():
         record = rundir.read_record(run_dir)
         saved = driver.load_config(record)
         rest = [t for i, t in enumerate(argv) if not (t == "--resume" or t.startswith("--resume=")
@@ -306,14 +304,7 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
             cfg = args.to_config(rest)
         except ConfigError as error:
             raise UsageError(_as_flags(str(error), rest)) from None
-        for f in dataclasses.fields(TrainConfig):
-            given, old = getattr(cfg, f.name), getattr(saved, f.name)
-            if given != old and f.name not in driver.RESUMABLE:
-                resumable = ", ".join("--" + n.replace("_", "-") for n in driver.RESUMABLE)
-                raise UsageError(f"{_flag(f.name, rest)} {given} conflicts with the saved config of {run_dir} ({old}); "
-                                 f"a resumed run may only change {resumable}")
-        if cfg.total_steps < saved.total_steps:
-            raise UsageError(f"--total-steps can only grow on resume (saved {saved.total_steps}, given {cfg.total_steps})")
+        driver.check_resumable(cfg, saved, run_dir, name=lambda field: _flag(field, rest))
         _setup_devices(args)
         members = record["members"] if record["members"] != [{}] else None
         return _run(cfg, members, run_dir, True, args.replace(replicas=record["replicas"]))

@@ -118,6 +118,19 @@ def load_config(record: dict):
         raise rundir.RunDirError(f"the config.json of this run is not valid: {error}") from None
 
 
+def check_resumable(cfg, saved, run_dir: str, name: Callable[[str], str] = str) -> None:
+    """A ConfigError unless `cfg` changes only what a resume may change (`saved`: the run's config);
+    `name(field)` is how the message names a field (the CLI: as a flag)."""
+    for f in dataclasses.fields(cfg):
+        given, old = getattr(cfg, f.name), getattr(saved, f.name)
+        if given != old and f.name not in RESUMABLE:
+            raise ConfigError(f"{name(f.name)} {given} conflicts with the saved config of {run_dir} ({old}); a resumed "
+                              f"run may only change {', '.join(map(name, RESUMABLE))}")
+    if cfg.total_steps < saved.total_steps:
+        raise ConfigError(f"{name('total_steps')} can only grow on resume (saved {saved.total_steps}, given "
+                          f"{cfg.total_steps})")
+
+
 def restore_run(run_dir: str, step: Optional[int] = None, with_buffer: bool = False,
                 eval_episodes: Optional[int] = None):
     """(program, state, metadata, record, config) of a run's checkpoint at `step` (default: the
@@ -247,7 +260,14 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
     if out is not None and not resume and rundir.holds_files(out):
         raise rundir.RunDirError(f"{out} already exists and is not empty; continue it with --resume {out} "
                                  "or choose another --out")
+    if resume:
+        record = rundir.read_record(out)
+        saved_cfg = load_config(record)
+        cfg = cfg if cfg.impl is not None else cfg.replace(impl=saved_cfg.impl)  # the physics it started with
+        check_resumable(cfg, saved_cfg, out)
     program, members, hparams, seeds = build(cfg, members, mesh, replicas, devices)
+    if resume and members != record["members"]:
+        raise ConfigError(f"cannot resume {out}: its members differ from the saved ones {record['members']}")
     if cfg.impl is None and getattr(program.loop.env, "impl", None):  # record the physics it chose
         cfg = cfg.replace(impl=program.loop.env.impl)
     num_agents, num_members = len(seeds), len(members)
@@ -258,14 +278,6 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
     ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
     state, history, wall0, saved = None, [], 0.0, None
     if resume:
-        record = rundir.read_record(out)
-        saved_cfg = load_config(record)
-        changed = [f.name for f in dataclasses.fields(cfg) if f.name not in RESUMABLE
-                   and getattr(cfg, f.name) != getattr(saved_cfg, f.name)]
-        if changed or members != record["members"] or cfg.total_steps < saved_cfg.total_steps:
-            what = changed[0] if changed else "the members" if members != record["members"] else "total_steps (smaller)"
-            raise ConfigError(f"cannot resume {out}: its saved config differs in {what}; a resume may only change "
-                              f"{', '.join(RESUMABLE)} (total_steps only upwards)")
         state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like, like.buffer.capacity))
         saved, wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
         if state.buffer is None:
