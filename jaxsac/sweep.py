@@ -133,23 +133,23 @@ def write_summary(out: str, result) -> list[dict]:
     summary = rank(result.members, final)
     names = sorted({n for m in result.members for n in m})
     seeds = [cfg.seed + k for k in range(cfg.num_seeds)]
+
+    def hparams(row) -> list[str]:
+        return [f"{row['hparams'][n]:g}" if n in row["hparams"] else "" for n in names]
+
     with open(os.path.join(out, SUMMARY_CSV), "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["rank", "member", *names, "eval_return_mean", "eval_return_std", *[f"seed_{s}" for s in seeds]])
         for row in summary:
-            writer.writerow([row["rank"], row["member"], *[f"{row['hparams'].get(n, ''):g}" if n in row["hparams"] else ""
-                                                          for n in names],
-                             f"{row['eval_return_mean']:.2f}", f"{row['eval_return_std']:.2f}",
-                             *[f"{x:.2f}" for x in row["eval_returns"]]])
+            writer.writerow([row["rank"], row["member"], *hparams(row), f"{row['eval_return_mean']:.2f}",
+                             f"{row['eval_return_std']:.2f}", *[f"{x:.2f}" for x in row["eval_returns"]]])
     lines = [f"# Sweep of {cfg.algo} on {cfg.env}: {len(summary)} members x {cfg.num_seeds} seeds, "
              f"{cfg.total_steps} env steps", "", "Ranked by the final deterministic eval return, mean ± std over seeds.", "",
              "| " + " | ".join(["rank", "member", *names, "eval return", *[f"seed {s}" for s in seeds]]) + " |",
              "|" + "---|" * (3 + len(names) + len(seeds))]
-    for row in summary:
-        hp = [f"{row['hparams'][n]:g}" if n in row["hparams"] else "" for n in names]
-        lines.append("| " + " | ".join([str(row["rank"]), str(row["member"]), *hp,
-                                         f"{row['eval_return_mean']:.1f} ± {row['eval_return_std']:.1f}",
-                                         *[f"{x:.1f}" for x in row["eval_returns"]]]) + " |")
+    lines += ["| " + " | ".join([str(row["rank"]), str(row["member"]), *hparams(row),
+                                 f"{row['eval_return_mean']:.1f} ± {row['eval_return_std']:.1f}",
+                                 *[f"{x:.1f}" for x in row["eval_returns"]]]) + " |" for row in summary]
     with open(os.path.join(out, SUMMARY_MD), "w") as f:
         f.write("\n".join(lines) + "\n")
     _plot_ranking(summary, os.path.join(out, RANKING_PNG), f"{cfg.algo} on {cfg.env}, {cfg.total_steps} steps")
