@@ -170,27 +170,26 @@ def _quiet():
             lg.setLevel(level)
 
 
-def read_metadata(path: str) -> dict:
+def _read(path: str, failure: str, **items) -> dict:
+    """Orbax's restore of `items` from `path`; a one-line DamagedCheckpoint where it fails."""
     import orbax.checkpoint as ocp
-    verify(path)
     try:
         with _quiet(), ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-            layout = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
+            return ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(**items))
     except Exception as error:  # orbax raises many types for a directory it cannot read
-        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({_one_line(error)})") from None
-    meta = layout.get("metadata") if isinstance(layout, dict) else None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {path} is not in jaxsac's checkpoint format {FORMAT} "
-                              f"(format {meta.get('format', 1) if isinstance(meta, dict) else 'unknown'})")
-    return layout
+        raise DamagedCheckpoint(f"checkpoint {path} {failure} ({_one_line(error)})") from None
 
 
 def restore(path: str, like: Callable[[dict], Any], with_buffer: bool = True) -> tuple[Any, dict]:
     """(state, metadata) at `path`, verified, onto the abstract state `like(metadata)` (its buffer at
     the saved capacity). Without a saved buffer, or with `with_buffer=False`, the buffer is None."""
     import orbax.checkpoint as ocp
-    layout = read_metadata(path)
-    meta = layout["metadata"]
+    verify(path)
+    layout = _read(path, "cannot be read", layout=ocp.args.JsonRestore())["layout"]
+    meta = layout.get("metadata") if isinstance(layout, dict) else None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not in jaxsac's checkpoint format {FORMAT} "
+                              f"(format {meta.get('format', 1) if isinstance(meta, dict) else 'unknown'})")
     try:
         template = like(meta)
     except ValueError as error:
@@ -203,11 +202,7 @@ def restore(path: str, like: Callable[[dict], Any], with_buffer: bool = True) ->
     if read_buffer:
         flat_buffer, _, _, buffer_def = _flatten(template.buffer)
         items["buffer"] = ocp.args.StandardRestore(flat_buffer)
-    try:
-        with _quiet(), ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-            restored = ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(**items))
-    except Exception as error:
-        raise DamagedCheckpoint(f"checkpoint {path} cannot be restored ({_one_line(error)})") from None
+    restored = _read(path, "cannot be restored", **items)
     keys = layout["key_impls"]
     leaves = [jax.random.wrap_key_data(restored["state"][n], impl=keys[n]) if n in keys else restored["state"][n]
               for n in flat]
