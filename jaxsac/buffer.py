@@ -19,13 +19,10 @@ MAX_CAPACITY = 2**31 - 1
 
 def _leaf_spec(x: Any) -> jax.ShapeDtypeStruct:
     """Shape and canonical dtype of one example leaf, without touching device memory."""
-    if hasattr(x, "shape") and hasattr(x, "dtype"):
-        shape, dtype = tuple(x.shape), x.dtype
-    else:
-        arr = np.asarray(x)
-        shape, dtype = arr.shape, arr.dtype
+    if not (hasattr(x, "shape") and hasattr(x, "dtype")):
+        x = np.asarray(x)
     # Canonical: a float64 example under x64-off is sized as the float32 array `jnp.zeros` allocates.
-    return jax.ShapeDtypeStruct(shape, jax.dtypes.canonicalize_dtype(dtype))
+    return jax.ShapeDtypeStruct(tuple(x.shape), jax.dtypes.canonicalize_dtype(x.dtype))
 
 
 def _leaf_nbytes(shape: tuple[int, ...], dtype: Any) -> int:
@@ -77,13 +74,9 @@ class ReplayBuffer:
         """An empty (zero-filled) buffer shaped by one `example` transition (arrays or
         ShapeDtypeStructs); refuses a capacity below `batch_size` or one step of `num_envs`."""
         capacity = _check_capacity(capacity, batch_size, num_envs)
-
-        def alloc(x):
-            spec = _leaf_spec(x)
-            return jnp.zeros((capacity, *spec.shape), spec.dtype)
-
-        return cls(data=jax.tree.map(alloc, example), position=jnp.zeros((), jnp.int32),
-                   size=jnp.zeros((), jnp.int32), capacity=capacity)
+        specs = jax.tree.map(_leaf_spec, example)
+        data = jax.tree.map(lambda s: jnp.zeros((capacity, *s.shape), s.dtype), specs)
+        return cls(data=data, position=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32), capacity=capacity)
 
     def replicate(self, num: int) -> ReplayBuffer:
         """Stack `num` copies along a new leading axis, for use with `jax.vmap`."""
@@ -94,14 +87,14 @@ class ReplayBuffer:
         if jax.tree.structure(rows) != jax.tree.structure(self.data):
             raise ValueError(f"rows structure {jax.tree.structure(rows)} does not match "
                              f"buffer structure {jax.tree.structure(self.data)}")
-        row_leaves, buf_leaves = jax.tree.leaves(rows), jax.tree.leaves(self.data)
+        row_leaves = jax.tree.leaves(rows)
         counts = {np.shape(r)[0] if np.ndim(r) else None for r in row_leaves}
         if len(counts) != 1 or None in counts:
             raise ValueError(f"all rows fields need the same leading axis, got sizes {counts}")
         (n,) = counts
         if not 1 <= n <= self.capacity:
             raise ValueError(f"can add 1..{self.capacity} rows at once, got {n}")
-        for r, b in zip(row_leaves, buf_leaves):
+        for r, b in zip(row_leaves, jax.tree.leaves(self.data)):
             if tuple(np.shape(r)[1:]) != tuple(b.shape[1:]):
                 raise ValueError(f"row shape {tuple(np.shape(r)[1:])} does not match stored shape {tuple(b.shape[1:])}")
 

@@ -20,21 +20,15 @@ def log_one_minus_tanh_sq(u: jax.Array) -> jax.Array:
     return 2.0 * (_LOG_2 - u - jax.nn.softplus(-2.0 * u))
 
 
-def gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
-    """Element-wise log N(u; mean, exp(log_std)^2)."""
-    z = (u - mean) * jnp.exp(-log_std)
-    return -0.5 * jnp.square(z) - log_std - _HALF_LOG_2PI
-
-
 def log_prob_from_pre_tanh(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
     """log pi(tanh(u) | s), summed over the last (action) axis."""
-    return jnp.sum(gaussian_log_prob(u, mean, log_std) - log_one_minus_tanh_sq(u), axis=-1)
+    log_gaussian = -0.5 * jnp.square((u - mean) * jnp.exp(-log_std)) - log_std - _HALF_LOG_2PI
+    return jnp.sum(log_gaussian - log_one_minus_tanh_sq(u), axis=-1)
 
 
 def sample_pre_tanh(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
     """u = mean + std * eps with independent noise for every element (reparameterized)."""
-    eps = jax.random.normal(key, mean.shape, mean.dtype)
-    return mean + jnp.exp(log_std) * eps
+    return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
 
 
 def sample_and_log_prob(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
