@@ -4,7 +4,6 @@ so a preset is resolved together with the env the user asked for."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Callable, Optional
 
@@ -54,13 +53,6 @@ def _playground_dmc(env: str) -> dict:
     return dict(_PLAYGROUND_DMC, env=env, total_steps=total, eval_every=total // PLAYGROUND_EVALS)
 
 
-@dataclasses.dataclass(frozen=True)
-class Preset:
-    name: str
-    description: str
-    resolve: Callable[[str], dict]  # env name -> TrainConfig field values
-
-
 def _fixed(values: dict) -> Callable[[str], dict]:
     return lambda env: dict(values)
 
@@ -73,30 +65,21 @@ def _v2_paper(env: str) -> dict:
     return dict(_PAPER, algo="v2", alpha=1.0, learn_alpha=True, target_entropy=None, reward_scale=1.0)
 
 
-PRESETS: dict[str, Preset] = {p.name: p for p in (
-    Preset("pendulum-v1", "SAC v1 on Pendulum-v1, 20k steps, 2x64 networks, lr 1e-3, reward scale 10 (the default)",
-           _fixed(dict(_PENDULUM, algo="v1", reward_scale=10.0))),
-    Preset("pendulum-v2", "SAC v2 on Pendulum-v1, 20k steps, 2x64 networks, lr 1e-3 (alpha too), reward scale 1",
-           _fixed(dict(_PENDULUM, algo="v2", reward_scale=1.0))),
-    Preset("v1-paper", "the v1 paper: Adam 3e-4, batch 256, buffer 1e6, 2x256 ReLU, tau 0.005, reward scale 5 "
-           "(Humanoid 20), alpha 1, 1M steps; env halfcheetah unless --env", _v1_paper),
-    Preset("v2-paper", "the v2 paper: as v1-paper with learned alpha, target entropy -|A|, reward scale 1", _v2_paper),
-    Preset("brax-halfcheetah", "Brax-notebook style: halfcheetah (generalized), 128 envs, 32 updates per iteration, "
-           "batch 512, lr 6e-4, normalized obs, buffer 2**20, v2, 1M steps; Brax's temperature (target entropy "
-           "-|A|/2, alpha lr 3e-4) and std (softplus + 0.001)",
-           # Brax's temperature and std: on 32 agents these diverged on none where the v2 paper's
-           # (-|A|, alpha lr 6e-4, log-std clamp) diverged on two (benchmarks/NOTES.md, 2026-12-17).
-           _fixed(dict(env="halfcheetah", backend="generalized", algo="v2", num_envs=128, updates_per_iteration=32,
-                       batch_size=512, policy_lr=6e-4, q_lr=6e-4, v_lr=6e-4, alpha_lr=3e-4,
-                       target_entropy_per_action=-0.5, log_std_param="softplus", log_std_min=BRAX_LOG_STD_MIN,
-                       gamma=0.99, normalize_obs=True, buffer_size=1_048_576, learning_starts=8_192,
-                       total_steps=1_000_000, log_every=16_384, eval_every=65_536, eval_episodes=16,
-                       checkpoint_every=131_072))),
-    Preset("playground-dmc", "MuJoCo Playground's tuned SAC for its DM Control Suite envs: CheetahRun unless --env, "
-           "v2, 128 envs, 8 updates per iteration, batch 512, lr 1e-3, gamma 0.99, buffer 2**22, 8,192 warm-up steps, "
-           "normalized obs, LayerNorm critics, Brax's temperature and std; 5M steps (10M for the envs Playground "
-           "gives 10M)", _playground_dmc),
-)}
+# Name -> (env name -> TrainConfig field values); the preset table of the README describes each.
+PRESETS: dict[str, Callable[[str], dict]] = {
+    "pendulum-v1": _fixed(dict(_PENDULUM, algo="v1", reward_scale=10.0)),
+    "pendulum-v2": _fixed(dict(_PENDULUM, algo="v2", reward_scale=1.0)),
+    "v1-paper": _v1_paper,
+    "v2-paper": _v2_paper,
+    # Brax's temperature and std: on 32 agents these diverged on none where the v2 paper's
+    # (-|A|, alpha lr 6e-4, log-std clamp) diverged on two (benchmarks/NOTES.md, 2026-12-17).
+    "brax-halfcheetah": _fixed(dict(
+        env="halfcheetah", backend="generalized", algo="v2", num_envs=128, updates_per_iteration=32, batch_size=512,
+        policy_lr=6e-4, q_lr=6e-4, v_lr=6e-4, alpha_lr=3e-4, target_entropy_per_action=-0.5, log_std_param="softplus",
+        log_std_min=BRAX_LOG_STD_MIN, gamma=0.99, normalize_obs=True, buffer_size=1_048_576, learning_starts=8_192,
+        total_steps=1_000_000, log_every=16_384, eval_every=65_536, eval_episodes=16, checkpoint_every=131_072)),
+    "playground-dmc": _playground_dmc,
+}
 
 
 def names() -> list[str]:
@@ -107,7 +90,7 @@ def resolve(name: str, env: Optional[str] = None) -> dict:
     """The field values of preset `name` for `env` (None: the preset's own env)."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-    values = PRESETS[name].resolve(env or "")
+    values = PRESETS[name](env or "")
     if env is not None:
         values["env"] = env
         # A Brax preset moved onto Pendulum or a Playground env has no Brax physics backend there.
