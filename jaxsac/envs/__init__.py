@@ -5,7 +5,7 @@ Playground's DM Control Suite envs on MJX-JAX or MuJoCo Warp. `make(name)` retur
 from __future__ import annotations
 
 from jaxsac.envs import brax_env, pendulum, playground
-from jaxsac.envs.base import AutoResetEnv, EnvState, RawEnv, StepResult, check_episode_length
+from jaxsac.envs.base import AutoResetEnv, EnvState, RawEnv, StepResult, check_positive_int
 from jaxsac.envs.brax_env import BACKENDS, DEFAULT_BACKEND, BraxEnv
 from jaxsac.envs.pendulum import Pendulum
 from jaxsac.envs.playground import IMPLS, PlaygroundEnv
@@ -35,8 +35,8 @@ def make(name: str, *, backend: str | None = None, impl: str | None = None, epis
     """Env `name`; `options` go to the raw env (brax kwargs, or `PlaygroundEnv`'s action_repeat, obs_keys,
     config_overrides). `backend` is a Brax env's physics, `impl` a Playground env's; `episode_length`
     defaults to 200 for Pendulum, 1000 for Brax, 1000 control steps / action_repeat for Playground."""
-    if episode_length is not None:
-        check_episode_length(episode_length)
+    if episode_length is not None:  # refused before a slow env load
+        check_positive_int(episode_length, "episode_length")
     if impl is not None and not playground.is_playground(name):
         raise ValueError(f"impl is for MuJoCo Playground envs; {name!r} is not one (got impl {impl!r})")
     if name in pendulum.NAMES:

@@ -68,24 +68,18 @@ class RawEnv(abc.ABC):
         return inner, obs, reward, terminated, jnp.zeros((), jnp.float32)
 
 
-def check_episode_length(episode_length) -> None:
-    valid = isinstance(episode_length, (int, np.integer)) and not isinstance(episode_length, bool)
-    if not valid or episode_length <= 0:
-        raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
+def check_positive_int(value, what: str) -> None:
+    """Refuses anything but a positive int (a bool is no int here)."""
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{what} must be a positive int, got {value!r}")
 
 
 class AutoResetEnv:
-    """A `RawEnv` with actions in [-1, 1], a time limit and autoreset.
-
-    `reset` and `step` handle ONE env and are pure (vmap them for a batch). When an episode ends
-    the env resets from a key split off `state.key`: `state.obs` becomes the reset observation
-    and `StepResult.next_obs` keeps the true last one. `StepResult.invalid` is 1 where the next
-    observation or reward is not finite or the raw env flags broken physics; it ends nothing by
-    itself, but the run that sees one should stop.
-    """
+    """A `RawEnv` with actions in [-1, 1], a time limit and autoreset. `reset` and `step` handle
+    ONE env and are pure (vmap them); an ended episode resets from a key split off `state.key`."""
 
     def __init__(self, raw: RawEnv, episode_length: int):
-        check_episode_length(episode_length)
+        check_positive_int(episode_length, "episode_length")
         self.raw, self.name, self.backend = raw, raw.name, raw.backend
         self.impl = getattr(raw, "impl", None)  # MuJoCo Playground's physics (jax or warp)
         self.observation_size = int(raw.observation_size)

@@ -1,10 +1,4 @@
-"""Brax environments (any registered name, any physics backend) as `RawEnv`s.
-
-Action bounds: most brax envs pass the action straight to the actuators, whose ctrl range is
-then the true bound (the pipelines clip to it); a few (humanoid, humanoidstandup,
-inverted_pendulum, pusher) map [-1, 1] onto the ctrl range inside `step`, so theirs is [-1, 1],
-as is that of unlimited actuators or envs without a system.
-"""
+"""Brax environments (any registered name, any physics backend) as `RawEnv`s."""
 
 from __future__ import annotations
 
@@ -30,18 +24,17 @@ def _self_scaling_classes() -> tuple[type, ...]:
 
 
 def action_bounds(env) -> tuple[np.ndarray, np.ndarray]:
-    """The range of raw actions `env.step` responds to (see module docstring)."""
+    """The range of raw actions `env.step` responds to. Most brax envs pass the action straight to
+    the actuators, whose ctrl range is then the true bound (the pipelines clip to it); a few map
+    [-1, 1] onto the ctrl range inside `step` (`_self_scaling_classes`), so theirs is [-1, 1], as is
+    that of unlimited actuators or envs without a system."""
     n = int(env.action_size)
-    unit = (np.full((n,), -1.0, np.float32), np.full((n,), 1.0, np.float32))
-    if isinstance(env, _self_scaling_classes()):
-        return unit
-    sys = getattr(env, "sys", None)
-    if sys is None or getattr(sys, "actuator", None) is None:
-        return unit
-    ctrl = np.asarray(sys.actuator.ctrl_range, np.float64)
-    if ctrl.shape != (n, 2) or not np.all(np.isfinite(ctrl)):
-        return unit
-    return ctrl[:, 0].astype(np.float32), ctrl[:, 1].astype(np.float32)
+    actuator = getattr(getattr(env, "sys", None), "actuator", None)
+    if actuator is not None and not isinstance(env, _self_scaling_classes()):
+        ctrl = np.asarray(actuator.ctrl_range, np.float64)
+        if ctrl.shape == (n, 2) and np.all(np.isfinite(ctrl)):
+            return ctrl[:, 0].astype(np.float32), ctrl[:, 1].astype(np.float32)
+    return np.full((n,), -1.0, np.float32), np.full((n,), 1.0, np.float32)
 
 
 class BraxEnv(RawEnv):

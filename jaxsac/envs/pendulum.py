@@ -54,9 +54,8 @@ class Pendulum(RawEnv):
         u = jnp.clip(jnp.asarray(action, self.dtype).reshape(-1)[0], -MAX_TORQUE, MAX_TORQUE)
         # gymnasium scores the state the action is taken in, not the one it leads to.
         costs = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * u**2
-        g, m, l, dt = self.g, MASS, LENGTH, DT
-        newthdot = thdot + (3 * g / (2 * l) * jnp.sin(th) + 3.0 / (m * l**2) * u) * dt
+        newthdot = thdot + (3 * self.g / (2 * LENGTH) * jnp.sin(th) + 3.0 / (MASS * LENGTH**2) * u) * DT
         newthdot = jnp.clip(newthdot, -MAX_SPEED, MAX_SPEED)
-        newth = th + newthdot * dt
+        newth = th + newthdot * DT
         state = jnp.stack([newth, newthdot]).astype(self.dtype)
         return state, self._obs(state), (-costs).astype(self.dtype), jnp.zeros((), self.dtype)

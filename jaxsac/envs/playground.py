@@ -1,7 +1,5 @@
-"""MuJoCo Playground's MJX environments (`pip install 'jaxsac[playground]'`) as `RawEnv`s: every
-DM Control Suite env of playground 0.2.0 under Playground's own names; its Menagerie-based envs
-are refused (the wheel lacks their assets). The README's "MuJoCo Playground environments"
-section gives the contract (actions, time limit, action repeat, observations, physics)."""
+"""MuJoCo Playground 0.2.0's DM Control Suite envs as `RawEnv`s (its Menagerie-based ones are refused);
+the README's "MuJoCo Playground environments" section gives the contract."""
 
 from __future__ import annotations
 
@@ -19,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsac.envs.base import RawEnv
+from jaxsac.envs.base import RawEnv, check_positive_int
 
 PLAYGROUND_VERSION = "0.2.0"
 IMPLS = ("jax", "warp")
@@ -106,15 +104,13 @@ def resolve_impl(impl: Optional[str]) -> str:
         return default_impl()
     if impl not in IMPLS:
         raise ValueError(f"unknown impl {impl!r}; valid impls: {', '.join(IMPLS)}")
-    if impl == "warp" and not _warp_importable():
+    if impl == "warp" and not (warp_installed() and _warp_importable()):
         raise ValueError("impl 'warp' needs warp-lang, which is not installed or does not import here; install it "
                          "with pip install 'jaxsac[warp]', or choose impl 'jax'")
     return impl
 
 
 def _warp_importable() -> bool:
-    if not warp_installed():
-        return False
     try:
         with quiet():
             import warp  # noqa: F401
@@ -167,21 +163,6 @@ def _is_none(x) -> bool:
     return x is None
 
 
-def _key_data(key: jax.Array) -> jax.Array:
-    """Playground's envs split and draw from raw uint32 keys; jaxsac's may be typed keys."""
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        return jax.random.key_data(key)
-    return key
-
-
-def flatten_obs(obs: Any, keys: Optional[Sequence[str]] = None) -> jax.Array:
-    """One float32 vector: an array raveled, or a dict's values at `keys` (default: sorted) raveled and joined."""
-    if isinstance(obs, Mapping):
-        keys = sorted(obs) if keys is None else list(keys)
-        return jnp.concatenate([jnp.ravel(jnp.asarray(obs[k], jnp.float32)) for k in keys])
-    return jnp.ravel(jnp.asarray(obs, jnp.float32))
-
-
 class PlaygroundEnv(RawEnv):
     """A MuJoCo Playground env; inner state is Playground's own `State`.
 
@@ -205,11 +186,10 @@ class PlaygroundEnv(RawEnv):
             registry()  # Warp's logging turned down before it starts
             _init_warp()
         if env is None:
-            overrides = dict(config_overrides or {})
-            given = overrides.get("impl", self.impl)
+            overrides = {"impl": self.impl, **(config_overrides or {})}
+            given = overrides["impl"]
             if given != self.impl:
                 raise ValueError(f"config_overrides sets impl {given!r}; pass impl={given!r} instead")
-            overrides["impl"] = self.impl
             with quiet():
                 env = registry().load(name, config_overrides=overrides)
         self.env = env
@@ -218,44 +198,43 @@ class PlaygroundEnv(RawEnv):
             config = registry().get_default_config(name)
         if action_repeat is None:
             action_repeat = int(config.get("action_repeat", 1))
-        valid = isinstance(action_repeat, (int, np.integer)) and not isinstance(action_repeat, bool)
-        if not valid or action_repeat < 1:
-            raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
+        check_positive_int(action_repeat, "action_repeat")
         self.action_repeat = int(action_repeat)
         self.default_episode_length = max(1, math.ceil(int(config.get("episode_length", 1000)) / self.action_repeat))
         self.done_is_invalid = bool(name in DMC_ENVS if done_is_invalid is None else done_is_invalid)
-        self.obs_keys = None if obs_keys is None else tuple(obs_keys)
         with quiet():
             abstract = jax.eval_shape(env.reset, jax.random.key_data(jax.random.key(0)))
         obs = abstract.obs
         # MuJoCo Warp's data (a DataWarp) has fields shared by all the envs of a vmap: it is rebuilt
         # from a template around each step (see `_from_warp`).
-        self._warp_template = None
         impl_data = getattr(getattr(abstract, "data", None), "_impl", None)
-        if type(impl_data).__name__ == "DataWarp":
-            self._warp_template = impl_data
+        self._warp_template = impl_data if type(impl_data).__name__ == "DataWarp" else None
+        if self._warp_template is not None:
             abstract = self._from_warp(abstract)
         # MJX's state holds zero-size arrays (e.g. the contacts of a model without any), which
         # checkpoints cannot store: the inner state keeps None in their place (see `_pack`).
-        self._full_treedef = jax.tree.structure(abstract, is_leaf=_is_none)
-        self._empty = {i: (leaf.shape, leaf.dtype) for i, leaf in enumerate(jax.tree.leaves(abstract, is_leaf=_is_none))
+        leaves, self._full_treedef = jax.tree.flatten(abstract, is_leaf=_is_none)
+        self._empty = {i: (leaf.shape, leaf.dtype) for i, leaf in enumerate(leaves)
                        if leaf is not None and math.prod(leaf.shape) == 0}
         if isinstance(obs, Mapping):
-            keys = sorted(obs) if self.obs_keys is None else list(self.obs_keys)
-            missing = [k for k in keys if k not in obs]
+            self.obs_keys = tuple(sorted(obs) if obs_keys is None else obs_keys)
+            missing = [k for k in self.obs_keys if k not in obs]
             if missing:
                 raise ValueError(f"obs_keys {missing} are not among {name}'s observation keys {sorted(obs)}")
-            self.obs_keys = tuple(keys)
-            self.observation_size = int(sum(math.prod(obs[k].shape) for k in keys))
-        else:
-            self.observation_size = int(math.prod(obs.shape))
+            self.observation_size = sum(math.prod(obs[k].shape) for k in self.obs_keys)
+        else:  # an array observation, raveled (obs_keys ignored)
+            self.obs_keys = None if obs_keys is None else tuple(obs_keys)
+            self.observation_size = math.prod(obs.shape)
         self.action_size = int(env.action_size)
         self.action_low = np.full((self.action_size,), -1.0, np.float32)
         self.action_high = np.full((self.action_size,), 1.0, np.float32)
         self.control_dt = float(env.dt) * self.action_repeat
 
     def _obs(self, state) -> jax.Array:
-        return flatten_obs(state.obs, self.obs_keys)
+        """One float32 vector: the observation raveled, or a dict's values at `obs_keys` raveled and joined."""
+        if isinstance(state.obs, Mapping):
+            return jnp.concatenate([jnp.ravel(jnp.asarray(state.obs[k], jnp.float32)) for k in self.obs_keys])
+        return jnp.ravel(jnp.asarray(state.obs, jnp.float32))
 
     def _from_warp(self, state):
         """`state` with its DataWarp replaced by a dict of the fields that belong to one env. The
@@ -270,12 +249,10 @@ class PlaygroundEnv(RawEnv):
     def _to_warp(self, state):
         """Inverse of `_from_warp`: the template's DataWarp with this env's fields put back."""
         template = self._warp_template
-        fresh = {}
+        fresh = dict(state.data._impl)
         for f in dataclasses.fields(template):
             like = getattr(template, f.name)
-            if f.name in state.data._impl:
-                fresh[f.name] = state.data._impl[f.name]
-            elif isinstance(like, jax.ShapeDtypeStruct):
+            if f.name not in fresh and isinstance(like, jax.ShapeDtypeStruct):
                 fresh[f.name] = jnp.zeros(like.shape, like.dtype)
         return state.replace(data=state.data.replace(_impl=dataclasses.replace(template, **fresh)))
 
@@ -299,7 +276,9 @@ class PlaygroundEnv(RawEnv):
         return inner if self._warp_template is None else self._to_warp(inner)
 
     def reset(self, key):
-        state = self.env.reset(_key_data(key))
+        if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # Playground splits and draws from raw uint32 keys
+            key = jax.random.key_data(key)
+        state = self.env.reset(key)
         return self._pack(state), self._obs(state)
 
     def step(self, inner, action):
@@ -308,6 +287,7 @@ class PlaygroundEnv(RawEnv):
 
     def step_checked(self, inner, action):
         inner = self._unpack(inner)
+        zero = jnp.zeros((), jnp.float32)
         if self.action_repeat == 1:
             state = self.env.step(inner, action)
             reward, done = state.reward, state.done
@@ -317,9 +297,7 @@ class PlaygroundEnv(RawEnv):
                 state = self.env.step(state, action)
                 return (state, reward + state.reward, jnp.maximum(done, state.done)), None
 
-            zero = jnp.zeros((), jnp.float32)
             (state, reward, done), _ = jax.lax.scan(repeat, (inner, zero, zero), None, length=self.action_repeat)
         done = (jnp.asarray(done) > 0).astype(jnp.float32)
-        zero = jnp.zeros((), jnp.float32)
         terminated, invalid = (zero, done) if self.done_is_invalid else (done, zero)
         return self._pack(state), self._obs(state), jnp.asarray(reward, jnp.float32), terminated, invalid
