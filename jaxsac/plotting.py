@@ -78,10 +78,8 @@ def plot_runs(run_dirs: Sequence[str], out: str, labels: Optional[Sequence[str]]
             ax.plot(x, mean, color=color, marker=marker, markersize=3, label=label)
             if seeds > 1:
                 ax.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
-    kinds = {c.kind for c in curves}
-    ylabel = "eval return (deterministic)" if kinds == {"eval"} else "episode return"
     ax_steps.set_xlabel("env steps per agent")
-    ax_steps.set_ylabel(ylabel)
+    ax_steps.set_ylabel("eval return (deterministic)" if all(c.kind == "eval" for c in curves) else "episode return")
     ax_wall.set_xlabel(f"wall-clock time, compile included ({wall_unit})")
     for ax in (ax_steps, ax_wall):
         ax.grid(alpha=0.3)

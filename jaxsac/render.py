@@ -21,10 +21,8 @@ def rollout(loop, state, index: int = 0) -> tuple[Any, np.ndarray, float]:
     step starts, so their returns match. Returns (inner states over time from the reset state,
     shown mask per frame, episode return)."""
     env, raw, num_eval = loop.env, loop.env.raw, loop.config.eval_episodes
-    agent = jax.tree.map(lambda x: x[index, 0], state.agent)
-    stats = jax.tree.map(lambda x: x[index, 0], state.obs_stats)
-    eval_key = state.eval_key[index, 0]
-    env_steps = state.env_steps[index, 0]
+    picked = (state.agent, state.obs_stats, state.eval_key, state.env_steps)
+    agent, stats, eval_key, env_steps = jax.tree.map(lambda x: x[index, 0], picked)
 
     @jax.jit
     def run(agent, stats, eval_key, env_steps):
@@ -43,8 +41,7 @@ def rollout(loop, state, index: int = 0) -> tuple[Any, np.ndarray, float]:
 
         init = (inner, jnp.asarray(obs, jnp.float32), jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32))
         (_, _, ret, _), (inners, alive) = jax.lax.scan(body, init, None, length=env.episode_length)
-        first = jax.tree.map(lambda x: x[None], inner)
-        inners = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, inners)
+        inners = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), inner, inners)
         # A frame is shown while the episode was alive when it was produced.
         shown = jnp.concatenate([jnp.ones((2,)), alive[:-1]])
         return inners, shown, ret
@@ -58,9 +55,8 @@ def write_brax_html(sys, pipeline_states, path: str) -> str:
     from brax.io import html
     n = int(jax.tree.leaves(pipeline_states)[0].shape[0])
     states = [jax.tree.map(lambda x, i=i: x[i], pipeline_states) for i in range(n)]
-    text = html.render(sys, states, height=480, colab=False)
     with open(path, "w") as f:
-        f.write(text)
+        f.write(html.render(sys, states, height=480, colab=False))
     return path
 
 
