@@ -40,6 +40,10 @@ class UsageError(Exception):
     """Bad input: one line, exit status 2."""
 
 
+class Aborted(Exception):
+    """A second interrupt: exit status 130."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainArgs(TrainConfig):
     """Train SAC agents into a run directory: config.json, metrics.jsonl, tb/, checkpoints/,
@@ -222,9 +226,7 @@ def stop_on_interrupt():
                   "quit without saving)", file=sys.stderr, flush=True)
 
     flag, main_thread = Flag(), threading.current_thread() is threading.main_thread()
-    previous = signal.getsignal(signal.SIGINT)
-    if main_thread:
-        signal.signal(signal.SIGINT, flag)
+    previous = signal.signal(signal.SIGINT, flag) if main_thread else None
     try:
         yield flag
     finally:
@@ -260,10 +262,7 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     else:
         values = {}
     args = parse_flags(TrainArgs, argv, default=TrainArgs(**values), prog=f"jaxsac {'sweep' if sweep else 'train'}")
-    try:
-        cfg = args.to_config(argv)
-    except ConfigError as error:
-        raise UsageError(_as_flags(str(error), argv)) from None
+    cfg = args.to_config(argv)
     sweepable = agents.make(cfg, 1, 1).sweepable
     members = sweeps.expand(cfg, sweepable, sweeps.parse_grid(args.grid), sweeps.parse_members(args.members))
     if sweep and not (args.grid or args.members):
@@ -271,7 +270,6 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     if cfg.env in PENDULUM_NAMES and cfg.backend is not None:
         raise UsageError(f"--backend is for Brax envs; {cfg.env} has none (got {cfg.backend!r})")
     _setup_devices(args)
-    out = args.out or _default_out(cfg)
     for name in ("policy_lr", "q_lr", "v_lr", "alpha_lr", "target_entropy", "target_entropy_per_action", "alpha"):
         if _given(argv, name) and name not in sweepable:
             why = " without a learned temperature" if cfg.algo == "v2" and name != "v_lr" else ""
@@ -280,7 +278,7 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     if cfg.learning_starts >= cfg.total_steps:
         print(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's {cfg.total_steps:,} "
               "env steps: it takes no gradient step", file=sys.stderr)
-    return _run(cfg, members if (args.grid or args.members) else None, out, False, args)
+    return _run(cfg, members if (args.grid or args.members) else None, args.out or _default_out(cfg), False, args)
 
 
 def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
@@ -300,10 +298,7 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
             raise UsageError(f"--resume continues in {run_dir}; drop --out")
         if args.grid or args.members:
             raise UsageError("--resume continues the run's own members; drop --grid/--members")
-        try:
-            cfg = args.to_config(rest)
-        except ConfigError as error:
-            raise UsageError(_as_flags(str(error), rest)) from None
+        cfg = args.to_config(rest)
         driver.check_resumable(cfg, saved, run_dir, name=lambda field: _flag(field, rest))
         _setup_devices(args)
         members = record["members"] if record["members"] != [{}] else None
@@ -332,10 +327,9 @@ def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs) -> 
         print(f"jaxsac: stopped at env step {step:,}; checkpoint saved. Resume with: jaxsac train --resume {out}",
               file=sys.stderr, flush=True)
         return 0
-    final = result.final_eval
     summary = ""
-    if final is not None:
-        means = np.asarray(final, np.float64).reshape(-1)
+    if result.final_eval is not None:
+        means = np.asarray(result.final_eval, np.float64).reshape(-1)
         summary = f"; eval return {means.mean():.1f}" + (
             f" (mean over {means.size} agents, min {means.min():.1f}, max {means.max():.1f})" if means.size > 1 else "")
     if result.diverged:
@@ -347,10 +341,6 @@ def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs) -> 
             print(f.read(), end="")
     print(f"jaxsac: done: {step:,} env steps{summary}; run directory {out}", flush=True)
     return 0
-
-
-class Aborted(Exception):
-    """A second interrupt: exit status 130."""
 
 
 def _check_out(out: str, run_dirs: Sequence[str]) -> None:
@@ -392,11 +382,10 @@ def _eval_command(argv: Sequence[str]) -> int:
     if extra is not None:
         memory.require(extra, f"evaluating {args.episodes:,} episodes at once x {driver.agents_text(program.size)} "
                        "needs {needed} beside the run's parameters", "lower --episodes")
-    n = len(record["members"]) * cfg.num_seeds
-    result = {k: np.asarray(v, np.float64)[:n] for k, v in jax.device_get(evaluate(state)).items()}
-    means, stds = result["eval_return_mean"], result["eval_return_std"]
     labels = [f"member {m}, seed {cfg.seed + k}" if len(record["members"]) > 1 else f"seed {cfg.seed + k}"
               for m in range(len(record["members"])) for k in range(cfg.num_seeds)]
+    result = {k: np.asarray(v, np.float64)[:len(labels)] for k, v in jax.device_get(evaluate(state)).items()}
+    means, stds = result["eval_return_mean"], result["eval_return_std"]
     report = {"env_steps": int(meta["env_steps"]), "episodes_per_agent": args.episodes, "agents": labels,
               "eval_return_mean": means.tolist(), "eval_return_std": stds.tolist(),
               "eval_returns": result["eval_returns"].tolist(), "mean_over_agents": float(means.mean())}
