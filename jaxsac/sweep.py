@@ -31,14 +31,15 @@ def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members:
     """The members: the product of `grid` (last name fastest) or the list `members`, checked."""
     if grid is not None and members is not None:
         raise ConfigError("give either --grid or --members, not both")
+    allowed = (*sweepable, "lr")
     if grid is not None:
         if not isinstance(grid, dict) or not grid:
             raise ConfigError(f"grid must be a non-empty mapping of name: [values], got {grid!r}")
         for name, values in grid.items():
             if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
                 raise ConfigError(f"grid values of {name} must be a non-empty list, got {values!r}")
-            if name not in (*sweepable, "lr"):
-                raise _unsweepable(base, name, (*sweepable, "lr"))
+            if name not in allowed:
+                raise _unsweepable(base, name, allowed)
             if any(isinstance(v, str) for v in values):
                 raise ConfigError(f"grid values of {name} must be numbers, got {','.join(map(str, values))!r}")
         members = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())]
@@ -46,7 +47,6 @@ def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members:
         return [{}]
     if not isinstance(members, list) or not members:
         raise ConfigError("members must be a non-empty list of {name: value} objects")
-    allowed = (*sweepable, "lr")
     out = []
     for i, member in enumerate(members):
         if not isinstance(member, dict):

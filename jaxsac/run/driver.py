@@ -15,7 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsac.config import ConfigError
+from jaxsac import agents, sweep
+from jaxsac.config import ConfigError, TrainConfig
+from jaxsac.plotting import plot_runs
 from jaxsac.run import checkpoint, memory, rundir
 from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_primary, make_mesh, make_program,
                                    population_inputs, to_host)
@@ -79,14 +81,12 @@ def agents_text(n: int) -> str:
 
 def member_config(cfg, member: dict, seed_index: int = 0):
     """The single run that member `member`, seed `seed_index` of a population equals."""
-    from jaxsac import sweep
     fields = sweep.member_fields(member, sweep.LR_FIELDS + tuple(member))
     return cfg.replace(**fields, seed=cfg.seed + seed_index, num_seeds=1)
 
 
 def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: int = 1, devices: Optional[int] = None):
     """(program, per-agent hparams, seeds) of a population of members x cfg.num_seeds agents."""
-    from jaxsac import agents, sweep
     # The members are checked first (one-line ConfigErrors), before anything is built for them.
     members = sweep.expand(cfg, agents.make(cfg, 1, 1).sweepable, members=None if members is None else list(members))
     mesh = mesh if mesh is not None else make_mesh(devices, replicas)
@@ -105,7 +105,6 @@ def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: in
 
 def load_config(record: dict):
     """The TrainConfig of a run record (`rundir.read_record`); a RunDirError where it is not one."""
-    from jaxsac.config import TrainConfig
     values = dict(record["config"])
     if isinstance(values.get("hidden_sizes"), list):
         values["hidden_sizes"] = tuple(values["hidden_sizes"])
@@ -149,7 +148,7 @@ def restore_run(run_dir: str, step: Optional[int] = None, with_buffer: bool = Fa
         raise checkpoint.CheckpointError(f"no checkpoint at env step {step} in {run_dir}; saved steps: "
                                          f"{', '.join(str(s) for s, _ in steps)}")
     like = program.abstract_state(hparams[0])
-    state, meta = checkpoint.restore(chosen[0], _like_at(like, like.buffer.capacity), with_buffer)
+    state, meta = checkpoint.restore(chosen[0], _like_at(like), with_buffer)
     if with_buffer and state.buffer is not None:
         state = state.replace(buffer=checkpoint.grow_buffer(state.buffer, like.buffer.capacity, program.sharding))
     return program, state, meta, record, cfg
@@ -166,11 +165,11 @@ def _finite_by_part(agent_state) -> dict:
     return out
 
 
-def _like_at(abstract, capacity_of_run: int) -> Callable[[dict], Any]:
-    """The abstract state with a checkpoint's buffer capacity (smaller before an extension)."""
+def _like_at(abstract) -> Callable[[dict], Any]:
+    """The abstract state with a checkpoint's buffer capacity (at most the run's; smaller before an extension)."""
     def like(meta):
         capacity = meta.get("buffer_capacity")
-        if not (isinstance(capacity, int) and 0 < capacity <= capacity_of_run):
+        if not (isinstance(capacity, int) and 0 < capacity <= abstract.buffer.capacity):
             raise ValueError(f"has no valid buffer_capacity in its metadata (got {capacity!r})")
         return abstract.replace(buffer=checkpoint.with_capacity(abstract.buffer, capacity))
 
@@ -236,7 +235,7 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
     every chunk, ends the run there with a checkpoint."""
     t0 = time.perf_counter()
     primary = is_primary() and out is not None
-    if out is not None and primary:
+    if primary:
         if os.path.exists(out) and not os.path.isdir(out):
             raise rundir.RunDirError(f"--out {out} is a file; give a directory")
         if resume and not os.path.isdir(out):
@@ -254,9 +253,8 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
 
 
 def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0) -> Result:
-    primary = is_primary()
-    writes = primary and out is not None
-    show = show and primary
+    writes = is_primary() and out is not None
+    show = show and is_primary()
     if out is not None and not resume and rundir.holds_files(out):
         raise rundir.RunDirError(f"{out} already exists and is not empty; continue it with --resume {out} "
                                  "or choose another --out")
@@ -278,7 +276,7 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
     ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
     state, history, wall0, saved = None, [], 0.0, None
     if resume:
-        state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like, like.buffer.capacity))
+        state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like))
         saved, wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
         if state.buffer is None:
             state = state.replace(buffer=checkpoint.empty_buffer(like.buffer, program.sharding))
@@ -303,14 +301,12 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
     if done < total:  # a restored state needs no init compiled
         fresh = hparams[0] if state is None else None
         run_chunk, evaluate, init = compile_within_memory(program, like, state_bytes, fresh, show)
-    else:
-        run_chunk, evaluate, init = program.run_chunk, program.evaluate, program.init
     if writes:
         rundir.write_record(out, cfg, members, replicas)
+    if done >= total:  # only a resumed run (a fresh one has total >= 1 steps to go), its state restored
+        return Result(cfg, members, program, state, history, already_done=True)
     if state is None:
         state = init(*population_inputs(program, hparams, seeds))
-    if done >= total:
-        return Result(cfg, members, program, state, history, already_done=True)
     log = rundir.MetricsLog(out, num_members, saved) if writes else None
     progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
     finite = jax.jit(_finite_by_part)
@@ -321,23 +317,16 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         m, k = divmod(a, cfg.num_seeds)
         return f"member {m}, seed {cfg.seed + k}" if num_members > 1 else f"seed {cfg.seed + k}"
 
-    def save(state, step):
-        nonlocal saved
-        if ckpt_dir is not None:
-            checkpoint.save(ckpt_dir, state, {"env_steps": step, "wall_time": wall0 + time.perf_counter() - t0},
-                            keep=cfg.keep_checkpoints, with_buffer=cfg.checkpoint_buffer)
-            saved = step
-
     try:
         while done < total:
             tc = time.perf_counter()
             state, metrics = run_chunk(state)
             metrics = {k: v[:num_agents, 0] for k, v in to_host(metrics).items()}
             chunk_s = time.perf_counter() - tc
-            step = int(metrics["env_steps"][0])
+            step = int(metrics.pop("env_steps")[0])
             row = {"env_steps": step, "grad_steps": int(metrics.pop("grad_steps")[0]),
                    "steps_per_second": (step - done) / max(chunk_s, 1e-9)}
-            row.update({k: v for k, v in metrics.items() if k != "env_steps"})
+            row.update(metrics)
             done = step
             bad = _first_bad(row, to_host(finite(state.agent)), num_agents)
             if bad is not None:
@@ -366,7 +355,10 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
             stop = done < total and should_stop is not None and not all_processes(not should_stop())
             if done // cfg.checkpoint_every > last_ckpt or done >= total or stop:
                 last_ckpt = done // cfg.checkpoint_every
-                save(state, done)
+                if ckpt_dir is not None:
+                    checkpoint.save(ckpt_dir, state, {"env_steps": done, "wall_time": wall0 + time.perf_counter() - t0},
+                                    keep=cfg.keep_checkpoints, with_buffer=cfg.checkpoint_buffer)
+                    saved = done
             if stop:
                 result.stopped = True
                 break
@@ -375,13 +367,11 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         result.state = state
         if log is not None:
             log.close()
-            from jaxsac.plotting import plot_runs
             try:
                 plot_runs([out], os.path.join(out, rundir.CURVES_FILE))
             except ValueError as error:
                 print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
     if writes and num_members > 1 and not result.stopped:
-        from jaxsac import sweep
         sweep.write_summary(out, result)
     return result
 

@@ -133,16 +133,14 @@ def replica_config(cfg, replicas: int):
                        log_every=iterations * envs_each, total_steps=chunks * iterations * envs_each)
 
 
-def _over(fn: Callable, n: int, axis_name: Optional[str] = None, in_axes=0) -> Callable:
-    """`fn` mapped over a leading axis of size n; one runs unmapped (under vmap a `lax.cond` whose
-    predicate differs per agent becomes a select that runs both branches)."""
+def _over(fn: Callable, n: int, axis_name: Optional[str] = None) -> Callable:
+    """`fn` mapped over the leading axis (size n) of every argument; one runs unmapped (under vmap a
+    `lax.cond` whose predicate differs per agent becomes a select that runs both branches)."""
     if n != 1:
-        return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)
+        return jax.vmap(fn, axis_name=axis_name)
 
     def one(*args):
-        axes = in_axes if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
-        args = [a if ax is None else jax.tree.map(lambda x: x[0], a) for a, ax in zip(args, axes)]
-        return jax.tree.map(lambda x: x[None], fn(*args))
+        return jax.tree.map(lambda x: x[None], fn(*jax.tree.map(lambda x: x[0], args)))
 
     one.__name__ = getattr(fn, "__name__", "one")  # compile logs and profiles name the program
     return one
