@@ -28,7 +28,8 @@ def log_prob_from_pre_tanh(u: jax.Array, mean: jax.Array, log_std: jax.Array) ->
 
 def sample_pre_tanh(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
     """u = mean + std * eps with independent noise for every element (reparameterized)."""
-    return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    return mean + jnp.exp(log_std) * eps
 
 
 def sample_and_log_prob(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
