@@ -3,8 +3,9 @@ the AutoResetEnv contract on a real Playground env (truncation, action clipping,
 flag on NaN physics), the physics choice, LayerNorm critics, the playground-dmc preset, and a
 tiny CLI run that checkpoints and resumes exactly.
 
-MJX-JAX on a CPU compiles slowly, so the real env here is CartpoleBalance (about as cheap as
-any of them to compile) with 2-5 envs, a few steps and tiny networks."""
+MJX-JAX on a CPU compiles slowly, so the real env here is PendulumSwingup (a single hinge:
+a tiny run of it compiles in about two thirds of CartpoleBalance's time) with 2-6 envs, a few
+steps and tiny networks."""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from jaxsac.envs import playground  # noqa: E402
 from jaxsac.envs.base import AutoResetEnv  # noqa: E402
 from jaxsac.networks import QEnsemble  # noqa: E402
 
-ENV = "CartpoleBalance"
+ENV = "PendulumSwingup"
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +77,7 @@ def test_menagerie_envs_are_refused_with_a_one_line_reason(name):
 
 
 def test_backend_and_impl_are_refused_where_they_do_not_apply():
-    with pytest.raises(ValueError, match=r"backend is for Brax envs; 'CartpoleBalance' is a MuJoCo Playground env"):
+    with pytest.raises(ValueError, match=r"backend is for Brax envs; 'PendulumSwingup' is a MuJoCo Playground env"):
         envs.make(ENV, backend="mjx")
     for name in ("Pendulum-v1", "hopper"):
         with pytest.raises(ValueError, match=rf"impl is for MuJoCo Playground envs; '{name}' is not one"):
@@ -121,9 +122,9 @@ class NoWarp(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, NoWarp())
 from jaxsac import envs
 from jaxsac.cli import main
-env = envs.make("CartpoleBalance")
+env = envs.make("PendulumSwingup")
 print("made", env.impl, env.observation_size, flush=True)
-sys.exit(main(["train", "--env", "CartpoleBalance", "--impl", "warp", "--out", sys.argv[1]]))
+sys.exit(main(["train", "--env", "PendulumSwingup", "--impl", "warp", "--out", sys.argv[1]]))
 """
 
 
@@ -133,11 +134,11 @@ def test_without_warp_only_jaxsacs_own_lines_reach_the_user(tmp_path):
     proc = subprocess.run([sys.executable, "-c", _NO_WARP, str(tmp_path / "run")], capture_output=True, text=True,
                           timeout=300, cwd=tmp_path, env=cli_env())
     assert proc.returncode == 2, proc.stderr
-    assert proc.stdout == "made jax 5\n"
+    assert proc.stdout == "made jax 3\n"
     assert proc.stderr.startswith("jaxsac: error: --impl 'warp' needs warp-lang") and proc.stderr.count("\n") == 1
 
 
-# ------------------------------------------------------------------ the contract on CartpoleBalance
+# ------------------------------------------------------------------ the contract on PendulumSwingup
 
 LIMIT = 3
 T = 7
@@ -145,7 +146,7 @@ T = 7
 
 @pytest.fixture(scope="module")
 def rollout():
-    """Six CartpoleBalance envs stepped T times with a time limit of LIMIT, each with its own
+    """Six PendulumSwingup envs stepped T times with a time limit of LIMIT, each with its own
     constant action: 0 and 3 start alike (3 never reaches the limit: its step count starts far
     below 0); 1, 2 and 5 start alike with actions 5 (clipped), 1 and 0.3; 4 acts NaN."""
     env = envs.make(ENV, episode_length=LIMIT)
@@ -177,7 +178,7 @@ def test_truncation_bootstraps_from_the_real_last_observation(rollout):
     np.testing.assert_array_equal(r.next_obs[: ends[0] + 1, 0], r.next_obs[: ends[0] + 1, 3])
     np.testing.assert_array_equal(r.reward[: ends[0] + 1, 0], r.reward[: ends[0] + 1, 3])
     np.testing.assert_array_equal(r.next_obs[: ends[0], 0], obs[: ends[0], 0])
-    assert 0.9 < r.reward[0, 0] <= 1.0  # a balanced pole earns nearly 1 a step
+    assert ((r.reward[:, :4] >= 0) & (r.reward[:, :4] <= 1)).all()  # DM Control Suite rewards lie in [0, 1]
 
 
 def test_actions_outside_minus_one_one_are_clipped(rollout):
@@ -446,7 +447,7 @@ os.environ["MUJOCO_GL"] = "egl"
 from jaxsac.config import TrainConfig
 from jaxsac.render import render_state
 from jaxsac.run import driver, population
-cfg = TrainConfig(env="CartpoleBalance", episode_length=20, hidden_sizes=(8, 8), total_steps=100, log_every=100,
+cfg = TrainConfig(env="PendulumSwingup", episode_length=20, hidden_sizes=(8, 8), total_steps=100, log_every=100,
                   batch_size=8, eval_episodes=1, num_envs=1)
 program, _, hparams, seeds = driver.build(cfg)
 state = program.init(*population.population_inputs(program, hparams, seeds))
@@ -482,8 +483,8 @@ def test_render_writes_a_gif_of_mujocos_renderer_or_says_why_not(tmp_path):
         return
     assert "rendered" in done.stdout, done.stdout
     with Image.open(gif) as image:
-        # The reset state and 20 steps of 0.01 s, at most 30 frames per simulated second: every third.
-        assert image.format == "GIF" and image.n_frames == 7 and image.size == (320, 240)
+        # The reset state and 20 steps of 0.02 s, at most 30 frames per simulated second: every second.
+        assert image.format == "GIF" and image.n_frames == 11 and image.size == (320, 240)
         image.seek(3)
         frame = np.asarray(image.convert("RGB"), np.float32)
         assert frame.std() > 5  # not a blank image
