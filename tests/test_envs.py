@@ -482,7 +482,7 @@ def test_advance_batch_equals_step_batch_until_each_episode_ends():
     # The pole falls at different steps in different envs: up to and including each env's
     # first end the two agree; advance_batch then keeps stepping instead of resetting.
     env = envs.make("inverted_pendulum", backend="generalized", episode_length=40)
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 6))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 6))  # one program, not op by op
     actions = jax.random.uniform(jax.random.key(1), (40, 6, env.action_size), minval=-1, maxval=1)
 
     def rollout(step_fn):

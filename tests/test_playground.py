@@ -436,7 +436,7 @@ def test_warp_steps_a_population_as_it_steps_the_same_envs_one_batch():
     np.testing.assert_array_equal(pop[0].reshape(flat[0].shape), flat[0])
     # The same start states stepped by MJX-JAX.
     jax_env = envs.make(ENV, impl="jax", episode_length=LIMIT)
-    start = jax.vmap(jax_env.reset)(keys)
+    start = jax.jit(jax.vmap(jax_env.reset))(keys)
     reference = jax.device_get(jax.jit(lambda s, a: rollout(jax_env.step_batch, s, a))(start, actions))
     np.testing.assert_allclose(flat[0], reference[0], atol=1e-4)
 
