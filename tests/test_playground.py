@@ -146,14 +146,16 @@ T = 7
 
 @pytest.fixture(scope="module")
 def rollout():
-    """Six PendulumSwingup envs stepped T times with a time limit of LIMIT, each with its own
+    """Seven PendulumSwingup envs stepped T times with a time limit of LIMIT, each with its own
     constant action: 0 and 3 start alike (3 never reaches the limit: its step count starts far
-    below 0); 1, 2 and 5 start alike with actions 5 (clipped), 1 and 0.3; 4 acts NaN."""
+    below 0); 1, 2 and 5 start alike with actions 5 (clipped), 1 and 0.3; 4 acts NaN; 6 starts
+    with the pole upright (its key's reset puts it within 6 degrees of vertical)."""
     env = envs.make(ENV, episode_length=LIMIT)
     k0, k1 = jax.random.split(jax.random.key(0))
-    keys = jnp.stack([k0, k1, k1, k0, k0, k1])
-    offsets = jnp.array([0, 0, 0, -1000, 0, 0], jnp.int32)
-    actions = jnp.array([[0.3], [5.0], [1.0], [0.3], [jnp.nan], [0.3]])
+    upright = jax.random.fold_in(jax.random.key(1), 4)
+    keys = jnp.stack([k0, k1, k1, k0, k0, k1, upright])
+    offsets = jnp.array([0, 0, 0, -1000, 0, 0, 0], jnp.int32)
+    actions = jnp.array([[0.3], [5.0], [1.0], [0.3], [jnp.nan], [0.3], [0.0]])
 
     s0, (results, obs, counts) = jax.device_get(constant_action_rollout(env, T)(keys, offsets, actions))
     return env, s0, results, obs, counts
@@ -178,7 +180,12 @@ def test_truncation_bootstraps_from_the_real_last_observation(rollout):
     np.testing.assert_array_equal(r.next_obs[: ends[0] + 1, 0], r.next_obs[: ends[0] + 1, 3])
     np.testing.assert_array_equal(r.reward[: ends[0] + 1, 0], r.reward[: ends[0] + 1, 3])
     np.testing.assert_array_equal(r.next_obs[: ends[0], 0], obs[: ends[0], 0])
-    assert ((r.reward[:, :4] >= 0) & (r.reward[:, :4] <= 1)).all()  # DM Control Suite rewards lie in [0, 1]
+    # Playground's own reward: 1 while the pole is within 30 degrees of upright (its next
+    # observation's second entry is the pole's vertical component), else 0.
+    assert r.next_obs[0, 6, 1] > 0.99 and r.reward[0, 6] == 1.0
+    finite = [0, 1, 2, 3, 5, 6]
+    upright = r.next_obs[:, finite, 1] >= np.cos(np.pi / 6)
+    np.testing.assert_array_equal(r.reward[:, finite], upright.astype(np.float32))
 
 
 def test_actions_outside_minus_one_one_are_clipped(rollout):
