@@ -18,7 +18,7 @@ import pytest
 from _runs import (SMALL, assert_trees_bitwise_equal, cli_env, data_file, fails, flip_byte, jaxsac_cmd, resign,
                    restore_tree, run_cli, snapshot, step_dir, trained_copy)
 from jaxsac.cli import main
-from jaxsac.run import checkpoint, rundir
+from jaxsac.run import checkpoint, driver, rundir
 
 
 @pytest.fixture(scope="module")
@@ -190,14 +190,17 @@ def test_zero_length_checkpoint_files_give_one_line_and_nothing_of_orbax(trained
     assert _without_lock(snapshot(run)) == before
 
 
-def test_an_out_that_is_a_file_or_under_one_fails_at_once(tmp_path, capsys):
+def test_an_out_that_is_a_file_or_under_one_fails_at_once(tmp_path, capsys, monkeypatch):
     afile = tmp_path / "afile.txt"
     afile.write_text("notes\n")
+
+    def build(*args, **kwargs):
+        raise AssertionError("the run was built before its --out was checked")
+
+    monkeypatch.setattr(driver, "build", build)  # the one line comes before anything is built or compiled
     for out, message in ((afile, rf"--out {re.escape(str(afile))} is a file; give a directory$"),
                          (afile / "run", rf"Not a directory \({re.escape(str(afile / 'run'))}\)$")):
-        start = time.perf_counter()
-        fails(capsys, ["train", *SMALL, "--out", out], message)  # the one line: no compile started
-        assert time.perf_counter() - start < 5.0  # a compile takes longer
+        fails(capsys, ["train", *SMALL, "--out", out], message)
     fails(capsys, ["eval", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
     fails(capsys, ["render", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
     fails(capsys, ["train", "--resume", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
