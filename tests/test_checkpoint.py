@@ -289,6 +289,26 @@ def test_stray_read_reports_are_dropped_and_others_kept():
     assert checkpoint._not_a_stray_read(record("Unclosed client session", None))
 
 
+def test_a_failed_restore_silences_the_coroutines_it_leaves_unrun(tmp_path):
+    # The reads a failed restore abandons hold coroutines that never ran: freed whenever the
+    # collector gets to them, each warned "coroutine ... was never awaited" over jaxsac's lines
+    # (a 2-core machine printed it ahead of a resume's warning). After a failed restore these
+    # warnings are dropped; any other still prints.
+    import warnings
+    import orbax.checkpoint as ocp
+
+    async def abandoned():
+        pass
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with pytest.raises(checkpoint.DamagedCheckpoint, match=r"checkpoint .*missing cannot be read \("):
+            checkpoint._read(str(tmp_path / "missing"), "cannot be read", layout=ocp.args.JsonRestore())
+        abandoned()
+        warnings.warn("a warning of the user's own", RuntimeWarning)
+    assert [str(w.message) for w in seen if w.category is RuntimeWarning] == ["a warning of the user's own"]
+
+
 @pytest.mark.slow
 def test_resume_past_a_damaged_checkpoint_prints_only_its_warning(small, tmp_path):
     # The resume reads the damaged checkpoint (past its checksums), sets it aside, and resumes

@@ -16,6 +16,7 @@ import re
 import shutil
 import sys
 import traceback
+import warnings
 from typing import Any, Callable
 
 import jax
@@ -177,6 +178,8 @@ def _read(path: str, failure: str, **items) -> dict:
         with _quiet(), ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
             return ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(**items))
     except Exception as error:  # orbax raises many types for a directory it cannot read
+        # Its abandoned reads leave coroutines that never ran: freed later, each warns over our lines.
+        warnings.filterwarnings("ignore", r"coroutine '[^']*' was never awaited", RuntimeWarning)
         raise DamagedCheckpoint(f"checkpoint {path} {failure} ({_one_line(error)})") from None
 
 
