@@ -289,11 +289,11 @@ def test_stray_read_reports_are_dropped_and_others_kept():
     assert checkpoint._not_a_stray_read(record("Unclosed client session", None))
 
 
-def test_a_failed_restore_silences_the_coroutines_it_leaves_unrun(tmp_path):
+def test_a_restore_silences_the_coroutines_a_failed_one_leaves_unrun(tmp_path):
     # The reads a failed restore abandons hold coroutines that never ran: freed whenever the
-    # collector gets to them, each warned "coroutine ... was never awaited" over jaxsac's lines
-    # (a 2-core machine printed it ahead of a resume's warning). After a failed restore these
-    # warnings are dropped; any other still prints.
+    # collector gets to them (during that restore, a later one, or after), each warned
+    # "coroutine ... was never awaited" over jaxsac's lines (a 2-core machine printed it ahead
+    # of a resume's warning). From a checkpoint read on these are dropped; others still print.
     import warnings
     import orbax.checkpoint as ocp
 

@@ -140,8 +140,10 @@ def _not_a_stray_read(record: logging.LogRecord) -> bool:
 
 def _drop_stray_reads() -> None:
     """A restore that fails on one array leaves orbax's reads of the others in flight; ending after
-    the restore returned, each reports a traceback (task never retrieved, or event loop closed).
-    Not the user's concern: dropped by a log filter and an unraisable hook, installed once."""
+    the restore returned, each reports a traceback (task never retrieved, or event loop closed), or
+    a coroutine it never ran warns when freed. Not the user's concern: dropped by a log filter, an
+    unraisable hook (installed once) and a warnings filter (which a caller's catch_warnings may undo)."""
+    warnings.filterwarnings("ignore", r"coroutine '[^']*' was never awaited", RuntimeWarning)
     previous = sys.unraisablehook
     if getattr(previous, "jaxsac", False):
         return
@@ -178,8 +180,6 @@ def _read(path: str, failure: str, **items) -> dict:
         with _quiet(), ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
             return ckptr.restore(os.path.abspath(path), args=ocp.args.Composite(**items))
     except Exception as error:  # orbax raises many types for a directory it cannot read
-        # Its abandoned reads leave coroutines that never ran: freed later, each warns over our lines.
-        warnings.filterwarnings("ignore", r"coroutine '[^']*' was never awaited", RuntimeWarning)
         raise DamagedCheckpoint(f"checkpoint {path} {failure} ({_one_line(error)})") from None
 
 
