@@ -28,9 +28,21 @@ def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
         raise ValueError(f"unknown activation {name!r}; choose one of {', '.join(sorted(ACTIVATIONS))}") from None
 
 
+def uniform(key, shape, dtype=jnp.float32, low=0.0, high=1.0) -> jax.Array:
+    """`jax.random.uniform(key, shape, dtype, low, high)`, drawn as the first values of a draw whose
+    length is a power of two. Partitionable threefry numbers its values by their flat index, so
+    they are the same; a network's parameters then share a few compiled kernels, not one a shape."""
+    size = math.prod(shape)
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    impl = str(jax.random.key_impl(key)) if typed else jax.config.jax_default_prng_impl
+    if size == 0 or impl != "threefry2x32" or not jax.config.jax_threefry_partitionable:
+        return jax.random.uniform(key, shape, dtype, low, high)
+    return jax.random.uniform(key, (1 << (size - 1).bit_length(),), dtype, low, high)[:size].reshape(shape)
+
+
 def uniform_init(scale: float):
     def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, -scale, scale)
+        return uniform(key, shape, dtype, -scale, scale)
 
     return init
 

@@ -1,10 +1,11 @@
-"""Networks: shapes, init ranges, log-std clamp, twin-Q ensemble as one vmap."""
+"""Networks: shapes, init ranges and draws, log-std clamp, twin-Q ensemble as one vmap."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxsac import networks
 from jaxsac.config import ConfigError, SACConfig
 from jaxsac.networks import Policy, QEnsemble, VNetwork, get_activation
 
@@ -56,6 +57,43 @@ def test_softplus_log_std_has_a_floor_and_a_gradient_everywhere():
     assert clip.log_std_param == "clip" and SACConfig().log_std_param == "clip"
     with pytest.raises(ValueError, match="unknown log_std_param 'exp'"):  # the module alone, too
         Policy(action_size=4, hidden_sizes=(8,), log_std_param="exp").init(jax.random.key(0), jnp.zeros((1, 3)))
+
+
+def _bits(tree) -> list[bytes]:
+    return [np.asarray(x).tobytes() for x in jax.tree.leaves(tree)]
+
+
+def test_uniform_draws_the_values_of_jax_random_uniform():
+    def same(key, shape, dtype=jnp.float32) -> bool:
+        ours, theirs = (_bits(draw(key, shape, dtype, -0.5, 0.5)) for draw in (networks.uniform, jax.random.uniform))
+        return ours == theirs
+
+    key = jax.random.key(3)
+    for shape in [(), (5,), (8,), (3, 16), (2, 17, 5), (0, 4)]:
+        assert same(key, shape), shape
+    keys = jax.random.split(key, 3)
+    ours = jax.jit(jax.vmap(lambda k: networks.uniform(k, (7, 3))))(keys)
+    assert _bits(ours) == _bits(jax.vmap(lambda k: jax.random.uniform(k, (7, 3)))(keys))
+    assert same(jax.random.key_data(key), (6,))  # a raw uint32 key
+    assert same(jax.random.key(3, impl="rbg"), (6,))
+    with jax.enable_x64(True):
+        assert same(key, (3, 5), jnp.float64)
+    # Without partitionable threefry a shorter draw is no prefix of a longer one: drawn as asked.
+    with jax.threefry_partitionable(False):
+        assert _bits(jax.random.uniform(key, (5,))) != _bits(jax.random.uniform(key, (8,))[:5])
+        assert same(key, (5,))
+
+
+def test_networks_init_as_with_jax_random_uniform(monkeypatch):
+    obs, act = jnp.zeros((1, 3)), jnp.zeros((1, 2))
+    policy, q = Policy(action_size=2, hidden_sizes=(5, 6)), QEnsemble(hidden_sizes=(5,), num_critics=3, layer_norm=True)
+
+    def init():  # traced anew on each call
+        return _bits(jax.jit(lambda k: (policy.init(k, obs), q.init(k, obs, act)))(jax.random.key(1)))
+
+    ours = init()
+    monkeypatch.setattr(networks, "uniform", jax.random.uniform)
+    assert ours == init()
 
 
 def test_twin_q_is_one_vmapped_ensemble_with_different_members():
