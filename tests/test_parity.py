@@ -32,14 +32,15 @@ def make_batch(seed: int, dtype=np.float32) -> Transition:
 
 
 def noise_v1(key, dtype=jnp.float32):
-    """The noise jaxsac's v1 update draws from `key`: one eps for the shared a~."""
-    return np.asarray(jax.random.normal(key, (BATCH, ACT), dtype))
+    """The noise jaxsac's v1 update draws from `key`: one eps for the shared a~ (writable copies,
+    as PyTorch wants them)."""
+    return np.array(jax.random.normal(key, (BATCH, ACT), dtype))
 
 
 def noise_v2(key, dtype=jnp.float32):
     key_next, key_pi = jax.random.split(key)
-    return (np.asarray(jax.random.normal(key_next, (BATCH, ACT), dtype)),
-            np.asarray(jax.random.normal(key_pi, (BATCH, ACT), dtype)))
+    return (np.array(jax.random.normal(key_next, (BATCH, ACT), dtype)),
+            np.array(jax.random.normal(key_pi, (BATCH, ACT), dtype)))
 
 
 def rel_err(a, b) -> float:
@@ -148,7 +149,7 @@ def test_losses_equal_reference_at_identical_weights(cfg):
     alpha = cfg.alpha
     with torch.no_grad():
         if cfg.algo == "v1":
-            eps = torch.from_numpy(noise_v1(key).copy())
+            eps = torch.from_numpy(noise_v1(key))
             q_loss, _ = losses.v1_q_loss(state.q_params, state.target_v_params, batch, nets=nets,
                                          gamma=cfg.gamma, reward_scale=cfg.reward_scale)
             target = cfg.reward_scale * rew_t + cfg.gamma * (1 - term_t) * agent.v_target(nobs_t)
@@ -161,7 +162,7 @@ def test_losses_equal_reference_at_identical_weights(cfg):
             assert abs(float(v_loss) - float(ref_v)) <= 1e-5 * abs(float(ref_v))
             pi_key = key
         else:
-            eps_next, eps = (torch.from_numpy(e.copy()) for e in noise_v2(key))
+            eps_next, eps = (torch.from_numpy(e) for e in noise_v2(key))
             key_next, pi_key = jax.random.split(key)
             q_loss, _ = losses.v2_q_loss(state.q_params, state.target_q_params, state.policy_params, batch, key_next,
                                          nets=nets, gamma=cfg.gamma, alpha=alpha, reward_scale=cfg.reward_scale)
