@@ -35,7 +35,7 @@ def uniform(key, shape, dtype=jnp.float32, low=0.0, high=1.0) -> jax.Array:
     size = math.prod(shape)
     typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
     impl = str(jax.random.key_impl(key)) if typed else jax.config.jax_default_prng_impl
-    if size == 0 or impl != "threefry2x32" or not jax.config.jax_threefry_partitionable:
+    if impl != "threefry2x32" or not jax.config.jax_threefry_partitionable:
         return jax.random.uniform(key, shape, dtype, low, high)
     return jax.random.uniform(key, (1 << (size - 1).bit_length(),), dtype, low, high)[:size].reshape(shape)
 
