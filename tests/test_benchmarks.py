@@ -170,6 +170,7 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     assert any(t["events"] > 0 and t["top"] for t in profile["timelines"])
 
 
+@pytest.mark.slow
 def test_bench_train_saves_a_partial_row_after_every_chunk(tmp_path, monkeypatch):
     saved = []
     monkeypatch.setattr(bench_train, "write_json", lambda path, payload: saved.append(json.loads(json.dumps(

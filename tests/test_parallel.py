@@ -123,6 +123,7 @@ def test_meshes_and_population_sizes():
     assert like.buffer.data.obs.sharding.spec == jax.sharding.PartitionSpec("agents", "data")
 
 
+@pytest.mark.slow
 def test_programs_compiled_side_by_side_equal_those_compiled_in_turn(monkeypatch):
     # Threads compile a run's programs side by side where there are cores to spare (a GPU host);
     # this 2-core CPU compiles them in turn. Both give the same programs, init included.

@@ -206,6 +206,7 @@ def test_one_update_equals_reference_float32(cfg):
     assert_params_close(state, agent, rtol=1e-5, small_leaf_rtol=2e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 @pytest.mark.parametrize("cfg", [V1, V2, V2.replace(learn_alpha=False)], ids=["v1", "v2", "v2-fixed-alpha"])
 def test_ten_updates_stay_equal_to_reference(cfg, precision):
