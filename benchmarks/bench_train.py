@@ -198,7 +198,6 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
     ideal = buffer_ideal_bytes(state)
     return {
         "impl": "jaxsac", "seeds": seeds, "init_after": init_after,
-        "direct_draws": getattr(args, "direct_draws", False),
         "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
@@ -538,9 +537,6 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
                    help="jaxsac: input type of the hidden layers' matrix products (default float32)")
     p.add_argument("--init-after", action="store_true",
                    help="jaxsac: compile init as one program after the chunk and evaluation, not beside them (an A/B)")
-    p.add_argument("--direct-draws", action="store_true",
-                   help="jaxsac: draw each parameter's init with jax.random.uniform at its own shape, as before "
-                   "2026-12-22, not as a prefix of a power-of-two draw (an A/B; the same values)")
     p.add_argument("--log-std-param", choices=["clip", "softplus"], default=None,
                    help="jaxsac: clamp the log-std head, or std = softplus(head) + exp(--log-std-min) (Brax's form, "
                    "the default)")
@@ -568,9 +564,6 @@ def main(argv=None) -> int:
         args.backend = None
     if args.matmul_precision is not None:
         jax.config.update("jax_default_matmul_precision", args.matmul_precision)
-    if args.direct_draws:
-        from jaxsac import networks
-        networks.uniform = jax.random.uniform
     env_info = environment()
 
     def save(rows: list[dict], complete: bool) -> str:

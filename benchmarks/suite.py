@@ -28,8 +28,6 @@ cut part-way, as a row marked `partial`). The stages:
 - update: updates/s of v1 and v2 at batch 256 and 512 with 1, 8 and 32 agents, with PyTorch.
 - update_profile: a trace of v1 updates at batch 256 (1 and 32 agents): kernels per update.
 - compile_init: a run's compile with init beside the chunk and evaluation, and after them (`--init-after`).
-- compile_draws: a run's compile with the networks' init drawn per parameter shape (`--direct-draws`)
-  and as prefixes of power-of-two draws (the default), alternating: the same values, fewer kernels.
 - hlo_pair: jaxsac's and Brax's programs as the GPU compiles them, dumped, and `hlo_loops.py`'s
   census of both per iteration (loop-body executions, instructions by kind; about 3 min).
 - update_large: one agent's v2 and v1 updates at batch 256, 8,192 and 32,768 (samples/s), float32 and
@@ -158,8 +156,6 @@ def stages() -> dict[str, list[Run]]:
         # chunk of one agent, each arm twice in alternation (compile time only differs).
         "compile_init": [Run(f"compile_init_{arm}_{i}", "bench_train", [*COMPILE_ONLY, *flags])
                          for i in (1, 2) for arm, flags in (("after", ["--init-after"]), ("beside", []))],
-        "compile_draws": [Run(f"compile_draws_{arm}_{i}", "bench_train", [*COMPILE_ONLY, *flags])
-                          for i in (1, 2) for arm, flags in (("direct", ["--direct-draws"]), ("prefix", []))],
         # Both programs compiled for the GPU and dumped, then their loops and instructions per
         # iteration side by side (jaxsac: 6,400 / 128 = 50 iterations per chunk; Brax: its epoch's
         # ceil((25,600 - 8,192) / (2 x 128)) = 68).
