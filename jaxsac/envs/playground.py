@@ -193,6 +193,10 @@ class PlaygroundEnv(RawEnv):
             with quiet():
                 env = registry().load(name, config_overrides=overrides)
         self.env = env
+        # Playground's reset and step jitted once here: every program that vmaps them (init, the
+        # chunk's autoreset, the evaluation) then batches one cached trace instead of tracing
+        # MJX's physics in Python again, which made most of a run's setup and compile.
+        self._reset, self._step = jax.jit(env.reset), jax.jit(env.step)
         config = getattr(getattr(env, "unwrapped", env), "_config", None)
         if config is None:
             config = registry().get_default_config(name)
@@ -203,7 +207,7 @@ class PlaygroundEnv(RawEnv):
         self.default_episode_length = max(1, math.ceil(int(config.get("episode_length", 1000)) / self.action_repeat))
         self.done_is_invalid = bool(name in DMC_ENVS if done_is_invalid is None else done_is_invalid)
         with quiet():
-            abstract = jax.eval_shape(env.reset, jax.random.key_data(jax.random.key(0)))
+            abstract = jax.eval_shape(self._reset, jax.random.key_data(jax.random.key(0)))
         obs = abstract.obs
         # MuJoCo Warp's data (a DataWarp) has fields shared by all the envs of a vmap: it is rebuilt
         # from a template around each step (see `_from_warp`).
@@ -278,7 +282,7 @@ class PlaygroundEnv(RawEnv):
     def reset(self, key):
         if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # Playground splits and draws from raw uint32 keys
             key = jax.random.key_data(key)
-        state = self.env.reset(key)
+        state = self._reset(key)
         return self._pack(state), self._obs(state)
 
     def step(self, inner, action):
@@ -289,12 +293,12 @@ class PlaygroundEnv(RawEnv):
         inner = self._unpack(inner)
         zero = jnp.zeros((), jnp.float32)
         if self.action_repeat == 1:
-            state = self.env.step(inner, action)
+            state = self._step(inner, action)
             reward, done = state.reward, state.done
         else:
             def repeat(carry, _):
                 state, reward, done = carry
-                state = self.env.step(state, action)
+                state = self._step(state, action)
                 return (state, reward + state.reward, jnp.maximum(done, state.done)), None
 
             (state, reward, done), _ = jax.lax.scan(repeat, (inner, zero, zero), None, length=self.action_repeat)
