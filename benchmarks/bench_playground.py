@@ -174,7 +174,8 @@ def run_brax(args, impl: str, seed: int, on_eval=None) -> dict:
     num_evals = kwargs["num_evals"]
     prefill_steps = -(-kwargs.get("min_replay_size", 0) // kwargs["num_envs"]) * kwargs["num_envs"]
     stamps = []  # (perf_counter, env steps, scalar metrics) at each progress call (after each evaluation)
-    head = {"arm": "brax", "impl": impl, "env": args.env, "seeds": 1, "seed": seed, "card": card_name(),
+    head = {"arm": "brax", "label": "brax", "startup_s": process_age(), "impl": impl, "env": args.env, "seeds": 1,
+            "seed": seed, "card": card_name(),
             "num_envs": kwargs["num_envs"], "num_evals": num_evals, "brax_kwargs": kwargs,
             "network_factory": network, "dropped_config_keys": dropped,
             "deterministic_eval": bool(kwargs.get("deterministic_eval", False))}
@@ -220,43 +221,92 @@ def run_brax(args, impl: str, seed: int, on_eval=None) -> dict:
 # --- jaxsac --------------------------------------------------------------------------------------
 
 
+def parse_sets(entries) -> dict:
+    """NAME=VALUE entries (VALUE as JSON where it parses: numbers, true/false, [256, 256]) as config fields."""
+    values = {}
+    for entry in entries or ():
+        name, sep, text = entry.partition("=")
+        if not sep or not name.strip():
+            raise ConfigError(f"--set entries are NAME=VALUE, got {entry!r}")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        values[name.strip().replace("-", "_")] = tuple(value) if isinstance(value, list) else value
+    return values
+
+
 def jaxsac_config(args, impl: str, seeds: int):
-    """The `playground-dmc` preset on this env and impl, with the run's length and evaluation."""
+    """The preset (`--preset`, default `playground-dmc`) on this env and impl, with the run's
+    length and evaluation, then `--set-file` and `--set`."""
     from jaxsac import presets
     from jaxsac.config import TrainConfig
 
-    values = presets.resolve(PRESET, args.env)
+    values = presets.resolve(args.preset, args.env)
     values.update(impl=impl, num_seeds=seeds, seed=args.seed, total_steps=args.total_steps,
                   log_every=args.chunk_steps, eval_every=args.eval_every, eval_episodes=args.eval_episodes)
     given = dict(num_envs=args.train_envs, learning_starts=args.learning_starts, batch_size=args.batch_size,
                  episode_length=args.episode_length, hidden_sizes=tuple(args.hidden) if args.hidden else None)
     values.update({k: v for k, v in given.items() if v is not None})
-    return TrainConfig(**values)
+    if args.set_file:
+        with open(args.set_file) as f:
+            values.update(parse_sets(f"{k}={json.dumps(v)}" for k, v in json.load(f).items()))
+    values.update(parse_sets(args.set))
+    try:
+        return TrainConfig(**values)
+    except TypeError as e:
+        raise ConfigError(f"--set: {e}") from None
 
 
 def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
-    """One jaxsac run of `seeds` vmapped agents: bench_train's, on the Playground env. Its row's
-    `impl` is the physics (bench_train's names the arm, here `arm`)."""
+    """One jaxsac run of `seeds` vmapped agents (x `--members`): bench_train's, on the
+    Playground env. Its row's `impl` is the physics (bench_train's names the arm, here `arm`)."""
+    from jaxsac import envs, sweep
+
     cfg = jaxsac_config(args, impl, seeds)
-    head = {"arm": "jaxsac", "impl": impl, "env": args.env, "card": card_name(), "preset": PRESET,
-            "eval_episodes": cfg.eval_episodes, "deterministic_eval": True}
+    members = sweep.parse_members(args.members)
+    head = {"arm": "jaxsac", "impl": impl, "env": args.env, "card": card_name(), "preset": args.preset,
+            "label": args.label or args.preset, "eval_episodes": cfg.eval_episodes, "deterministic_eval": True,
+            "startup_s": process_age()}
     partial = None if on_chunk is None else (lambda part: on_chunk({**part, **head}))
     with CompileClock() as clock:
         try:
-            row = bench_train.run_jaxsac(argparse.Namespace(), seeds, on_chunk=partial, cfg=cfg)
+            t0 = time.perf_counter()
+            overrides = {"naconmax": args.naconmax} if args.naconmax else None
+            env = envs.make(cfg.env, impl=cfg.impl, episode_length=cfg.episode_length, config_overrides=overrides)
+            env_s = time.perf_counter() - t0
+            row = bench_train.run_jaxsac(argparse.Namespace(), seeds, on_chunk=partial, cfg=cfg, members=members,
+                                         env=env)
         except ConfigError:
             raise
         except ValueError as e:
             raise ConfigError(" ".join(str(e).split())) from None
+    row["setup_s"] += env_s  # bench_train's setup starts after the env: the env's load is setup too
+    row["train_wall_s"] += env_s
+    row["total_s"] += env_s
+    for point in row["eval_curve"]:
+        point["train_wall_s"] += env_s
+        point["wall_s"] += env_s
     return {
         **row, **head, "env_info": env_info(name=args.env), "compile_measured_s": clock.within(),
         # Env steps of all agents over the wall-clock without evaluations, compile included.
-        "env_steps_per_s": row["env_steps"] * seeds / row["train_wall_s"],
+        "env_steps_per_s": row["env_steps"] * row["agents"] / row["train_wall_s"],
         "config": {k: getattr(cfg, k) for k in ("num_envs", "batch_size", "updates_per_iteration", "policy_lr",
                                                 "q_lr", "alpha_lr", "gamma", "tau", "hidden_sizes", "q_layer_norm",
                                                 "normalize_obs", "buffer_size", "learning_starts", "log_every",
-                                                "target_entropy_per_action", "log_std_param", "log_std_min")},
+                                                "target_entropy_per_action", "log_std_param", "log_std_min",
+                                                "matmul_dtype", "total_steps")},
+        "naconmax": args.naconmax,
     }
+
+
+def process_age() -> float | None:
+    """Seconds since this process started (imports included), for times "from the process start"."""
+    try:
+        import psutil
+    except ImportError:
+        return None
+    return time.time() - psutil.Process().create_time()
 
 
 # --- floor ---------------------------------------------------------------------------------------
@@ -313,7 +363,37 @@ def run_floor(args, impl: str, num_envs: int) -> dict:
                      "compile_s": first - median, "compile_measured_s": clock.within(), "times_s": times,
                      "seconds_for_total_steps": args.total_steps / sps}
         print("floor", impl, num_envs, name, f"{sps:,.0f} env steps/s", f"compile {first - median:.1f}s", flush=True)
+    if args.random_return:
+        row["random_return"] = random_return(args.env, impl, num_envs, episode_length)
+        print("floor", impl, num_envs, "random-policy return", round(row["random_return"]["mean"], 2), flush=True)
     return row
+
+
+def random_return(name: str, impl: str, episodes: int, episode_length: int) -> dict:
+    """The return of uniformly random actions in [-1, 1] over `episodes` whole episodes (the
+    "random policy" the time-to-return table compares Brax's return with)."""
+    from jaxsac import envs
+
+    env = envs.make(name, impl=impl, episode_length=episode_length)
+
+    @jax.jit
+    def rollout(key):
+        key_reset, key_act = jax.random.split(key)
+        states = jax.vmap(env.reset)(jax.random.split(key_reset, episodes))
+
+        def body(carry, key):
+            states, returns, alive = carry
+            action = jax.random.uniform(key, (episodes, env.action_size), minval=-1.0, maxval=1.0)
+            states, step = env.advance_batch(states, action)
+            return (states, returns + alive * step.reward, alive * (1.0 - step.done)), None
+
+        ones = jnp.ones((episodes,), jnp.float32)
+        (_, returns, _), _ = jax.lax.scan(body, (states, 0.0 * ones, ones), jax.random.split(key_act, env.episode_length))
+        return returns
+
+    with playground.quiet():
+        returns = np.asarray(rollout(jax.random.key(0)), np.float64)
+    return {"mean": float(returns.mean()), "std": float(returns.std()), "episodes": episodes}
 
 
 # --- the run -------------------------------------------------------------------------------------
@@ -394,6 +474,97 @@ def summarize(paths: list[str]) -> dict:
     return out
 
 
+def _first_at(curve: list[dict], key: str, target: float) -> dict | None:
+    for point in curve:
+        value = point.get(key)
+        if value is not None and value == value and value >= target:
+            return point
+    return None
+
+
+def ttr_table(paths: list[str]) -> dict:
+    """Time to return per env and physics: R = the mean final return of the files' Brax rows (one
+    seed each); a row's time to R = its `startup_s` (the process start to the run's start) plus the
+    `train_wall_s` of its first evaluation at or above R (evaluations' seconds left out on both
+    sides). A jaxsac row's seeds share one wall-clock: it reaches R where the mean over its seeds
+    first does (each seed's own crossing beside it). Rows run beside others (`--concurrent`) and
+    Brax rows evaluated only at the start and end give R, not times. Speed-ups are Brax's mean
+    time to R (over its timed seeds that reached R) over each jaxsac row's."""
+    rows, cards, dates = [], set(), set()
+    for path in paths:
+        with open(path) as f:
+            payload = json.load(f)
+        if payload.get("benchmark") != "playground":
+            raise ConfigError(f"{path} is not a bench_playground result")
+        cards.add(payload["environment"]["card"])
+        dates.add(str(payload["environment"].get("date", ""))[:10])
+        concurrent = bool((payload.get("args") or {}).get("concurrent"))
+        rows += [dict(r, concurrent=concurrent, file=path) for r in payload["rows"]
+                 if not r.get("partial") and r["arm"] in ("jaxsac", "brax") and not r.get("members")]
+    if len(cards) > 1:
+        raise ConfigError(f"the files come from different cards: {', '.join(sorted(cards))}")
+    table = {"card": cards.pop() if cards else None, "dates": sorted(d for d in dates if d), "envs": {}}
+    for env, impl in sorted({(r["env"], r["impl"]) for r in rows}):
+        mine = [r for r in rows if r["env"] == env and r["impl"] == impl]
+        brax = [r for r in mine if r["arm"] == "brax"]
+        entry = {"brax_final_returns": [r["eval_return_mean"] for r in brax], "rows": []}
+        if not brax:
+            table["envs"][f"{env}/{impl}"] = entry
+            continue
+        target = float(np.mean(entry["brax_final_returns"]))
+        entry["R"] = target
+        for r in mine:
+            timed = not r["concurrent"] and len(r["eval_curve"]) > 2
+            key = "eval_return" if r["arm"] == "brax" else "eval_return_mean"
+            hit = _first_at(r["eval_curve"], key, target) if timed else None
+            startup = r.get("startup_s") or 0.0
+            out = {"label": r.get("label", r["arm"]), "arm": r["arm"], "seeds": r.get("seeds", 1),
+                   "seed": r.get("seed"), "timed": timed, "final_return": r["eval_return_mean"],
+                   "env_steps": r["env_steps"], "startup_s": r.get("startup_s"), "setup_s": r.get("setup_s"),
+                   "compile_s": r.get("compile_s"), "train_wall_s": r["train_wall_s"],
+                   "ttr_s": None if hit is None else startup + hit["train_wall_s"],
+                   "ttr_env_steps": None if hit is None else hit["env_steps"],
+                   # Never reaching R in a timed run: its whole run (from the process start) is a lower bound.
+                   "ttr_lower_bound_s": startup + r["train_wall_s"] if timed and hit is None else None}
+            if r["arm"] == "jaxsac" and timed:
+                out["seed_ttr_s"] = []
+                for k in range(len(r["eval_curve"][0]["eval_returns"])):
+                    seed_hit = next((p for p in r["eval_curve"] if p["eval_returns"][k] >= target), None)
+                    out["seed_ttr_s"].append(None if seed_hit is None else startup + seed_hit["train_wall_s"])
+            entry["rows"].append(out)
+        reached = [o["ttr_s"] for o in entry["rows"] if o["arm"] == "brax" and o["ttr_s"] is not None]
+        timed_brax = [o for o in entry["rows"] if o["arm"] == "brax" and o["timed"]]
+        entry["brax_ttr_s"] = float(np.mean(reached)) if reached else None
+        entry["brax_timed_seeds"], entry["brax_timed_reached"] = len(timed_brax), len(reached)
+        for o in entry["rows"]:
+            if o["arm"] == "jaxsac" and entry["brax_ttr_s"] and o["ttr_s"]:
+                o["speedup_vs_brax"] = entry["brax_ttr_s"] / o["ttr_s"]
+        table["envs"][f"{env}/{impl}"] = entry
+    return table
+
+
+def ttr_markdown(table: dict) -> str:
+    lines = [f"Card: {table['card']}; {', '.join(table['dates'])}", "",
+             "| env, physics | R (Brax, seeds) | side | seeds | time to R (s) | env steps to R | speed-up | "
+             "final return | env steps | setup s | compile s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def f(x, digits=1):
+        return "-" if x is None else f"{x:,.{digits}f}"
+
+    for name, entry in table["envs"].items():
+        if "R" not in entry:
+            continue
+        r = f"{entry['R']:.1f} ({len(entry['brax_final_returns'])})"
+        for o in sorted(entry["rows"], key=lambda o: (o["arm"] != "brax", o["label"])):
+            if not o["timed"]:
+                continue
+            ttr = f(o["ttr_s"]) if o["ttr_s"] is not None else f"> {f(o['ttr_lower_bound_s'])}"
+            lines.append(f"| {name} | {r} | {o['label']} | {o['seeds']} | {ttr} | {f(o['ttr_env_steps'], 0)} | "
+                         f"{f(o.get('speedup_vs_brax'), 2)} | {f(o['final_return'])} | {f(o['env_steps'], 0)} | "
+                         f"{f(o['setup_s'])} | {f(o['compile_s'])} |")
+    return "\n".join(lines)
+
+
 def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], add_help=add_help)
     p.add_argument("--arm", nargs="+", default=["jaxsac", "brax"], choices=["floor", "jaxsac", "brax"])
@@ -423,6 +594,17 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--episode-length", type=int, default=None, help="Playground: the env's (1000)")
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths (Playground: 256 256)")
     p.add_argument("--allow-warp-on-cpu", action="store_true", help="let --physics warp run without a CUDA GPU")
+    p.add_argument("--preset", default=PRESET, help="jaxsac: the preset its run starts from (playground-dmc, fast)")
+    p.add_argument("--set", nargs="+", default=[], metavar="NAME=VALUE", help="jaxsac: config fields over the preset")
+    p.add_argument("--set-file", default=None, help="jaxsac: a JSON object of config fields over the preset (before --set)")
+    p.add_argument("--members", default=None, help="jaxsac: a sweep's members, a JSON list or file (as jaxsac sweep)")
+    p.add_argument("--label", default=None, help="jaxsac: the row's name in tables (default: the preset)")
+    p.add_argument("--naconmax", type=int, default=None, help="jaxsac: MuJoCo Warp's contact pool (the env config's)")
+    p.add_argument("--random-return", action="store_true", help="floor: also the return of random actions")
+    p.add_argument("--concurrent", action="store_true",
+                   help="this process runs beside others on the GPU: its times are not comparable (R only)")
+    p.add_argument("--table", nargs="+", default=None, metavar="FILE",
+                   help="print the time-to-return table of these result files (R from their Brax rows) and exit")
     p.add_argument("--summarize", nargs="+", default=None, metavar="FILE",
                    help="print the playground_ headline numbers of these result files and exit")
     p.add_argument("--out", default=None)
@@ -434,6 +616,11 @@ def main(argv=None) -> int:
     try:
         if args.summarize:
             print(json.dumps(summarize(args.summarize), indent=2))
+            return 0
+        if args.table:
+            table = ttr_table(args.table)
+            print(ttr_markdown(table))
+            write_json(args.out, {"benchmark": "playground_ttr", "files": args.table, **table})
             return 0
         check_physics(args)
         info = environment()

@@ -129,18 +129,21 @@ def divergence(curve: list[dict], learning_starts: int) -> dict:
     return {"peak_q_loss": peak.tolist(), "diverged_seeds": int(np.sum(peak > DIVERGED_Q_LOSS))}
 
 
-def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
+def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None, members=None, env=None) -> dict:
     """One jaxsac run, evaluated at the first chunk end past every multiple of `cfg.eval_every`
     env steps and after the last chunk. `on_chunk(row)` gets the row so far after every chunk
     (`partial`: the compile and chunk times, the curves), so a run stopped part-way still
-    leaves those. `cfg`: the run's TrainConfig (default: this benchmark's, from `args`)."""
+    leaves those. `cfg`: the run's TrainConfig (default: this benchmark's, from `args`);
+    `members`: a sweep's members (each trained with `seeds` seeds; every agent's numbers are in
+    the lists, member-major); `env`: an env built by the caller (default: the config's)."""
     from jaxsac.run import driver
     from jaxsac.run.population import population_inputs
 
     cfg = jaxsac_config(args, seeds) if cfg is None else cfg
     profile = getattr(args, "profile", None)
     t0 = time.perf_counter()
-    program, _, hparams, seed_list = driver.build(cfg)
+    program, members, hparams, seed_list = driver.build(cfg, members, env=env)
+    agents = len(seed_list)  # members x seeds
     tc = time.perf_counter()
     # The chunk, evaluation and init as a run compiles them (side by side in threads on a GPU);
     # `--init-after`: init as one program after the others, as runs did before 2026-12-20.
@@ -168,7 +171,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
             state, metrics = run_chunk(state)
             jax.block_until_ready(metrics)
         chunk_times.append(time.perf_counter() - t)
-        metrics = {k: np.asarray(v)[:seeds, 0] for k, v in jax.device_get(metrics).items()}  # replica 0 of each agent
+        metrics = {k: np.asarray(v)[:agents, 0] for k, v in jax.device_get(metrics).items()}  # replica 0 of each agent
         # A few scalars per chunk, so a run that does not learn shows where it went wrong.
         curve.append({k: np.asarray(metrics[k]).tolist() for k in
                       ("env_steps", "episode_return", "q_loss", "q_mean", "alpha", "entropy", "invalid_steps")
@@ -182,7 +185,7 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
             ev = jax.device_get(evaluate(state))
             now = time.perf_counter()
             evaluated_s += now - t
-            returns = np.asarray(ev["eval_return_mean"], np.float64)[:seeds].tolist()
+            returns = np.asarray(ev["eval_return_mean"], np.float64)[:agents].tolist()
             eval_curve.append({"env_steps": done, "eval_returns": returns, "eval_return_mean": float(np.mean(returns)),
                                "wall_s": now - t0, "eval_s": now - t, "train_wall_s": now - t0 - evaluated_s})
             print("eval", {k: np.round(v, 1).tolist() for k, v in eval_curve[-1].items()}, flush=True)
@@ -191,13 +194,13 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
                       "chunks": trainer.num_chunks, "compile_s": compile_s, "program_compile_s": program_compile_s,
                       "chunk_times_s": chunk_times, "curve": curve, "eval_every": cfg.eval_every,
                       "eval_curve": eval_curve, "profiled_chunk": profiled, **divergence(curve, cfg.learning_starts),
-                      **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds)})
+                      **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, agents)})
     total_s = time.perf_counter() - t0
     returns = eval_curve[-1]["eval_returns"]
-    buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // seeds
+    buffer_bytes = int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))) // agents
     ideal = buffer_ideal_bytes(state)
     return {
-        "impl": "jaxsac", "seeds": seeds, "init_after": init_after,
+        "impl": "jaxsac", "seeds": seeds, "members": members, "agents": agents, "init_after": init_after,
         "temperature": {"target_entropy": cfg.target_entropy_for(trainer.env.action_size), "alpha_lr": cfg.alpha_lr,
                         "log_std_min": cfg.log_std_min, "log_std_param": cfg.log_std_param},
         "env_steps": trainer.total_steps, "total_s": total_s,
@@ -205,8 +208,8 @@ def run_jaxsac(args, seeds: int, on_chunk=None, cfg=None) -> dict:
         "setup_s": tc - t0, "compile_s": compile_s, "program_compile_s": program_compile_s, "train_s": sum(chunk_times),
         "eval_s": evaluated_s, "evals": len(eval_curve),
         "without_compile_s": total_s - compile_s, "train_wall_s": total_s - evaluated_s,
-        "env_steps_per_s": trainer.total_steps * seeds / sum(chunk_times),
-        **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, seeds),
+        "env_steps_per_s": trainer.total_steps * agents / sum(chunk_times),
+        **training_rate(chunk_times, trainer.steps_per_chunk, cfg.learning_starts, agents),
         "eval_return_mean": float(np.mean(returns)), "eval_returns": returns,
         "eval_every": cfg.eval_every, "eval_curve": eval_curve,
         "chunk_times_s": chunk_times, "curve": curve, "buffer_bytes_per_agent": buffer_bytes, "buffer_ideal_bytes": ideal,

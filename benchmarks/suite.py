@@ -120,6 +120,65 @@ class Run(NamedTuple):
     script: str  # bench_train or bench_update
     argv: list[str]
     xla_flags: str = ""
+    # Runs of one stage that share a group run side by side, each on a share of the GPU's memory
+    # (for results whose times do not count, such as Brax's seeds that only give R).
+    group: str = ""
+
+
+# The time-to-return table on Playground's DM Control Suite (MuJoCo Warp): its envs, the fast
+# recipe's candidate shapes (one program each, its learning rates a population inside it, tuned on
+# CheetahRun), and the four stages of one GPU session.
+TTR_ENVS = ("CheetahRun", "WalkerRun", "FingerSpin", "HopperHop", "ReacherHard")
+FAST_SHAPES = {
+    "e1024_b2048_u8": ["num_envs=1024", "batch_size=2048", "updates_per_iteration=8"],
+    "e1024_b2048_u16": ["num_envs=1024", "batch_size=2048", "updates_per_iteration=16"],
+    "e1024_b4096_u8": ["num_envs=1024", "batch_size=4096", "updates_per_iteration=8"],
+}
+FAST_MEMBERS = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.002, "q_lr": 0.002}]'
+FAST_CHUNK = ["--chunk-steps", "65536"]
+CHOICE = "benchmarks/results/pg_fast_choice_{tag}.json"
+
+
+def ttr_stages() -> dict[str, list[Run]]:
+    """pg_warp_prep (floors, random returns, Warp's kernels compiled for every env), pg_warp_tune,
+    pg_warp_rseeds (Brax's seeds 1 and 2 of every env, side by side: R only), pg_warp_pick (the
+    fast recipe's values from the tuning and R), pg_warp_ttr_<env> (Brax's seed 0 timed, the fast
+    recipe's and playground-dmc's 3 seeds), pg_warp_pop (16 and 64 agents of playground-dmc)."""
+    warp = ["--physics", "warp"]
+    floor = ["--arm", "floor", *warp, "--floor-steps", "200", "--floor-variants", "raw", "jaxsac_env", "--random-return"]
+    out = {"pg_warp_prep": [Run(f"pg_prep_{env.lower()}", "bench_playground",
+                                [*floor, "--env", env, "--num-envs", *(["128", "1024", "4096"] if env == "CheetahRun" else ["1024"])])
+                            for env in TTR_ENVS]}
+    out["pg_warp_tune"] = [Run(f"pg_tune_{name}", "bench_playground",
+                               ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
+                                "--members", FAST_MEMBERS, "--num-seeds", "2", "--total-steps", "4194304",
+                                "--eval-every", "262144", "--eval-episodes", "64", *FAST_CHUNK])
+                           for name, sets in FAST_SHAPES.items()]
+    out["pg_warp_rseeds"] = [Run(f"pg_rseeds_{env.lower()}_{seed}", "bench_playground",
+                                 ["--arm", "brax", *warp, "--env", env, "--brax-seeds", str(seed), "--total-steps",
+                                  "1000000", "--eval-every", "1000000", "--eval-episodes", "128", "--concurrent"],
+                                 group="r") for env in TTR_ENVS for seed in ((1, 2) if env != "ReacherHard" else (0, 1, 2))]
+    out["pg_warp_pick"] = [Run("pg_fast_choice_ranking", "pg_pick",
+                               ["fast", *[f"benchmarks/results/pg_tune_{n}_{{tag}}.json" for n in FAST_SHAPES],
+                                "--brax", "benchmarks/results/pg_rseeds_cheetahrun_1_{tag}.json",
+                                "benchmarks/results/pg_rseeds_cheetahrun_2_{tag}.json"])]
+    for env in TTR_ENVS:
+        full = ["--physics", "warp", "--env", env, "--eval-episodes", "128"]
+        out[f"pg_warp_ttr_{env.lower()}"] = [
+            Run(f"pg_ttr_{env.lower()}_brax0", "bench_playground",
+                ["--arm", "brax", *full, "--brax-seeds", "0", "--total-steps", "1000000", "--eval-every", "100000"]),
+            Run(f"pg_ttr_{env.lower()}_fast", "bench_playground",
+                ["--arm", "jaxsac", *full, "--preset", "fast", "--set-file", CHOICE, "--num-seeds", "3",
+                 "--total-steps", "5242880", "--eval-every", "262144", *FAST_CHUNK]),
+            Run(f"pg_ttr_{env.lower()}_dmc", "bench_playground",
+                ["--arm", "jaxsac", *full, "--num-seeds", "3", "--total-steps", "1000000", "--eval-every", "100000"])]
+    # 64 agents x 128 envs hold 8,192 CheetahRun envs in one contact pool: 4x the env config's
+    # 100,000 (sized for Playground's 2,048 envs).
+    out["pg_warp_pop"] = [Run(f"pg_pop_{n}", "bench_playground",
+                              ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--num-seeds", str(n), "--total-steps",
+                               "1000000", "--eval-every", "1000000", "--eval-episodes", "16",
+                               *(["--naconmax", "400000"] if n > 16 else [])]) for n in (16, 64)]
+    return out
 
 
 def playground_stages(physics: str) -> dict[str, list[Run]]:
@@ -233,6 +292,7 @@ def stages() -> dict[str, list[Run]]:
         "fast_a": [Run(f"ttr_halfcheetah_fast_{name}", "bench_train",
                        ["--impl", "jaxsac", "--num-seeds", "3", *argv, *TTR]) for name, argv in FAST_CANDIDATES],
         **{name: runs for physics in ("jax", "warp") for name, runs in playground_stages(physics).items()},
+        **ttr_stages(),
         "pg_reset": [Run(f"reset_cheetahrun_{physics}", "bench_reset",
                          ["--env", "CheetahRun", "--impl", physics, "--agents", "2", "--num-envs", "128",
                           "--iterations", "20"]) for physics in ("jax", "warp")],
@@ -241,12 +301,49 @@ def stages() -> dict[str, list[Run]]:
 
 def command(run: Run, tag: str) -> list[str]:
     out = os.path.join("benchmarks", "results", f"{run.name}_{tag}.json")
-    return [sys.executable, os.path.join("benchmarks", f"{run.script}.py"), *run.argv, "--out", out]
+    argv = [a.replace("{tag}", tag) for a in run.argv]
+    if run.script == "pg_pick":  # its ranking file beside the choice the later stages read
+        out = CHOICE.format(tag=tag)
+    return [sys.executable, os.path.join("benchmarks", f"{run.script}.py"), *argv, "--out", out]
 
 
 def describe(run: Run, tag: str) -> str:
     flags = f"XLA_FLAGS={shlex.quote(run.xla_flags)} " if run.xla_flags else ""
     return flags + " ".join(shlex.quote(a) for a in ["python", *command(run, tag)[1:]])
+
+
+def batches(runs: list[Run]) -> list[list[Run]]:
+    """The runs in order, consecutive runs of one group together."""
+    out: list[list[Run]] = []
+    for run in runs:
+        if out and run.group and out[-1][0].group == run.group:
+            out[-1].append(run)
+        else:
+            out.append([run])
+    return out
+
+
+def run_batch(batch: list[Run], tag: str, timeout) -> list[str]:
+    """Runs `batch` side by side (one run: alone), each stopped after `timeout` seconds; the failed ones."""
+    procs = []
+    for run in batch:
+        env = dict(os.environ)
+        if run.xla_flags:
+            env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + run.xla_flags).strip()
+        if len(batch) > 1:  # each process takes the GPU memory it needs, not JAX's default 75%
+            env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+        procs.append((run, subprocess.Popen(command(run, tag), cwd=ROOT, env=env)))
+    failed = []
+    for run, proc in procs:
+        try:
+            rc = proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            rc = "timeout"
+        if rc != 0:
+            failed.append(f"{run.name} ({rc})")
+    return failed
 
 
 def main(argv=None) -> int:
@@ -283,19 +380,12 @@ def main(argv=None) -> int:
         return 2
     failed = []
     for stage in chosen:
-        for run in table[stage]:
-            print(f"== {stage}: {describe(run, args.tag)}", flush=True)
-            if args.dry_run:
-                continue
-            env = dict(os.environ)
-            if run.xla_flags:
-                env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + run.xla_flags).strip()
-            try:
-                rc = subprocess.run(command(run, args.tag), cwd=ROOT, env=env, timeout=args.timeout).returncode
-            except subprocess.TimeoutExpired:
-                rc = "timeout"
-            if rc != 0:
-                failed.append(f"{run.name} ({rc})")
+        for batch in batches(table[stage]):
+            for run in batch:
+                print(f"== {stage}: {describe(run, args.tag)}" + (f" (side by side: {run.group})" if run.group else ""),
+                      flush=True)
+            if not args.dry_run:
+                failed += run_batch(batch, args.tag, args.timeout)
     if failed:
         print("failed: " + ", ".join(failed), file=sys.stderr)
         return 1

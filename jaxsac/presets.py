@@ -53,6 +53,19 @@ def _playground_dmc(env: str) -> dict:
     return dict(_PLAYGROUND_DMC, env=env, total_steps=total, eval_every=total // PLAYGROUND_EVALS)
 
 
+# The GPU-native recipe for the same envs: the GPU runs 8x the envs and 4x the batch of
+# `playground-dmc` in about the time of its 128 envs and batch 512 (both are latency-bound on one
+# H100/H200), so an iteration collects 1,024 transitions and updates on 2,048 per step.
+# benchmarks/README.md has the measurements behind each value (`benchmarks/suite.py pg_warp_tune`).
+_FAST = dict(num_envs=1024, batch_size=2048, updates_per_iteration=8, log_every=65_536, learning_starts=16_384,
+             eval_every=262_144, checkpoint_every=1_048_576)
+FAST_TOTAL_STEPS = 5_242_880  # 80 chunks of 64 iterations of 1,024 envs
+
+
+def _fast(env: str) -> dict:
+    return dict(_playground_dmc(env), **_FAST, total_steps=FAST_TOTAL_STEPS)
+
+
 def _fixed(values: dict) -> Callable[[str], dict]:
     return lambda env: dict(values)
 
@@ -79,6 +92,7 @@ PRESETS: dict[str, Callable[[str], dict]] = {
         log_std_min=BRAX_LOG_STD_MIN, gamma=0.99, normalize_obs=True, buffer_size=1_048_576, learning_starts=8_192,
         total_steps=1_000_000, log_every=16_384, eval_every=65_536, eval_episodes=16, checkpoint_every=131_072)),
     "playground-dmc": _playground_dmc,
+    "fast": _fast,
 }
 
 

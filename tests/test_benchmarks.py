@@ -6,6 +6,7 @@ import json
 import re
 
 import jax
+import numpy as np
 import pytest
 
 from benchmarks import bench_playground, bench_train, bench_update, plot_results, profile_summary, ttr
@@ -622,3 +623,69 @@ def test_bench_reset_times_the_shared_and_the_per_agent_reset_decision(tmp_path,
     from jaxsac.run import population
     assert population.make_loop.__module__ == "jaxsac.loop"  # the library's own loop is back
     assert bench_reset.main(["--agents", "1"]) == 2 and capsys.readouterr().err.startswith("error: --agents")
+
+
+def _pg_file(path, rows, concurrent=False, card="GPU"):
+    path.write_text(json.dumps({"benchmark": "playground", "environment": {"card": card, "date": "2026-12-22T10:00:00"},
+                                "args": {"concurrent": concurrent, "set": ["num_envs=1024", "batch_size=2048"]},
+                                "rows": rows}))
+    return str(path)
+
+
+def _brax_row(env, final, curve=None, seed=0):
+    curve = curve or [(0, 0.0, 5.0), (1_000_000, final, 50.0)]
+    return {"arm": "brax", "label": "brax", "env": env, "impl": "warp", "seed": seed, "seeds": 1, "env_steps": curve[-1][0],
+            "eval_return_mean": final, "startup_s": 4.0, "setup_s": 1.0, "compile_s": 9.0, "train_wall_s": curve[-1][2],
+            "eval_curve": [{"env_steps": s, "eval_return": r, "train_wall_s": w} for s, r, w in curve]}
+
+
+def _jaxsac_row(env, label, curve, seeds=2, members=None):
+    return {"arm": "jaxsac", "label": label, "env": env, "impl": "warp", "seeds": seeds, "members": members,
+            "agents": seeds * len(members or [{}]), "env_steps": curve[-1][0], "startup_s": 3.0, "setup_s": 2.0,
+            "compile_s": 10.0, "train_wall_s": curve[-1][2], "eval_return_mean": float(np.mean(curve[-1][1])),
+            "eval_curve": [{"env_steps": s, "eval_returns": r, "eval_return_mean": float(np.mean(r)), "train_wall_s": w}
+                           for s, r, w in curve]}
+
+
+def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_start(tmp_path):
+    timed = _brax_row("CheetahRun", 600.0, [(0, 1.0, 9.0), (500_000, 590.0, 30.0), (1_000_000, 600.0, 45.0)])
+    r_only = [_brax_row("CheetahRun", f, seed=s) for s, f in ((1, 660.0), (2, 690.0))]
+    fast = _jaxsac_row("CheetahRun", "fast", [(262_144, [100.0, 300.0], 15.0), (524_288, [640.0, 660.0], 17.5),
+                                              (786_432, [700.0, 720.0], 20.0)])
+    files = [_pg_file(tmp_path / "a.json", [timed, fast]), _pg_file(tmp_path / "b.json", r_only, concurrent=True)]
+    table = bench_playground.ttr_table(files)
+    entry = table["envs"]["CheetahRun/warp"]
+    assert entry["R"] == pytest.approx(650.0) and entry["brax_timed_seeds"] == 1
+    rows = {o["label"]: o for o in entry["rows"] if o["timed"]}
+    # Brax's timed seed never reached 650: its whole run from the process start bounds its time from below.
+    assert rows["brax"]["ttr_s"] is None and rows["brax"]["ttr_lower_bound_s"] == pytest.approx(49.0)
+    assert entry["brax_ttr_s"] is None and "speedup_vs_brax" not in rows["fast"]
+    # The mean over the seeds first reaches R (650 >= 650) at 524k steps; seed 1 alone there too, seed 0 at 786k.
+    assert rows["fast"]["ttr_s"] == pytest.approx(3.0 + 17.5) and rows["fast"]["ttr_env_steps"] == 524_288
+    assert rows["fast"]["seed_ttr_s"] == [pytest.approx(23.0), pytest.approx(20.5)]
+    assert [o["timed"] for o in entry["rows"] if o["arm"] == "brax"].count(False) == 2  # side by side: R only
+    assert "CheetahRun/warp" in bench_playground.ttr_markdown(table) and "> 49.0" in bench_playground.ttr_markdown(table)
+    timed["eval_curve"][-1]["eval_return"] = 700.0
+    table = bench_playground.ttr_table([_pg_file(tmp_path / "c.json", [timed, fast]), files[1]])
+    entry = table["envs"]["CheetahRun/warp"]
+    assert entry["R"] == pytest.approx((600.0 + 660.0 + 690.0) / 3)  # R: the final returns as the rows give them
+    fast_row = next(o for o in entry["rows"] if o["label"] == "fast")
+    assert fast_row["speedup_vs_brax"] == pytest.approx((4.0 + 45.0) / (3.0 + 17.5))
+    with pytest.raises(ConfigError, match="different cards"):
+        bench_playground.ttr_table([files[0], _pg_file(tmp_path / "d.json", r_only, card="other")])
+
+
+def test_pick_fast_takes_the_member_first_at_r_and_fourth_env_passes_over_a_random_level(tmp_path):
+    from benchmarks import pg_pick
+
+    members = [{"q_lr": 0.001}, {"q_lr": 0.002}]
+    # Agents member-major: member 0's two seeds, then member 1's.
+    tune = _jaxsac_row("CheetahRun", "fast", [(262_144, [100, 120, 640, 700], 12.0), (524_288, [640, 700, 650, 700], 14.0)],
+                       members=members)
+    brax = [_brax_row("CheetahRun", 650.0), _brax_row("HopperHop", 3.0), _brax_row("ReacherHard", 400.0)]
+    choice = pg_pick.pick_fast([_pg_file(tmp_path / "t.json", [tune])], [_pg_file(tmp_path / "b.json", brax)])
+    assert choice["R"] == 650.0 and choice["fields"] == {"num_envs": 1024, "batch_size": 2048, "q_lr": 0.002}
+    assert [(e["member"], e["ttr_train_wall_s"]) for e in choice["ranking"]] == [(members[1], 12.0), (members[0], 14.0)]
+    floors = [{"arm": "floor", "env": e, "random_return": {"mean": m}} for e, m in (("HopperHop", 0.5), ("ReacherHard", 20.0))]
+    env, passed = pg_pick.fourth_env([_pg_file(tmp_path / "f.json", floors)], [_pg_file(tmp_path / "b2.json", brax)])
+    assert env == "ReacherHard" and passed and passed[0].startswith("HopperHop")

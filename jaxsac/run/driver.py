@@ -85,15 +85,17 @@ def member_config(cfg, member: dict, seed_index: int = 0):
     return cfg.replace(**fields, seed=cfg.seed + seed_index, num_seeds=1)
 
 
-def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: int = 1, devices: Optional[int] = None):
-    """(program, per-agent hparams, seeds) of a population of members x cfg.num_seeds agents."""
+def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: int = 1, devices: Optional[int] = None,
+          env=None):
+    """(program, members, per-agent hparams, seeds) of a population of members x cfg.num_seeds
+    agents; `env`: an env already built for `cfg` (default: built from it)."""
     # The members are checked first (one-line ConfigErrors), before anything is built for them.
     members = sweep.expand(cfg, agents.make(cfg, 1, 1).sweepable, members=None if members is None else list(members))
     mesh = mesh if mesh is not None else make_mesh(devices, replicas)
     n = len(members) * cfg.num_seeds
     size = -(-n // mesh.shape[AGENTS]) * mesh.shape[AGENTS]  # padded with copies of agent 0
     try:
-        program = make_program(cfg, size, mesh, replicas)
+        program = make_program(cfg, size, mesh, replicas, env=env)
     except ValueError as error:  # an unknown env or backend, bad sizes
         raise ConfigError(" ".join(str(error).split())) from None
     agent = program.loop.agent
