@@ -98,14 +98,18 @@ def fourth_env(floor_paths: list[str], brax_paths: list[str]) -> tuple[str, list
     raise PickError("no env of " + ", ".join(FOURTH) + " is more than 10% above a random policy: " + "; ".join(passed))
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("what", choices=["fast", "fourth-env"])
     p.add_argument("files", nargs="*", help="fast: the tuning files")
     p.add_argument("--brax", nargs="+", default=[], help="files with Brax rows (R)")
     p.add_argument("--floors", nargs="+", default=[], help="fourth-env: floor files with random_return")
     p.add_argument("--out", default=None)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     try:
         if args.what == "fast":
             choice = pick_fast(args.files, args.brax)

@@ -158,7 +158,7 @@ def ttr_stages() -> dict[str, list[Run]]:
                                  ["--arm", "brax", *warp, "--env", env, "--brax-seeds", str(seed), "--total-steps",
                                   "1000000", "--eval-every", "1000000", "--eval-episodes", "128", "--concurrent"],
                                  group="r") for env in TTR_ENVS for seed in ((1, 2) if env != "ReacherHard" else (0, 1, 2))]
-    out["pg_warp_pick"] = [Run("pg_fast_choice_ranking", "pg_pick",
+    out["pg_warp_pick"] = [Run("pg_fast_choice", "pg_pick",
                                ["fast", *[f"benchmarks/results/pg_tune_{n}_{{tag}}.json" for n in FAST_SHAPES],
                                 "--brax", "benchmarks/results/pg_rseeds_cheetahrun_1_{tag}.json",
                                 "benchmarks/results/pg_rseeds_cheetahrun_2_{tag}.json"])]
@@ -178,6 +178,11 @@ def ttr_stages() -> dict[str, list[Run]]:
                               ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--num-seeds", str(n), "--total-steps",
                                "1000000", "--eval-every", "1000000", "--eval-episodes", "16",
                                *(["--naconmax", "400000"] if n > 16 else [])]) for n in (16, 64)]
+    # Setup's phases (bench_setup.py), twice each: the second run finds Warp's kernels cached.
+    for physics in ("jax", "warp"):
+        out[f"pg_setup_{physics}"] = [Run(f"pg_setup_cheetahrun_{physics}_{i}", "bench_setup",
+                                          ["--env", "CheetahRun", "--impl", physics, *(["--compile"] if i == 2 else [])])
+                                      for i in (1, 2)]
     return out
 
 
@@ -302,8 +307,6 @@ def stages() -> dict[str, list[Run]]:
 def command(run: Run, tag: str) -> list[str]:
     out = os.path.join("benchmarks", "results", f"{run.name}_{tag}.json")
     argv = [a.replace("{tag}", tag) for a in run.argv]
-    if run.script == "pg_pick":  # its ranking file beside the choice the later stages read
-        out = CHOICE.format(tag=tag)
     return [sys.executable, os.path.join("benchmarks", f"{run.script}.py"), *argv, "--out", out]
 
 

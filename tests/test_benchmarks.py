@@ -239,9 +239,10 @@ def test_bench_update_refuses_bad_sizes(argv, capsys):
 def test_suite_stages_are_valid_benchmark_commands(capsys):
     from benchmarks import suite
 
-    from benchmarks import bench_reset, hlo_loops
+    from benchmarks import bench_reset, bench_setup, hlo_loops, pg_pick
     parsers = {"bench_train": bench_train.parser(), "bench_update": bench_update.parser(),
                "bench_playground": bench_playground.parser(), "bench_reset": bench_reset.parser(),
+               "pg_pick": pg_pick.parser(), "bench_setup": bench_setup.parser(),
                "hlo_loops": hlo_loops.parser()}
     runs = [run for runs in suite.stages().values() for run in runs]
     for run in runs:
