@@ -500,7 +500,7 @@ def ttr_table(paths: list[str]) -> dict:
         dates.add(str(payload["environment"].get("date", ""))[:10])
         concurrent = bool((payload.get("args") or {}).get("concurrent"))
         rows += [dict(r, concurrent=concurrent, file=path) for r in payload["rows"]
-                 if not r.get("partial") and r["arm"] in ("jaxsac", "brax") and not r.get("members")]
+                 if not r.get("partial") and r["arm"] in ("jaxsac", "brax") and len(r.get("members") or [{}]) == 1]
     if len(cards) > 1:
         raise ConfigError(f"the files come from different cards: {', '.join(sorted(cards))}")
     table = {"card": cards.pop() if cards else None, "dates": sorted(d for d in dates if d), "envs": {}}

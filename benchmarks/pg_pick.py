@@ -53,7 +53,7 @@ def brax_final(rows: list[dict], env: str) -> list[float]:
 
 
 def pick_fast(tune_paths: list[str], brax_paths: list[str]) -> dict:
-    tune = [r for r in _rows(tune_paths) if r["arm"] == "jaxsac" and r.get("members")]
+    tune = [r for r in _rows(tune_paths) if r["arm"] == "jaxsac" and len(r.get("members") or []) > 1]
     if not tune:
         raise PickError("no tuning rows (jaxsac rows with members) in the files")
     env = tune[0]["env"]

@@ -168,10 +168,22 @@ def ttr_stages() -> dict[str, list[Run]]:
             Run(f"pg_ttr_{env.lower()}_brax0", "bench_playground",
                 ["--arm", "brax", *full, "--brax-seeds", "0", "--total-steps", "1000000", "--eval-every", "100000"]),
             Run(f"pg_ttr_{env.lower()}_fast", "bench_playground",
-                ["--arm", "jaxsac", *full, "--preset", "fast", "--set-file", CHOICE, "--num-seeds", "3",
-                 "--total-steps", "5242880", "--eval-every", "262144", *FAST_CHUNK]),
+                ["--arm", "jaxsac", *full, "--preset", "fast", "--num-seeds", "3",
+                 "--total-steps", "3145728", "--eval-every", "262144", *FAST_CHUNK]),
             Run(f"pg_ttr_{env.lower()}_dmc", "bench_playground",
                 ["--arm", "jaxsac", *full, "--num-seeds", "3", "--total-steps", "1000000", "--eval-every", "100000"])]
+    # One env's whole row of the table in one stage: Brax's seeds 1 and 2 side by side (R only;
+    # they also compile Warp's kernels for the env before anything is timed), Brax's seed 0 timed,
+    # the fast preset's and playground-dmc's 3 seeds. `extra`: another env's Brax seed 0 beside them.
+    for env, extra in (("CheetahRun", "HopperHop"), ("WalkerRun", None), ("FingerSpin", None),
+                       ("HopperHop", None), ("ReacherHard", None)):
+        low = env.lower()
+        full = ["--physics", "warp", "--env", env, "--eval-episodes", "128"]
+        side = [Run(f"pg_rseeds_{e.lower()}_{seed}", "bench_playground",
+                    ["--arm", "brax", "--physics", "warp", "--env", e, "--brax-seeds", str(seed), "--total-steps",
+                     "1000000", "--eval-every", "1000000", "--eval-episodes", "128", "--concurrent"], group="r")
+                for e, seed in [(env, 1), (env, 2)] + ([(extra, 0)] if extra else [])]
+        out[f"pg_warp_env_{low}"] = [*side, *out[f"pg_warp_ttr_{low}"]]
     # 64 agents x 128 envs hold 8,192 CheetahRun envs in one contact pool: 4x the env config's
     # 100,000 (sized for Playground's 2,048 envs).
     out["pg_warp_pop"] = [Run(f"pg_pop_{n}", "bench_playground",

@@ -57,9 +57,9 @@ def _playground_dmc(env: str) -> dict:
 # `playground-dmc` in about the time of its 128 envs and batch 512 (both are latency-bound on one
 # H100/H200), so an iteration collects 1,024 transitions and updates on 2,048 per step.
 # benchmarks/README.md has the measurements behind each value (`benchmarks/suite.py pg_warp_tune`).
-_FAST = dict(num_envs=1024, batch_size=2048, updates_per_iteration=8, log_every=65_536, learning_starts=16_384,
+_FAST = dict(num_envs=1024, batch_size=2048, updates_per_iteration=16, log_every=65_536, learning_starts=16_384,
              eval_every=262_144, checkpoint_every=1_048_576)
-FAST_TOTAL_STEPS = 5_242_880  # 80 chunks of 64 iterations of 1,024 envs
+FAST_TOTAL_STEPS = 3_145_728  # 48 chunks of 64 iterations of 1,024 envs
 
 
 def _fast(env: str) -> dict:
