@@ -365,6 +365,20 @@ def test_the_playground_dmc_preset_is_playgrounds_tuned_sac(registry):
     assert presets.resolve("brax-halfcheetah", "CheetahRun")["backend"] is None
 
 
+def test_the_fast_preset_is_playground_dmc_at_the_gpus_shape():
+    for env in ("CheetahRun", "FingerSpin"):
+        fast, dmc = presets.resolve("fast", env), presets.resolve("playground-dmc", env)
+        changed = {k for k in fast if fast[k] != dmc.get(k)}
+        # Only the shape, the chunking and the budget differ: the update's hyperparameters are Playground's.
+        assert changed == {"num_envs", "batch_size", "updates_per_iteration", "log_every", "learning_starts",
+                           "eval_every", "checkpoint_every", "total_steps"}
+        cfg = TrainConfig(**fast)
+        assert (cfg.num_envs, cfg.batch_size, cfg.updates_per_iteration) == (1024, 2048, 16)
+        # Whole chunks of 64 iterations, evaluations on chunk ends, a warm-up of 16 iterations.
+        assert cfg.log_every % cfg.num_envs == 0 and cfg.eval_every % cfg.log_every == 0
+        assert cfg.total_steps % cfg.log_every == 0 and cfg.learning_starts == 16 * cfg.num_envs
+
+
 # ------------------------------------------------------------------------------- the command line
 
 
