@@ -75,6 +75,11 @@ cut part-way, as a row marked `partial`). The stages:
   1.5 min per Brax run, and 2-4 ms per step of 128 envs; run with --timeout 540.)
 - pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
+- pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_env_<env>, pg_warp_pop, pg_setup_<physics>:
+  the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
+  `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
+  5.5 min, WalkerRun's about 7 (its physics is 3x slower); the first Warp run of an env compiles
+  Warp's kernels for it (over 60 s cold), so give pg_warp_prep --timeout 150 or more.
 """
 
 from __future__ import annotations
@@ -125,9 +130,9 @@ class Run(NamedTuple):
     group: str = ""
 
 
-# The time-to-return table on Playground's DM Control Suite (MuJoCo Warp): its envs, the fast
-# recipe's candidate shapes (one program each, its learning rates a population inside it, tuned on
-# CheetahRun), and the four stages of one GPU session.
+# The time-to-return table on Playground's DM Control Suite (MuJoCo Warp): its envs (HopperHop or,
+# where Brax's return there is a random policy's, ReacherHard: `pg_pick.py fourth-env`) and the fast
+# recipe's candidate shapes (one program each, its learning rates a population inside it).
 TTR_ENVS = ("CheetahRun", "WalkerRun", "FingerSpin", "HopperHop", "ReacherHard")
 FAST_SHAPES = {
     "e1024_b2048_u8": ["num_envs=1024", "batch_size=2048", "updates_per_iteration=8"],
@@ -136,56 +141,49 @@ FAST_SHAPES = {
 }
 FAST_MEMBERS = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.002, "q_lr": 0.002}]'
 FAST_CHUNK = ["--chunk-steps", "65536"]
-CHOICE = "benchmarks/results/pg_fast_choice_{tag}.json"
 
 
 def ttr_stages() -> dict[str, list[Run]]:
-    """pg_warp_prep (floors, random returns, Warp's kernels compiled for every env), pg_warp_tune,
-    pg_warp_rseeds (Brax's seeds 1 and 2 of every env, side by side: R only), pg_warp_pick (the
-    fast recipe's values from the tuning and R), pg_warp_ttr_<env> (Brax's seed 0 timed, the fast
-    recipe's and playground-dmc's 3 seeds), pg_warp_pop (16 and 64 agents of playground-dmc)."""
+    """pg_warp_prep (floors and random-policy returns; Warp's kernels compiled for every env),
+    pg_warp_tune (the fast recipe's shapes on CheetahRun), pg_warp_pick (their ranking against
+    CheetahRun's R), pg_warp_env_<env> (one env's row of the table), pg_warp_pop (16 and 64 agents
+    of playground-dmc), pg_setup_<physics> (setup's phases)."""
     warp = ["--physics", "warp"]
     floor = ["--arm", "floor", *warp, "--floor-steps", "200", "--floor-variants", "raw", "jaxsac_env", "--random-return"]
     out = {"pg_warp_prep": [Run(f"pg_prep_{env.lower()}", "bench_playground",
                                 [*floor, "--env", env, "--num-envs", *(["128", "1024", "4096"] if env == "CheetahRun" else ["1024"])])
                             for env in TTR_ENVS]}
+    # 4 agents x 1,024 envs in one contact pool: twice CheetahRun's 100,000 (sized for 2,048 envs).
     out["pg_warp_tune"] = [Run(f"pg_tune_{name}", "bench_playground",
                                ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
                                 "--members", FAST_MEMBERS, "--num-seeds", "2", "--total-steps", "4194304",
-                                "--eval-every", "262144", "--eval-episodes", "64", *FAST_CHUNK])
+                                "--eval-every", "262144", "--eval-episodes", "64", "--naconmax", "200000", *FAST_CHUNK])
                            for name, sets in FAST_SHAPES.items()]
-    out["pg_warp_rseeds"] = [Run(f"pg_rseeds_{env.lower()}_{seed}", "bench_playground",
-                                 ["--arm", "brax", *warp, "--env", env, "--brax-seeds", str(seed), "--total-steps",
-                                  "1000000", "--eval-every", "1000000", "--eval-episodes", "128", "--concurrent"],
-                                 group="r") for env in TTR_ENVS for seed in ((1, 2) if env != "ReacherHard" else (0, 1, 2))]
     out["pg_warp_pick"] = [Run("pg_fast_choice", "pg_pick",
                                ["fast", *[f"benchmarks/results/pg_tune_{n}_{{tag}}.json" for n in FAST_SHAPES],
-                                "--brax", "benchmarks/results/pg_rseeds_cheetahrun_1_{tag}.json",
-                                "benchmarks/results/pg_rseeds_cheetahrun_2_{tag}.json"])]
+                                "--brax", *[f"benchmarks/results/pg_{kind}_{{tag}}.json" for kind in
+                                            ("ttr_cheetahrun_brax0", "rseeds_cheetahrun_1", "rseeds_cheetahrun_2")]])]
+    # One env's row of the table: Brax's seeds 1 and 2 side by side (R only; they also compile
+    # Warp's kernels for the env before anything is timed; more than three side by side starved
+    # each other past 160 s on an H100), Brax's seed 0 timed, the fast preset's and playground-dmc's
+    # 3 seeds. CheetahRun's also runs HopperHop's Brax seed 0 beside them, for pg_pick's fourth env.
     for env in TTR_ENVS:
-        full = ["--physics", "warp", "--env", env, "--eval-episodes", "128"]
-        out[f"pg_warp_ttr_{env.lower()}"] = [
-            Run(f"pg_ttr_{env.lower()}_brax0", "bench_playground",
-                ["--arm", "brax", *full, "--brax-seeds", "0", "--total-steps", "1000000", "--eval-every", "100000"]),
-            Run(f"pg_ttr_{env.lower()}_fast", "bench_playground",
-                ["--arm", "jaxsac", *full, "--preset", "fast", "--num-seeds", "3",
-                 "--total-steps", "3145728", "--eval-every", "262144", *FAST_CHUNK]),
-            Run(f"pg_ttr_{env.lower()}_dmc", "bench_playground",
-                ["--arm", "jaxsac", *full, "--num-seeds", "3", "--total-steps", "1000000", "--eval-every", "100000"])]
-    # One env's whole row of the table in one stage: Brax's seeds 1 and 2 side by side (R only;
-    # they also compile Warp's kernels for the env before anything is timed), Brax's seed 0 timed,
-    # the fast preset's and playground-dmc's 3 seeds. `extra`: another env's Brax seed 0 beside them.
-    for env, extra in (("CheetahRun", "HopperHop"), ("WalkerRun", None), ("FingerSpin", None),
-                       ("HopperHop", None), ("ReacherHard", None)):
         low = env.lower()
         full = ["--physics", "warp", "--env", env, "--eval-episodes", "128"]
-        side = [Run(f"pg_rseeds_{e.lower()}_{seed}", "bench_playground",
-                    ["--arm", "brax", "--physics", "warp", "--env", e, "--brax-seeds", str(seed), "--total-steps",
-                     "1000000", "--eval-every", "1000000", "--eval-episodes", "128", "--concurrent"], group="r")
-                for e, seed in [(env, 1), (env, 2)] + ([(extra, 0)] if extra else [])]
-        out[f"pg_warp_env_{low}"] = [*side, *out[f"pg_warp_ttr_{low}"]]
-    # 64 agents x 128 envs hold 8,192 CheetahRun envs in one contact pool: 4x the env config's
-    # 100,000 (sized for Playground's 2,048 envs).
+        beside = [(env, 1), (env, 2)] + ([("HopperHop", 0)] if env == "CheetahRun" else [])
+        out[f"pg_warp_env_{low}"] = [
+            *[Run(f"pg_rseeds_{e.lower()}_{seed}", "bench_playground",
+                  ["--arm", "brax", *warp, "--env", e, "--brax-seeds", str(seed), "--total-steps", "1000000",
+                   "--eval-every", "1000000", "--eval-episodes", "128", "--concurrent"], group="r")
+              for e, seed in beside],
+            Run(f"pg_ttr_{low}_brax0", "bench_playground",
+                ["--arm", "brax", *full, "--brax-seeds", "0", "--total-steps", "1000000", "--eval-every", "100000"]),
+            Run(f"pg_ttr_{low}_fast", "bench_playground",
+                ["--arm", "jaxsac", *full, "--preset", "fast", "--num-seeds", "3",
+                 "--total-steps", "3145728", "--eval-every", "262144", *FAST_CHUNK]),
+            Run(f"pg_ttr_{low}_dmc", "bench_playground",
+                ["--arm", "jaxsac", *full, "--num-seeds", "3", "--total-steps", "1000000", "--eval-every", "100000"])]
+    # 64 agents x 128 envs hold 8,192 CheetahRun envs in one contact pool: 4x the env config's.
     out["pg_warp_pop"] = [Run(f"pg_pop_{n}", "bench_playground",
                               ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--num-seeds", str(n), "--total-steps",
                                "1000000", "--eval-every", "1000000", "--eval-episodes", "16",
