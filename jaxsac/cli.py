@@ -53,7 +53,7 @@ class TrainArgs(TrainConfig):
     log_std_param: str = "clip"
     """How the policy's std head becomes a std: clip (log-std = clamp(x)) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC)."""
     preset: Optional[str] = None
-    """Hyperparameters by name: pendulum-v1 (the default for Pendulum), pendulum-v2, v1-paper, v2-paper, brax-halfcheetah, playground-dmc; flags override it."""
+    """Hyperparameters by name: pendulum-v1 (the default for Pendulum), pendulum-v2, v1-paper, v2-paper, brax-halfcheetah, playground-dmc, fast (playground-dmc at a GPU's shape: 1,024 envs); flags override it."""
     config: Optional[str] = None
     """Start from a run's saved config.json; flags override it."""
     out: Optional[str] = None
