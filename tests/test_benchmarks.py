@@ -633,14 +633,14 @@ def _pg_file(path, rows, concurrent=False, card="GPU"):
     return str(path)
 
 
-def _brax_row(env, final, curve=None, seed=0):
+def _pg_brax_row(env, final, curve=None, seed=0):
     curve = curve or [(0, 0.0, 5.0), (1_000_000, final, 50.0)]
     return {"arm": "brax", "label": "brax", "env": env, "impl": "warp", "seed": seed, "seeds": 1, "env_steps": curve[-1][0],
             "eval_return_mean": final, "startup_s": 4.0, "setup_s": 1.0, "compile_s": 9.0, "train_wall_s": curve[-1][2],
             "eval_curve": [{"env_steps": s, "eval_return": r, "train_wall_s": w} for s, r, w in curve]}
 
 
-def _jaxsac_row(env, label, curve, seeds=2, members=None):
+def _pg_jaxsac_row(env, label, curve, seeds=2, members=None):
     return {"arm": "jaxsac", "label": label, "env": env, "impl": "warp", "seeds": seeds, "members": members,
             "agents": seeds * len(members or [{}]), "env_steps": curve[-1][0], "startup_s": 3.0, "setup_s": 2.0,
             "compile_s": 10.0, "train_wall_s": curve[-1][2], "eval_return_mean": float(np.mean(curve[-1][1])),
@@ -649,9 +649,9 @@ def _jaxsac_row(env, label, curve, seeds=2, members=None):
 
 
 def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_start(tmp_path):
-    timed = _brax_row("CheetahRun", 600.0, [(0, 1.0, 9.0), (500_000, 590.0, 30.0), (1_000_000, 600.0, 45.0)])
-    r_only = [_brax_row("CheetahRun", f, seed=s) for s, f in ((1, 660.0), (2, 690.0))]
-    fast = _jaxsac_row("CheetahRun", "fast", [(262_144, [100.0, 300.0], 15.0), (524_288, [640.0, 660.0], 17.5),
+    timed = _pg_brax_row("CheetahRun", 600.0, [(0, 1.0, 9.0), (500_000, 590.0, 30.0), (1_000_000, 600.0, 45.0)])
+    r_only = [_pg_brax_row("CheetahRun", f, seed=s) for s, f in ((1, 660.0), (2, 690.0))]
+    fast = _pg_jaxsac_row("CheetahRun", "fast", [(262_144, [100.0, 300.0], 15.0), (524_288, [640.0, 660.0], 17.5),
                                               (786_432, [700.0, 720.0], 20.0)])
     files = [_pg_file(tmp_path / "a.json", [timed, fast]), _pg_file(tmp_path / "b.json", r_only, concurrent=True)]
     table = bench_playground.ttr_table(files)
@@ -681,9 +681,9 @@ def test_pick_fast_takes_the_member_first_at_r_and_fourth_env_passes_over_a_rand
 
     members = [{"q_lr": 0.001}, {"q_lr": 0.002}]
     # Agents member-major: member 0's two seeds, then member 1's.
-    tune = _jaxsac_row("CheetahRun", "fast", [(262_144, [100, 120, 640, 700], 12.0), (524_288, [640, 700, 650, 700], 14.0)],
+    tune = _pg_jaxsac_row("CheetahRun", "fast", [(262_144, [100, 120, 640, 700], 12.0), (524_288, [640, 700, 650, 700], 14.0)],
                        members=members)
-    brax = [_brax_row("CheetahRun", 650.0), _brax_row("HopperHop", 3.0), _brax_row("ReacherHard", 400.0)]
+    brax = [_pg_brax_row("CheetahRun", 650.0), _pg_brax_row("HopperHop", 3.0), _pg_brax_row("ReacherHard", 400.0)]
     choice = pg_pick.pick_fast([_pg_file(tmp_path / "t.json", [tune])], [_pg_file(tmp_path / "b.json", brax)])
     assert choice["R"] == 650.0 and choice["fields"] == {"num_envs": 1024, "batch_size": 2048, "q_lr": 0.002}
     assert [(e["member"], e["ttr_train_wall_s"]) for e in choice["ranking"]] == [(members[1], 12.0), (members[0], 14.0)]
