@@ -2,11 +2,16 @@
 equations of Haarnoja et al. 2018 (v1) and 2018b (v2); expectations over D are batch means. The
 twin critics' errors are summed, so one step on the sum is one step on each critic's own loss.
 Hyperparameters may be traced arrays, so a population can differ in them under `vmap`.
+
+Where the critics' values meet (the Q or V target, the policy's objective) a `reduce(q, key)`
+maps the ensemble's [critics, batch] values to [batch]: the papers' minimum by default, another
+reduction for a variant (REDQ: the minimum over a random subset, the mean for the policy); `key`
+is its own, derived from the loss's key, so a reduction that draws nothing leaves every bit as it was.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import flax.linen as nn
 import flax.struct
@@ -32,9 +37,23 @@ def sample_policy(nets: SACNetworks, policy_params: Params, obs: jax.Array, key:
     return distributions.sample_and_log_prob(key, mean, log_std)
 
 
-def min_q(nets: SACNetworks, q_params: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
-    """min_i Q_theta_i(s, a) over the critic ensemble."""
-    return jnp.min(nets.q.apply(q_params, obs, action), axis=0)
+def min_over_critics(q: jax.Array, key: PRNGKey = None, hparams: dict = None) -> jax.Array:
+    """min_i Q_i over the ensemble's axis 0 (the SAC papers' clipped double Q)."""
+    return jnp.min(q, axis=0)
+
+
+def mean_over_critics(q: jax.Array, key: PRNGKey = None, hparams: dict = None) -> jax.Array:
+    """1/N sum_i Q_i over the ensemble's axis 0 (REDQ's policy objective)."""
+    return jnp.mean(q, axis=0)
+
+
+Reduce = Callable[[jax.Array, PRNGKey], jax.Array]
+
+
+def reduced_q(nets: SACNetworks, q_params: Params, obs: jax.Array, action: jax.Array, key: PRNGKey,
+              reduce: Reduce = min_over_critics) -> jax.Array:
+    """reduce_i Q_theta_i(s, a) over the critic ensemble, with a key of its own derived from `key`."""
+    return reduce(nets.q.apply(q_params, obs, action), jax.random.fold_in(key, 1))
 
 
 def critic_regression(q_params: Params, nets: SACNetworks, batch: Transition, target: jax.Array):
@@ -55,22 +74,22 @@ def v1_q_loss(q_params: Params, target_v_params: Params, batch: Transition, *, n
 
 
 def v1_v_loss(v_params: Params, policy_params: Params, q_params: Params, batch: Transition, key: PRNGKey, *,
-              nets: SACNetworks, alpha: jax.Array | float = 1.0):
+              nets: SACNetworks, alpha: jax.Array | float = 1.0, reduce: Reduce = min_over_critics):
     """J_V(psi) = E_D[1/2 (V_psi(s) - E_{a~pi}[min_i Q_theta_i(s, a) - alpha log pi(a|s)])^2], one a~
     per state (the same key as `policy_loss` gives the same a~, as the seed's update shares one)."""
     action, log_prob = sample_policy(nets, policy_params, batch.obs, key)
-    target = jax.lax.stop_gradient(min_q(nets, q_params, batch.obs, action) - alpha * log_prob)
+    target = jax.lax.stop_gradient(reduced_q(nets, q_params, batch.obs, action, key, reduce) - alpha * log_prob)
     v = nets.v.apply(v_params, batch.obs)
     loss = 0.5 * jnp.mean(jnp.square(v - target))
     return loss, {"v_loss": loss, "v_mean": jnp.mean(v)}
 
 
 def policy_loss(policy_params: Params, q_params: Params, batch: Transition, key: PRNGKey, *, nets: SACNetworks,
-                alpha: jax.Array | float = 1.0):
+                alpha: jax.Array | float = 1.0, reduce: Reduce = min_over_critics):
     """J_pi(phi) = E_{s~D, eps~N}[alpha log pi_phi(f_phi(eps; s) | s) - min_i Q_theta_i(s, f_phi(eps; s))]
     (v1 and v2); aux carries log pi, held fixed, for the temperature loss."""
     action, log_prob = sample_policy(nets, policy_params, batch.obs, key)
-    q = min_q(nets, q_params, batch.obs, action)
+    q = reduced_q(nets, q_params, batch.obs, action, key, reduce)
     loss = jnp.mean(alpha * log_prob - q)
     aux = {"policy_loss": loss, "log_prob": jax.lax.stop_gradient(log_prob)}
     return loss, aux
@@ -78,11 +97,11 @@ def policy_loss(policy_params: Params, q_params: Params, batch: Transition, key:
 
 def v2_q_loss(q_params: Params, target_q_params: Params, policy_params: Params, batch: Transition, key: PRNGKey, *,
               nets: SACNetworks, gamma: jax.Array | float, alpha: jax.Array | float,
-              reward_scale: jax.Array | float = 1.0):
+              reward_scale: jax.Array | float = 1.0, reduce: Reduce = min_over_critics):
     """J_Q(theta) = E_D[1/2 (Q_theta(s, a) - y)^2] (v2 paper eq. 5-6), a' ~ pi(.|s'),
     y = reward_scale r + gamma (1 - terminated) (min_i Q_thetabar_i(s', a') - alpha log pi(a'|s'))."""
     next_action, next_log_prob = sample_policy(nets, policy_params, batch.next_obs, key)
-    next_v = min_q(nets, target_q_params, batch.next_obs, next_action) - alpha * next_log_prob
+    next_v = reduced_q(nets, target_q_params, batch.next_obs, next_action, key, reduce) - alpha * next_log_prob
     target = reward_scale * batch.reward + gamma * (1.0 - batch.terminated) * next_v
     return critic_regression(q_params, nets, batch, target)
 

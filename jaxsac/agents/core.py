@@ -27,15 +27,16 @@ class Agent:
     act(policy_params, obs, key, deterministic) -> action in [-1, 1]
     policy_params(state) -> the parameters `act` needs
     sweepable: the config fields that enter only through `hparams` (a sweep may vary them)
+    name: the algo it is registered under (set by `make`)
     """
 
-    name: str
     sweepable: tuple[str, ...]
     hparams: Callable[[Any], dict]
     init: Callable[[PRNGKey, dict], Any]
     update: Callable[[Any, Transition, PRNGKey], tuple[Any, dict]]
     act: Callable[..., jax.Array]
     policy_params: Callable[[Any], Params]
+    name: str = ""
 
     def init_from(self, key: PRNGKey, cfg, dtype=jnp.float32):
         """`init` with the hyperparameters of `cfg`."""
@@ -61,7 +62,7 @@ def make(cfg, observation_size: int, action_size: int, axis_name: Optional[str] 
         raise ValueError(f"observation_size and action_size must be >= 1, got {observation_size}, {action_size}")
     if cfg.algo not in _REGISTRY:
         raise ValueError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(_REGISTRY)}")
-    return _REGISTRY[cfg.algo](cfg, observation_size, action_size, axis_name)
+    return dataclasses.replace(_REGISTRY[cfg.algo](cfg, observation_size, action_size, axis_name), name=cfg.algo)
 
 
 def mean_over(tree, axis_name: Optional[str]):

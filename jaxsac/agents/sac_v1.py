@@ -27,19 +27,23 @@ class V1State:
     hparams: dict
 
 
-def update(nets, axis_name, state: V1State, batch, key):
-    """The seed's order: Q step; V and policy steps with the updated Q and one shared a~; Polyak."""
+def update(nets, axis_name, state: V1State, batch, key, *, q_loss=losses.v1_q_loss, v_loss=losses.v1_v_loss,
+           policy_loss=losses.policy_loss, reduce_target=losses.min_over_critics,
+           reduce_policy=losses.min_over_critics):
+    """The seed's order: Q step; V and policy steps with the updated Q and one shared a~; Polyak.
+    A variant may change the losses (with the signatures of `losses`' v1 ones) and the critics'
+    reductions for the V target and the policy, as in `sac_v2.update`."""
     hp = state.hparams
     alpha = jnp.exp(state.log_alpha)
     q_params, q_opt, _, q_aux = core.gradient_step(
-        losses.v1_q_loss, state.q_params, state.q_opt_state, hp["q_lr"], state.target_v_params, batch,
+        q_loss, state.q_params, state.q_opt_state, hp["q_lr"], state.target_v_params, batch,
         nets=nets, gamma=hp["gamma"], reward_scale=hp["reward_scale"], axis_name=axis_name)
     v_params, v_opt, _, v_aux = core.gradient_step(
-        losses.v1_v_loss, state.v_params, state.v_opt_state, hp["v_lr"], state.policy_params, q_params, batch, key,
-        nets=nets, alpha=alpha, axis_name=axis_name)
+        v_loss, state.v_params, state.v_opt_state, hp["v_lr"], state.policy_params, q_params, batch, key,
+        nets=nets, alpha=alpha, reduce=functools.partial(reduce_target, hparams=hp), axis_name=axis_name)
     policy_params, policy_opt, _, pi_aux = core.gradient_step(
-        losses.policy_loss, state.policy_params, state.policy_opt_state, hp["policy_lr"], q_params, batch, key,
-        nets=nets, alpha=alpha, axis_name=axis_name)
+        policy_loss, state.policy_params, state.policy_opt_state, hp["policy_lr"], q_params, batch, key,
+        nets=nets, alpha=alpha, reduce=functools.partial(reduce_policy, hparams=hp), axis_name=axis_name)
     state = state.replace(
         policy_params=policy_params, q_params=q_params, v_params=v_params,
         target_v_params=core.polyak(state.target_v_params, v_params, hp["tau"]),
@@ -49,9 +53,11 @@ def update(nets, axis_name, state: V1State, batch, key):
     return state, core.mean_over(metrics, axis_name)
 
 
-def make(cfg, observation_size: int, action_size: int, axis_name=None) -> core.Agent:
+def make(cfg, observation_size: int, action_size: int, axis_name=None, *, traced: tuple[str, ...] = (),
+         **recipe) -> core.Agent:
+    """SAC v1, or a variant of it: `recipe` and `traced` as in `sac_v2.make`."""
     nets = sac.networks(cfg, action_size, with_v=True)
-    names = (*sac.SHARED_HPARAMS, "v_lr")
+    names = (*sac.SHARED_HPARAMS, "v_lr", *traced)
 
     def init(key, hparams) -> V1State:
         key_policy, key_q, key_v = jax.random.split(key, 3)
@@ -66,8 +72,8 @@ def make(cfg, observation_size: int, action_size: int, axis_name=None) -> core.A
             policy_opt_state=core.ADAM.init(policy_params), q_opt_state=core.ADAM.init(q_params),
             v_opt_state=core.ADAM.init(v_params), log_alpha=jnp.log(hparams["alpha"]), hparams=hparams)
 
-    return core.Agent(name="sac_v1", sweepable=names, hparams=lambda c: sac.hparams(c, names), init=init,
-                      update=functools.partial(update, nets, axis_name),
+    return core.Agent(sweepable=names, hparams=lambda c: sac.hparams(c, names), init=init,
+                      update=functools.partial(update, nets, axis_name, **recipe),
                       act=functools.partial(sac.act, nets), policy_params=lambda s: s.policy_params)
 
 

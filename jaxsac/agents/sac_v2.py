@@ -26,19 +26,24 @@ class V2State:
     hparams: dict
 
 
-def update(nets, learn_alpha: bool, axis_name, state: V2State, batch, key):
+def update(nets, learn_alpha: bool, axis_name, state: V2State, batch, key, *, q_loss=losses.v2_q_loss,
+           policy_loss=losses.policy_loss, reduce_target=losses.min_over_critics,
+           reduce_policy=losses.min_over_critics):
     """Q step against the target Q; policy step with the updated Q; temperature step with that
-    sample's log pi; Polyak. The Q target and policy loss use alpha from before the update."""
+    sample's log pi; Polyak. The Q target and policy loss use alpha from before the update.
+    A variant may change the losses (with the signatures of `losses.v2_q_loss` and
+    `losses.policy_loss`) and how the critics' values are reduced for the Q target and for the
+    policy: `reduce(q [critics, batch], key, hparams) -> [batch]`, hparams the traced ones."""
     hp = state.hparams
     key_next, key_pi = jax.random.split(key)
     alpha = jnp.exp(state.log_alpha)
     q_params, q_opt, _, q_aux = core.gradient_step(
-        losses.v2_q_loss, state.q_params, state.q_opt_state, hp["q_lr"], state.target_q_params,
+        q_loss, state.q_params, state.q_opt_state, hp["q_lr"], state.target_q_params,
         state.policy_params, batch, key_next, nets=nets, gamma=hp["gamma"], alpha=alpha,
-        reward_scale=hp["reward_scale"], axis_name=axis_name)
+        reward_scale=hp["reward_scale"], reduce=functools.partial(reduce_target, hparams=hp), axis_name=axis_name)
     policy_params, policy_opt, _, pi_aux = core.gradient_step(
-        losses.policy_loss, state.policy_params, state.policy_opt_state, hp["policy_lr"], q_params, batch, key_pi,
-        nets=nets, alpha=alpha, axis_name=axis_name)
+        policy_loss, state.policy_params, state.policy_opt_state, hp["policy_lr"], q_params, batch, key_pi,
+        nets=nets, alpha=alpha, reduce=functools.partial(reduce_policy, hparams=hp), axis_name=axis_name)
     log_alpha, alpha_opt, alpha_loss, _ = core.gradient_step(
         losses.temperature_loss, state.log_alpha, state.alpha_opt_state, hp["alpha_lr"], pi_aux["log_prob"],
         hp["target_entropy"], axis_name=axis_name)
@@ -53,12 +58,16 @@ def update(nets, learn_alpha: bool, axis_name, state: V2State, batch, key):
     return state, core.mean_over(metrics, axis_name)
 
 
-def make(cfg, observation_size: int, action_size: int, axis_name=None) -> core.Agent:
+def make(cfg, observation_size: int, action_size: int, axis_name=None, *, traced: tuple[str, ...] = (),
+         **recipe) -> core.Agent:
+    """SAC v2, or a variant of it: `recipe` are `update`'s keyword arguments, `traced` the
+    variant's own config fields that its recipe reads from the hparams (a sweep may vary them)."""
     nets = sac.networks(cfg, action_size, with_v=False)
     names = sac.SHARED_HPARAMS + (("alpha_lr", "target_entropy", "target_entropy_per_action") if cfg.learn_alpha else ())
+    names += tuple(traced)
 
     def hparams(c) -> dict:
-        values = sac.hparams(c, (*sac.SHARED_HPARAMS, "alpha_lr"))
+        values = sac.hparams(c, (*sac.SHARED_HPARAMS, "alpha_lr", *traced))
         return dict(values, target_entropy=c.target_entropy_for(action_size))
 
     def init(key, hp) -> V2State:
@@ -72,8 +81,8 @@ def make(cfg, observation_size: int, action_size: int, axis_name=None) -> core.A
             policy_opt_state=core.ADAM.init(policy_params), q_opt_state=core.ADAM.init(q_params),
             log_alpha=log_alpha, alpha_opt_state=core.ADAM.init(log_alpha), hparams=hp)
 
-    return core.Agent(name="sac_v2", sweepable=names, hparams=hparams, init=init,
-                      update=functools.partial(update, nets, cfg.learn_alpha, axis_name),
+    return core.Agent(sweepable=names, hparams=hparams, init=init,
+                      update=functools.partial(update, nets, cfg.learn_alpha, axis_name, **recipe),
                       act=functools.partial(sac.act, nets), policy_params=lambda s: s.policy_params)
 
 
