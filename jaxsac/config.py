@@ -38,13 +38,14 @@ class SACConfig:
     """Hyperparameters of the SAC update (both variants)."""
 
     algo: str = "v1"
-    """SAC variant: v1 (soft V, twin Q, target V, fixed alpha) or v2 (twin Q, target Q, learned alpha)."""
+    """The agent: v1 (soft V, twin Q, target V, fixed alpha), v2 (twin Q, target Q, learned alpha)
+    or a variant registered with `jaxsac.agents.register`."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layer widths of every network."""
     activation: str = "relu"
     """Hidden activation: relu, tanh, elu, gelu, silu or leaky_relu."""
     num_critics: int = 2
-    """Soft Q networks in the ensemble (2 = twin Q; targets take their minimum)."""
+    """Soft Q networks in the ensemble (2 = twin Q; SAC's targets take their minimum)."""
     q_layer_norm: bool = False
     """LayerNorm after each hidden layer's activation in the Q networks, as Brax's
     q_network_layer_norm (MuJoCo Playground's tuned SAC config turns it on)."""
@@ -101,7 +102,7 @@ _SAC_NUMBERS = ("policy_lr", "q_lr", "v_lr", "alpha_lr", "gamma", "tau", "alpha"
 
 
 def validate_sac(cfg: SACConfig) -> None:
-    from jaxsac import agents  # the registry: a variant registered by the user is valid too
+    from jaxsac.agents import registry  # a variant registered or installed by the user is valid too
 
     # Types first, so that a config read from JSON with a string in the wrong place fails with the
     # field's name; then values (the update computes in float32: a value beyond it turns a run NaN).
@@ -114,7 +115,10 @@ def validate_sac(cfg: SACConfig) -> None:
            "a sequence of integers")
     _check(cfg, ("num_critics",), _is_int, "an integer")
     _check(cfg, ("learn_alpha", "q_layer_norm"), lambda v: isinstance(v, bool), "true or false")
-    for name, choices in (("algo", agents.names()), ("log_std_param", LOG_STD_PARAMS),
+    if cfg.algo not in registry.names():
+        raise ConfigError(f"algo must be one of {', '.join(registry.names())}, got {cfg.algo!r} (another package's "
+                          f"variant: {registry.HOW})")
+    for name, choices in (("log_std_param", LOG_STD_PARAMS),
                           ("matmul_dtype", MATMUL_DTYPES), ("activation", sorted(ACTIVATIONS))):
         _check(cfg, (name,), lambda v: v in choices, "one of " + ", ".join(choices))
     _check(cfg, ("hidden_sizes",), lambda v: len(v) > 0 and all(h > 0 for h in v), "non-empty positive widths")
@@ -128,7 +132,9 @@ def validate_sac(cfg: SACConfig) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(SACConfig):
-    """A whole training run: the SAC hyperparameters plus the env and the loop."""
+    """A whole training run: the SAC hyperparameters plus the env and the loop. Its defaults are
+    the library's, not a preset's: `TrainConfig.from_preset(...)` is what `jaxsac train` starts
+    from. A variant with settings of its own has its runs in a subclass (`agents.register`)."""
 
     env: str = "Pendulum-v1"
     """Environment: Pendulum-v1, any Brax env name (ant, halfcheetah, hopper, ...) or a MuJoCo
@@ -175,6 +181,27 @@ class TrainConfig(SACConfig):
     def __post_init__(self) -> None:
         validate_sac(self)
         validate_train(self)
+        from jaxsac.agents import registry
+        expected = registry.config_class(self.algo)
+        if type(self) is not expected:
+            raise ConfigError(f"algo {self.algo} has its runs in {expected.__module__}.{expected.__qualname__}, not "
+                              f"{type(self).__qualname__}: build it with that or TrainConfig.from_preset(algo=...)")
+
+    @classmethod
+    def from_preset(cls, preset: Optional[str] = None, **fields) -> "TrainConfig":
+        """The config of `jaxsac train [--preset PRESET] [--FIELD VALUE ...]`: the preset's values
+        (default: the algo's preset for the env, pendulum-v1 on Pendulum), then `fields`, in the
+        algo's config class (this class's algo unless the preset or `fields` name one)."""
+        from jaxsac import presets
+        from jaxsac.agents import registry
+        own = cls.__dataclass_fields__["algo"].default
+        values = presets.start(preset, fields.get("env"), fields.get("algo", own if preset is None else None))
+        values = {"algo": own, **values, **fields}
+        config = registry.config_class(values["algo"])
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(config)})
+        if unknown:
+            raise ConfigError(f"{unknown[0]} is not a setting of algo {values['algo']}")
+        return config(**values)
 
 
 _COUNTS = ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration",

@@ -1,6 +1,7 @@
 """Named hyperparameter sets for `jaxsac train --preset NAME`: `TrainConfig` field values that
 explicit flags override. Some depend on the env (the v1 paper scales Humanoid rewards by 20),
-so a preset is resolved together with the env the user asked for."""
+so a preset is resolved together with the env the user asked for. A registered variant brings
+its own presets, and each algo names the preset it starts from on an env (`default`)."""
 
 from __future__ import annotations
 
@@ -82,18 +83,46 @@ PRESETS: dict[str, Callable[[str], dict]] = {
 }
 
 
+def _table() -> dict[str, Callable[[str], dict]]:
+    from jaxsac.agents import registry
+    return {**PRESETS, **{name: fn for v in registry.loaded() for name, fn in v.presets.items()}}
+
+
 def names() -> list[str]:
-    return list(PRESETS)
+    return list(_table())
 
 
 def resolve(name: str, env: Optional[str] = None) -> dict:
     """The field values of preset `name` for `env` (None: the preset's own env)."""
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-    values = PRESETS[name](env or "")
+    table = _table()
+    if name not in table:  # perhaps a preset of an installed variant not loaded yet
+        from jaxsac.agents import registry
+        registry.load_installed()
+        table = _table()
+    if name not in table:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(table)}")
+    values = table[name](env or "")
     if env is not None:
         values["env"] = env
         # A Brax preset moved onto Pendulum or a Playground env has no Brax physics backend there.
         if env in PENDULUM_NAMES or playground.is_playground(env):
             values["backend"] = None
     return values
+
+
+def default(algo: str, env: Optional[str]) -> Optional[str]:
+    """The preset `--algo algo` starts from on `env` (None: the default env) without --preset."""
+    from jaxsac.agents import registry
+    if algo not in registry.names():
+        return None  # refused with the valid names once the config is built
+    variant = registry.variant(algo)
+    env = env or variant.config.env
+    return variant.default_presets.get("Pendulum-v1" if env in PENDULUM_NAMES else env)
+
+
+def start(preset: Optional[str] = None, env: Optional[str] = None, algo: Optional[str] = None) -> dict:
+    """The field values `jaxsac train` starts from: those of `preset`, else of the default
+    preset of `algo` (default v1) on `env`, else none (the config class's defaults)."""
+    name = preset if preset is not None else default(algo or "v1", env)
+    values = {} if name is None else resolve(name, env)
+    return values if algo is None else dict(values, algo=algo)

@@ -56,13 +56,27 @@ def expand(base, sweepable: Sequence[str], grid: Optional[dict] = None, members:
                 raise _unsweepable(base, name, allowed)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"member {i}: {name} must be a finite number, got {value!r}")
-        clean = {k: float(v) for k, v in member.items()}
+        clean = {k: _typed(base, i, k, v) for k, v in member.items()}
         try:
             base.replace(**member_fields(clean, sweepable))  # the config's own checks of each value
         except ConfigError as error:
             raise ConfigError(f"member {i} ({describe(clean)}): {error}") from None
         out.append(clean)
     return out
+
+
+def _typed(base, i: int, name: str, value):
+    """A member's value as its field's type: an integer field (a variant's own count, traced) takes whole numbers."""
+    if not _is_int_field(base, name):
+        return float(value)
+    if not float(value).is_integer():
+        raise ConfigError(f"member {i}: {name} must be an integer, got {value!r}")
+    return int(value)
+
+
+def _is_int_field(base, name: str) -> bool:
+    value = getattr(base, name, None)
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def parse_grid(entries: Sequence[str]) -> Optional[dict]:
@@ -88,9 +102,14 @@ def _number(text: str):
 
 
 def _unsweepable(base, name: str, allowed: Sequence[str]) -> ConfigError:
+    from jaxsac.agents import registry
+    owners = [v.name for v in registry.loaded() if v.name != base.algo and name in v.config.__dataclass_fields__
+              and name not in base.__dataclass_fields__]
     if name in TRACED_BY_SOME:  # another variant (or this one, configured otherwise) traces it
         fixed = base.algo == "v2" and not base.learn_alpha and name != "v_lr"
         kind = f"algo {base.algo}{' without a learned temperature' if fixed else ''} does not use it"
+    elif owners:
+        kind = f"it is a setting of algo {', '.join(owners)}"
     elif hasattr(base, name):
         kind = "it is static (shapes, counts, the algorithm and the env are compiled in)"
     else:

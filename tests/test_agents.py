@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxsac import agents, distributions
-from jaxsac.agents import core
+from jaxsac.agents import core, registry
 from jaxsac.config import TrainConfig
 from jaxsac.run import driver
 
@@ -82,7 +82,7 @@ def registered():
     agents.register("toy", make_toy)
     yield
     # Other test modules in this process see only the library's own variants.
-    core._REGISTRY.pop("toy", None)
+    registry._VARIANTS.pop("toy", None)
 
 
 @pytest.mark.slow

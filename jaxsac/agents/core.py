@@ -1,5 +1,5 @@
-"""The interface every agent implements, the registry of agents, and the update helpers they
-share. The rest of jaxsac sees an agent only through `Agent`; a variant registers one by name."""
+"""The interface every agent implements and the update helpers they share. The rest of jaxsac
+sees an agent only through `Agent`; a variant registers its `make` by name (`registry`)."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ class Agent:
     act(policy_params, obs, key, deterministic) -> action in [-1, 1]
     policy_params(state) -> the parameters `act` needs
     sweepable: the config fields that enter only through `hparams` (a sweep may vary them)
-    name: the algo it is registered under (set by `make`)
+    name: the algo it is registered under (set by `jaxsac.agents.make`)
     """
 
     sweepable: tuple[str, ...]
@@ -41,28 +41,6 @@ class Agent:
     def init_from(self, key: PRNGKey, cfg, dtype=jnp.float32):
         """`init` with the hyperparameters of `cfg`."""
         return self.init(key, {k: jnp.asarray(v, dtype) for k, v in self.hparams(cfg).items()})
-
-
-# name -> make(cfg, observation_size, action_size, axis_name) -> Agent
-_REGISTRY: dict[str, Callable[..., Agent]] = {}
-
-
-def register(name: str, make: Callable[..., Agent]) -> None:
-    """Make `--algo name` build agents with `make(cfg, observation_size, action_size, axis_name)`."""
-    _REGISTRY[name] = make
-
-
-def names() -> list[str]:
-    return list(_REGISTRY)
-
-
-def make(cfg, observation_size: int, action_size: int, axis_name: Optional[str] = None) -> Agent:
-    """The agent of `cfg.algo`; gradients and metrics are averaged over the replicas' `axis_name`."""
-    if observation_size < 1 or action_size < 1:
-        raise ValueError(f"observation_size and action_size must be >= 1, got {observation_size}, {action_size}")
-    if cfg.algo not in _REGISTRY:
-        raise ValueError(f"unknown algo {cfg.algo!r}; choose one of {', '.join(_REGISTRY)}")
-    return dataclasses.replace(_REGISTRY[cfg.algo](cfg, observation_size, action_size, axis_name), name=cfg.algo)
 
 
 def mean_over(tree, axis_name: Optional[str]):

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsac import losses
-from jaxsac.agents import core, sac
+from jaxsac.agents import core, registry, sac
 from jaxsac.types import Params
 
 
@@ -77,4 +77,4 @@ def make(cfg, observation_size: int, action_size: int, axis_name=None, *, traced
                       act=functools.partial(sac.act, nets), policy_params=lambda s: s.policy_params)
 
 
-core.register("v1", make)
+registry.register("v1", make, default_presets={"Pendulum-v1": "pendulum-v1"})

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsac import agents, sweep
+from jaxsac.agents import registry
 from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.plotting import plot_runs
 from jaxsac.run import checkpoint, memory, rundir
@@ -104,15 +105,23 @@ def build(cfg, members: Optional[Sequence[dict]] = None, mesh=None, replicas: in
 
 
 def load_config(record: dict):
-    """The TrainConfig of a run record (`rundir.read_record`); a RunDirError where it is not one."""
+    """The config of a run record (`rundir.read_record`), in its algo's config class (a variant is
+    loaded from where the record says it came from); a RunDirError where it is not one."""
     values = dict(record["config"])
     if isinstance(values.get("hidden_sizes"), list):
         values["hidden_sizes"] = tuple(values["hidden_sizes"])
-    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(TrainConfig)})
+    algo = values.get("algo", "v1")
+    try:
+        cls = registry.config_class(algo, record.get("agent")) if isinstance(algo, str) else TrainConfig
+    except registry.PluginError:
+        raise
+    except ConfigError as error:
+        raise rundir.RunDirError(f"the config.json of this run is not valid: {error}") from None
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
     if unknown:
         raise rundir.RunDirError(f"the config.json of this run has an unknown field {unknown[0]!r}")
     try:
-        return TrainConfig(**values)
+        return cls(**values)
     except (ConfigError, TypeError) as error:
         raise rundir.RunDirError(f"the config.json of this run is not valid: {error}") from None
 
@@ -120,10 +129,10 @@ def load_config(record: dict):
 def check_resumable(cfg, saved, run_dir: str, name: Callable[[str], str] = str) -> None:
     """A ConfigError unless `cfg` changes only what a resume may change (`saved`: the run's config);
     `name(field)` is how the message names a field (the CLI: as a flag)."""
-    for f in dataclasses.fields(cfg):
-        given, old = getattr(cfg, f.name), getattr(saved, f.name)
-        if given != old and f.name not in RESUMABLE:
-            raise ConfigError(f"{name(f.name)} {given} conflicts with the saved config of {run_dir} ({old}); a resumed "
+    for field in dict.fromkeys(f.name for c in (saved, cfg) for f in dataclasses.fields(c)):
+        given, old = getattr(cfg, field, None), getattr(saved, field, None)
+        if given != old and field not in RESUMABLE:
+            raise ConfigError(f"{name(field)} {given} conflicts with the saved config of {run_dir} ({old}); a resumed "
                               f"run may only change {', '.join(map(name, RESUMABLE))}")
     if cfg.total_steps < saved.total_steps:
         raise ConfigError(f"{name('total_steps')} can only grow on resume (saved {saved.total_steps}, given "
@@ -302,7 +311,7 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         fresh = hparams[0] if state is None else None
         run_chunk, evaluate, init = compile_within_memory(program, like, state_bytes, fresh, show)
     if writes:
-        rundir.write_record(out, cfg, members, replicas)
+        rundir.write_record(out, cfg, members, replicas, registry.origin(cfg.algo))
     if done >= total:  # only a resumed run (a fresh one has total >= 1 steps to go), its state restored
         return Result(cfg, members, program, state, history, already_done=True)
     if state is None:

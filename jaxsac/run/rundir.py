@@ -1,6 +1,7 @@
 """The run directory, the same for one agent or a sweep of many:
 
-    config.json      {"format": 2, "config": {...}, "members": [{...}, ...], "replicas": D}
+    config.json      {"format": 2, "config": {...}, "members": [{...}, ...], "replicas": D,
+                     "agent": {"algo", "module", "distribution", "version"} (where the algo came from)}
     metrics.jsonl    one row a chunk: counters, and every metric as a list over the agents
                      (agent m * num_seeds + k is member m, seed config.seed + k)
     tb/              TensorBoard: means over the agents, and over each member's seeds in a sweep
@@ -93,9 +94,10 @@ def holds_files(run_dir: str) -> bool:
     return os.path.isdir(run_dir) and any(name != LOCK_FILE for name in os.listdir(run_dir))
 
 
-def write_record(run_dir: str, cfg, members: list[dict], replicas: int) -> None:
+def write_record(run_dir: str, cfg, members: list[dict], replicas: int, agent: Optional[dict] = None) -> None:
+    """`agent`: where the algo came from ({"algo", "module", "distribution", "version"})."""
     write_json(os.path.join(run_dir, CONFIG_FILE), {"format": FORMAT, "config": dataclasses.asdict(cfg),
-                                                    "members": members, "replicas": replicas})
+                                                    "members": members, "replicas": replicas, "agent": agent})
 
 
 def read_record(run_dir: str) -> dict:
