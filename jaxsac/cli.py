@@ -19,13 +19,14 @@ from typing import Annotated, Optional, Sequence
 import tyro
 
 from jaxsac import presets
+from jaxsac.agents import registry
 from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.envs.pendulum import NAMES as PENDULUM_NAMES
 
 USAGE = """\
-usage: jaxsac {train,sweep,eval,plot,render} ...
+usage: jaxsac {{train,sweep,eval,plot,render}} ... [--plugin MODULE]
 
-Soft Actor-Critic (v1 and v2) in JAX.
+Soft Actor-Critic in JAX; agents (--algo): {algos}.
 
 commands:
   train    train agents into a run directory; jaxsac train --help lists every flag
@@ -33,6 +34,9 @@ commands:
   eval     evaluate a run's checkpoint: jaxsac eval RUN_DIR [--episodes N] [--member M --seed K]
   plot     learning curves of runs (a curve per sweep member): jaxsac plot RUN_DIR... --out FILE.png
   render   a deterministic episode: jaxsac render RUN_DIR [--out FILE.html|FILE.gif]
+
+Variants of other packages load by their entry points (group jaxsac.agents); modules not
+installed load with --plugin MODULE (any command) or JAXSAC_PLUGINS=mod1,mod2.
 """
 
 
@@ -44,6 +48,10 @@ class Aborted(Exception):
     """A second interrupt: exit status 130."""
 
 
+# Every command takes it; `main` imports them before the command parses anything else.
+_Plugins = Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="MODULE")]
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainArgs(TrainConfig):
     """Train SAC agents into a run directory: config.json, metrics.jsonl, tb/, checkpoints/,
@@ -52,8 +60,10 @@ class TrainArgs(TrainConfig):
 
     log_std_param: str = "clip"
     """How the policy's std head becomes a std: clip (log-std = clamp(x)) or softplus (std = softplus(x) + exp(log_std_min), as Brax's SAC)."""
+    plugin: _Plugins = ()
+    """Import this module first: it registers variants with jaxsac.agents.register."""
     preset: Optional[str] = None
-    """Hyperparameters by name: pendulum-v1 (the default for Pendulum), pendulum-v2, v1-paper, v2-paper, brax-halfcheetah, playground-dmc; flags override it."""
+    """Hyperparameters by name; flags override it."""
     config: Optional[str] = None
     """Start from a run's saved config.json; flags override it."""
     out: Optional[str] = None
@@ -83,12 +93,36 @@ class TrainArgs(TrainConfig):
         pass
 
     def to_config(self, argv: Sequence[str]) -> TrainConfig:
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)}
+        """The config of these flags, in the class of their algo (TrainConfig where it is unknown, which refuses it)."""
+        cls = registry.config_class(self.algo) if self.algo in registry.names() else TrainConfig
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(cls) if hasattr(self, f.name)}
         if self.lr is not None:
             if not self.lr > 0:
                 raise ConfigError(f"--lr must be > 0, got {self.lr}")
             values.update({n: self.lr for n in ("policy_lr", "q_lr", "v_lr", "alpha_lr") if not _given(argv, n)})
-        return TrainConfig(**values)
+        return cls(**values)
+
+
+def _train_args(algo: str) -> type:
+    """TrainArgs with the flags of `algo`'s own settings, and help that names the loaded algos and presets."""
+    cls = registry.config_class(algo) if algo in registry.names() else TrainConfig
+    clash = sorted((set(cls.__dataclass_fields__) - set(TrainConfig.__dataclass_fields__)) & set(TrainArgs.__dataclass_fields__))
+    if clash:
+        raise UsageError(f"algo {algo} has a setting {clash[0]!r}, which is a flag of jaxsac train itself; rename it")
+    # A loaded algo as the first line of its module's docstring; an installed one not loaded by name.
+    about = {v.name: (getattr(sys.modules.get(v.module), "__doc__", None) or "").strip().split("\n")[0].rstrip(".")
+             for v in registry.loaded()}
+    algos = "; ".join(f"{n}: {about[n]}" if about.get(n) else n for n in registry.names())
+    starts = {p: f"{p} (the default of {v.name} on {env})"
+              for v in registry.loaded() for env, p in v.default_presets.items()}
+    named = ", ".join(starts.get(p, p) for p in presets.names())
+    preset_help = f"Hyperparameters by name: {named}; flags override it."
+    fields = [("algo", Annotated[str, tyro.conf.arg(help=f"The agent: {algos}.")],
+               dataclasses.field(default=cls.__dataclass_fields__["algo"].default)),
+              ("preset", Annotated[Optional[str], tyro.conf.arg(help=preset_help)], dataclasses.field(default=None))]
+    bases = (TrainArgs,) if cls is TrainConfig else (TrainArgs, cls)
+    return dataclasses.make_dataclass("TrainArgs", fields, bases=bases, frozen=True,
+                                      namespace={"__doc__": TrainArgs.__doc__, "__module__": __name__})
 
 
 _RunDir = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
@@ -106,6 +140,8 @@ class EvalArgs:
     """Env step of the checkpoint to evaluate (default: the latest)."""
     out: Optional[str] = None
     """Where to write the JSON result (default RUN_DIR/eval.json)."""
+    plugin: _Plugins = ()
+    """Import this module first (where the run's variant is not installed)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +156,8 @@ class PlotArgs:
     """Legend names, one per run (default: the directory names)."""
     title: Optional[str] = None
     """Figure title (default: the env and algorithm)."""
+    plugin: _Plugins = ()
+    """Import this module first (it registers variants)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +174,8 @@ class RenderArgs:
     """Which seed of that member, 0 .. num_seeds - 1 (the agent trained with the run's --seed + K)."""
     step: Optional[int] = None
     """Env step of the checkpoint to render (default: the latest)."""
+    plugin: _Plugins = ()
+    """Import this module first (where the run's variant is not installed)."""
 
 
 _BOX = "╭╮╰╯│─ "
@@ -179,7 +219,10 @@ def _preparse(argv: Sequence[str]) -> argparse.Namespace:
     return parser.parse_known_args(list(argv))[0]
 
 
-_FIELDS = sorted((f.name for f in dataclasses.fields(TrainConfig)), key=len, reverse=True)
+def _fields() -> list[str]:
+    """Every config field of the loaded algos, longest first (so that a name is not a prefix match)."""
+    names = {f.name for v in registry.loaded() for f in dataclasses.fields(v.config)}
+    return sorted(names, key=len, reverse=True)
 
 
 def _flag(name: str, argv: Sequence[str]) -> str:
@@ -190,9 +233,35 @@ def _flag(name: str, argv: Sequence[str]) -> str:
 
 def _as_flags(message: str, argv: Sequence[str]) -> str:
     """A config's error in the words the user typed: its fields as flags."""
-    if not any(message.startswith(name + " ") for name in _FIELDS):
+    fields = _fields()
+    if not any(message.startswith(name + " ") for name in fields):
         return message
-    return re.sub(r"\b(" + "|".join(_FIELDS) + r")\b", lambda match: _flag(match.group(0), argv), message)
+    return re.sub(r"\b(" + "|".join(fields) + r")\b", lambda match: _flag(match.group(0), argv), message)
+
+
+def _plugin_flags(argv: Sequence[str]) -> list[str]:
+    modules = []
+    for i, token in enumerate(argv):
+        if token == "--plugin" and i + 1 < len(argv):
+            modules.append(argv[i + 1])
+        elif token.startswith("--plugin="):
+            modules.append(token.split("=", 1)[1])
+    return modules
+
+
+def _args_for(algo: str, values: dict, argv: Sequence[str], source: str) -> type:
+    """The flags' dataclass of `algo`, after refusing what belongs to another algo: a setting given
+    as a flag, or one in the starting `values` (of `source`, a preset or a config.json)."""
+    cls = _train_args(algo)
+    own = set(cls.__dataclass_fields__)
+    for v in registry.loaded():
+        for name in sorted(set(v.config.__dataclass_fields__) - own):
+            if _given(argv, name):
+                raise UsageError(f"{_flag(name, argv)} is a setting of algo {v.name}, not of {algo}")
+    foreign = sorted(set(values) - own)
+    if foreign:
+        raise UsageError(f"{source} sets {foreign[0]}, which algo {algo} does not take")
+    return cls
 
 
 def _config_values(path: str) -> dict:
@@ -256,12 +325,13 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     if pre.preset is not None and pre.config is not None:
         raise UsageError("--preset and --config cannot be combined")
     if pre.config is not None:
-        values = _config_values(pre.config)
-    elif pre.preset is not None or pre.env is None or pre.env in PENDULUM_NAMES:
-        values = presets.resolve(pre.preset or f"pendulum-{pre.algo if pre.algo in ('v1', 'v2') else 'v1'}", pre.env)
+        values, source = _config_values(pre.config), pre.config
     else:
-        values = {}
-    args = parse_flags(TrainArgs, argv, default=TrainArgs(**values), prog=f"jaxsac {'sweep' if sweep else 'train'}")
+        values, source = presets.start(pre.preset, pre.env, pre.algo), f"preset {pre.preset}"
+    if "-h" in argv or "--help" in argv:
+        registry.load_installed()  # the help lists every algo and preset
+    cls = _args_for(pre.algo or values.get("algo", "v1"), values, argv, source)
+    args = parse_flags(cls, argv, default=cls(**values), prog=f"jaxsac {'sweep' if sweep else 'train'}")
     cfg = args.to_config(argv)
     sweepable = agents.make(cfg, 1, 1).sweepable
     members = sweeps.expand(cfg, sweepable, sweeps.parse_grid(args.grid), sweeps.parse_members(args.members))
@@ -293,7 +363,8 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
         saved = driver.load_config(record)
         rest = [t for i, t in enumerate(argv) if not (t == "--resume" or t.startswith("--resume=")
                                                        or (i > 0 and argv[i - 1] == "--resume"))]
-        args = parse_flags(TrainArgs, rest, default=TrainArgs(**dataclasses.asdict(saved)), prog="jaxsac train")
+        cls = _args_for(saved.algo, {}, rest, run_dir)
+        args = parse_flags(cls, rest, default=cls(**dataclasses.asdict(saved)), prog="jaxsac train")
         if args.out is not None and os.path.abspath(args.out) != os.path.abspath(run_dir):
             raise UsageError(f"--resume continues in {run_dir}; drop --out")
         if args.grid or args.members:
@@ -448,10 +519,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     # Brax and its dependencies warn that they are unmaintained (the README says so): not ours.
     # Brax itself is imported only by a run on one of its envs, quietly (`jaxsac.envs`).
     warnings.filterwarnings("ignore", message=".*(no longer|not actively) (being )?maintained.*")
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE, end="", file=sys.stdout if argv else sys.stderr)
-        return 0 if argv else 2
     try:
+        registry.load_named(_plugin_flags(argv[1:]))
+        if not argv or argv[0] in ("-h", "--help"):
+            print(USAGE.format(algos=", ".join(registry.names())), end="", file=sys.stdout if argv else sys.stderr)
+            return 0 if argv else 2
         if argv[0] not in COMMANDS:
             raise UsageError(f"unknown command {argv[0]!r}; choose one of {', '.join(COMMANDS)}")
         return COMMANDS[argv[0]](argv[1:])

@@ -208,7 +208,8 @@ def test_help_lists_every_flag_with_a_help_text(capsys):
     help_text = _collapse(capsys.readouterr().out)
     for f in dataclasses.fields(cli.TrainArgs):
         flag = "--" + f.name.replace("_", "-")
-        match = re.search(re.escape(flag) + r"(?:, --no-\S+)? (?:\S*[A-Z]\S*|\{\S*\}\|\S+)? ?(.*?)\(default:", help_text)
+        match = re.search(re.escape(flag) + r"(?:, --no-\S+)? (?:\S*[A-Z]\S*|\{\S*\}\|\S+)? ?(.*?)\((?:default:|repeatable)",
+                          help_text)
         assert match and len(match.group(1).split()) >= 2, f"{flag} has no help text"
     for name in presets.names():
         assert name in help_text
