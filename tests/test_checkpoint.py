@@ -311,14 +311,15 @@ def test_a_restore_silences_the_coroutines_a_failed_one_leaves_unrun(tmp_path):
 
 @pytest.mark.slow
 def test_resume_past_a_damaged_checkpoint_prints_only_its_warning(small, tmp_path):
-    # The resume reads the damaged checkpoint (past its checksums), sets it aside, and resumes
-    # from the older one: its output is jaxsac's own lines, the warning first.
+    # The resume reads the damaged checkpoint (past its checksums), sets it aside once the run
+    # is checked, and resumes from the older one: its output is jaxsac's own lines, one warning.
     run = shutil.copytree(small, tmp_path / "run")
     _zero_state_blobs(run / "checkpoints" / "step_300")
     resign(step_dir(run, 300))
     proc = run_cli(["train", "--resume", run], cli_env(), tmp_path)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stderr.splitlines()
-    assert lines[0].startswith("jaxsac: warning: checkpoint ") and "cannot be restored" in lines[0], proc.stderr
+    (warning,) = [line for line in lines if "warning" in line]
+    assert warning.startswith("jaxsac: warning: checkpoint ") and "cannot be restored" in warning, proc.stderr
     assert all(line.startswith(("jaxsac: ", "SAC v1: ")) for line in lines), proc.stderr
     assert sorted(os.listdir(run / "checkpoints")) == ["damaged-step_300", "step_200", "step_300"]

@@ -282,6 +282,34 @@ def test_bad_train_flags_are_one_line_errors(tmp_path, monkeypatch, capsys, flag
     assert list(tmp_path.iterdir()) == []  # no run directory, no runs/
 
 
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env", "NoSuchEnv-v0", "--total-steps", "5000"], r"unknown env 'NoSuchEnv-v0'"),
+        (["--buffer-size", "2000000000", "--total-steps", "2000000000", "--num-seeds", "1000"],
+         r"the replay buffer \(2,000,000,000 transitions x 1000 agents\) needs .* lower --buffer-size"),
+        (["--num-envs", "-4"], r"--num-envs must be > 0, got -4"),
+        (["--tau", "2"], r"--tau must be in \(0, 1\], got 2.0"),
+        (["--config", "elsewhere/config.json"], r"elsewhere/config.json is not readable JSON"),
+        (["--config", "elsewhere/notes.txt"], r"--config takes a run directory's config.json"),
+        (["--resume", "elsewhere"], r"elsewhere/config.json is not readable JSON"),
+        (["--resume", "nowhere"], r"run directory nowhere does not exist"),
+    ],
+)
+def test_bad_input_leaves_the_file_system_as_it_was(tmp_path, monkeypatch, capsys, flags, message):
+    # With the default run directory (runs/...) and with an --out whose parents do not exist.
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "config.json").write_text("{not json")
+    (tmp_path / "elsewhere" / "notes.txt").write_text("notes")
+    monkeypatch.chdir(tmp_path)
+    before = snapshot(tmp_path)
+    for out in ([], ["--out", str(tmp_path / "new" / "parents" / "run")]):
+        if flags[0] == "--resume" and out:
+            continue  # a resume continues in its own directory
+        fails(capsys, ["train", *flags, *out], message)
+        assert snapshot(tmp_path) == before
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     return trained_copy(tmp_path_factory)
@@ -377,10 +405,13 @@ def test_a_run_whose_programs_do_not_fit_is_refused_before_anything_is_written(t
     assert needs["eval"] == max(needs.values()) and needs["eval"] > lower + 1_000_000
     limit_to((lower + needs["eval"]) / 2)
     # The programs compile before XLA can count what they need: the compile's lines come first.
-    fails(capsys, ["train", *flags, "--out", tmp_path / "new"],
-          r"evaluating 20,000 episodes at once x 1 agent needs .* MB with the run's state, more than the .* MB of "
-          r"test memory; lower --eval-episodes", progress=True)
-    assert not (tmp_path / "new").exists()
+    # Neither the default run directory nor an --out and its parents are created.
+    monkeypatch.chdir(tmp_path)
+    for out in (["--out", tmp_path / "new" / "run"], []):
+        fails(capsys, ["train", *flags, *out],
+              r"evaluating 20,000 episodes at once x 1 agent needs .* MB with the run's state, more than the .* MB of "
+              r"test memory; lower --eval-episodes", progress=True)
+        assert not (tmp_path / "new").exists() and not (tmp_path / "runs").exists()
 
     # A resumed run: the training chunk needs more than the state, and the run stays as it was.
     run = shutil.copytree(trained, tmp_path / "run")
@@ -544,7 +575,8 @@ def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
     assert snapshot(trained) == before and os.listdir(tmp_path) == []
     # File-system errors are one line too.
     (tmp_path / "afile").write_text("")
-    fails(capsys, ["train", *TINY, "--out", tmp_path / "afile" / "run"], r"Not a directory \(.*afile/run\)")
+    fails(capsys, ["train", *TINY, "--out", tmp_path / "afile" / "run" / "deeper"],
+          r"--out .*afile/run/deeper is under .*afile, which is not a directory$")
     # A bad metrics row is named.
     bad = shutil.copytree(trained, tmp_path / "bad")
     (bad / "metrics.jsonl").write_text('{"env_steps": 1, "eval_return_mean": 3.0, "wall_time": 1}\n')

@@ -199,7 +199,8 @@ def test_an_out_that_is_a_file_or_under_one_fails_at_once(tmp_path, capsys, monk
 
     monkeypatch.setattr(driver, "build", build)  # the one line comes before anything is built or compiled
     for out, message in ((afile, rf"--out {re.escape(str(afile))} is a file; give a directory$"),
-                         (afile / "run", rf"Not a directory \({re.escape(str(afile / 'run'))}\)$")):
+                         (afile / "run", rf"--out {re.escape(str(afile / 'run'))} is under {re.escape(str(afile))}, "
+                                         r"which is not a directory$")):
         fails(capsys, ["train", *SMALL, "--out", out], message)
     fails(capsys, ["eval", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
     fails(capsys, ["render", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")

@@ -232,32 +232,38 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
     `members`: per-member values of the agent's traced hyperparameters (default: the config
     itself). `out`: the run directory (written by process 0; None writes nothing), continued
     with `resume`. `callback(row)` sees every chunk's metrics; `should_stop()`, asked after
-    every chunk, ends the run there with a checkpoint."""
+    every chunk, ends the run there with a checkpoint. Nothing is written before the run is
+    checked whole (config, members, checkpoint, memory, compiled programs): a new `out` and its
+    parents are created only then."""
     t0 = time.perf_counter()
-    primary = is_primary() and out is not None
-    if primary:
-        if os.path.exists(out) and not os.path.isdir(out):
-            raise rundir.RunDirError(f"--out {out} is a file; give a directory")
-        if resume and not os.path.isdir(out):
-            raise rundir.RunDirError(f"cannot resume: run directory {out} does not exist")
-        created = not os.path.exists(out)
-        os.makedirs(out, exist_ok=True)
-    with (rundir.locked(out) if primary else contextlib.nullcontext()):
-        try:
-            return _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0)
-        except BaseException:
-            if primary and not resume and created and not rundir.holds_files(out):
-                os.remove(os.path.join(out, rundir.LOCK_FILE))
-                os.rmdir(out)
-            raise
-
-
-def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0) -> Result:
     writes = is_primary() and out is not None
-    show = show and is_primary()
-    if out is not None and not resume and rundir.holds_files(out):
-        raise rundir.RunDirError(f"{out} already exists and is not empty; continue it with --resume {out} "
-                                 "or choose another --out")
+    if writes:
+        rundir.check_out(out, resume)
+    with rundir.locked(out) if writes and resume else contextlib.nullcontext():
+        run = _prepare(cfg, members, out, resume, mesh, replicas, devices, show and is_primary())
+        with rundir.created(out) if writes and not resume else contextlib.nullcontext():
+            return _train(run, out, callback, should_stop, show and is_primary(), t0)
+
+
+@dataclasses.dataclass
+class _Run:
+    """A run checked and ready: its program compiled, and a resumed run's state and rows read."""
+
+    cfg: Any
+    members: list[dict]
+    program: Program
+    hparams: list[dict]
+    seeds: list[int]
+    compiled: tuple = ()  # (run_chunk, evaluate, init) where there are steps to go
+    state: Any = None  # restored; None: init from hparams and seeds
+    rows: Optional[list] = None  # a resumed run's metrics.jsonl rows up to its checkpoint
+    damaged: list = dataclasses.field(default_factory=list)  # (path, error) of newer checkpoints passed over
+    saved: Optional[int] = None  # env step of that checkpoint
+    wall0: float = 0.0
+
+
+def _prepare(cfg, members, out, resume, mesh, replicas, devices, show) -> _Run:
+    """The run's checks, reads and compiles, in one pass that writes nothing."""
     if resume:
         record = rundir.read_record(out)
         saved_cfg = load_config(record)
@@ -268,45 +274,54 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         raise ConfigError(f"cannot resume {out}: its members differ from the saved ones {record['members']}")
     if cfg.impl is None and getattr(program.loop.env, "impl", None):  # record the physics it chose
         cfg = cfg.replace(impl=program.loop.env.impl)
-    num_agents, num_members = len(seeds), len(members)
+    run = _Run(cfg, members, program, hparams, seeds)
     like = program.abstract_state(hparams[0])
     state_bytes = checkpoint.nbytes(like)
     agree(lambda: check_memory(program, like, state_bytes))
-    total = program.total_steps
-    ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
-    state, history, wall0, saved = None, [], 0.0, None
+    meta: dict = {}
     if resume:
-        state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like))
-        saved, wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
+        state, meta, run.damaged = checkpoint.restore_newest(os.path.join(out, rundir.CHECKPOINT_DIR), _like_at(like))
+        run.saved, run.wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
         if state.buffer is None:
             state = state.replace(buffer=checkpoint.empty_buffer(like.buffer, program.sharding))
-        state = state.replace(buffer=checkpoint.grow_buffer(state.buffer, like.buffer.capacity, program.sharding))
-        rows = [r for r in rundir.read_rows(out) if r["env_steps"] <= saved]
-        history = [{k: np.asarray([np.nan if x is None else x for x in v], np.float64) if isinstance(v, list) else v
-                    for k, v in r.items()} for r in rows]
-        if writes:
-            for path, error in damaged:
-                print(f"jaxsac: warning: {error}; it is kept as {checkpoint.set_aside(path)} and the run resumes "
-                      f"from env step {saved:,}", file=sys.stderr, flush=True)
-            rundir.keep_rows(out, rows)
-    done = saved or 0
-    if show and done < total:
-        agents_ = agents_text(num_agents)
-        if resume:
-            note = "" if meta.get("has_buffer") else " (its checkpoint has no replay buffer: it refills from here)"
-            print(f"jaxsac: resuming {out} at env step {done:,} of {total:,} ({agents_}){note}", file=sys.stderr, flush=True)
-        else:
-            print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {total:,} env steps x {agents_}"
-                  + (f"; run directory {out}" if out else ""), file=sys.stderr, flush=True)
-    if done < total:  # a restored state needs no init compiled
-        fresh = hparams[0] if state is None else None
-        run_chunk, evaluate, init = compile_within_memory(program, like, state_bytes, fresh, show)
+        run.state = state.replace(buffer=checkpoint.grow_buffer(state.buffer, like.buffer.capacity, program.sharding))
+        run.rows = [r for r in rundir.read_rows(out) if r["env_steps"] <= run.saved]
+    done, total = run.saved or 0, program.total_steps
+    if done < total:
+        if show:
+            agents_ = agents_text(len(seeds))
+            if resume:
+                note = "" if meta.get("has_buffer") else " (its checkpoint has no replay buffer: it refills from here)"
+                print(f"jaxsac: resuming {out} at env step {done:,} of {total:,} ({agents_}){note}", file=sys.stderr,
+                      flush=True)
+            else:
+                print(f"jaxsac: training SAC {cfg.algo} on {cfg.env} for {total:,} env steps x {agents_}"
+                      + (f"; run directory {out}" if out else ""), file=sys.stderr, flush=True)
+        fresh = hparams[0] if run.state is None else None  # a restored state needs no init compiled
+        run.compiled = compile_within_memory(program, like, state_bytes, fresh, show)
+    return run
+
+
+def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
+    cfg, members, program, state, saved, wall0 = run.cfg, run.members, run.program, run.state, run.saved, run.wall0
+    history = [{k: np.asarray([np.nan if x is None else x for x in v], np.float64) if isinstance(v, list) else v
+                for k, v in r.items()} for r in run.rows or []]
+    writes = is_primary() and out is not None
     if writes:
-        rundir.write_record(out, cfg, members, replicas)
+        for path, error in run.damaged:
+            print(f"jaxsac: warning: {error}; it is kept as {checkpoint.set_aside(path)} and the run resumes "
+                  f"from env step {saved:,}", file=sys.stderr, flush=True)
+        if run.rows is not None:
+            rundir.keep_rows(out, run.rows)
+        rundir.write_record(out, cfg, members, program.replicas)
+    total, done = program.total_steps, saved or 0
     if done >= total:  # only a resumed run (a fresh one has total >= 1 steps to go), its state restored
         return Result(cfg, members, program, state, history, already_done=True)
+    run_chunk, evaluate, init = run.compiled
     if state is None:
-        state = init(*population_inputs(program, hparams, seeds))
+        state = init(*population_inputs(program, run.hparams, run.seeds))
+    num_agents, num_members = len(run.seeds), len(members)
+    ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
     log = rundir.MetricsLog(out, num_members, saved) if writes else None
     progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
     finite = jax.jit(_finite_by_part)

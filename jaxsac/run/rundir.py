@@ -65,28 +65,85 @@ _HELD: dict[str, int] = {}
 @contextlib.contextmanager
 def locked(run_dir: str):
     """Hold the run directory's lock (re-entrant): a flock on RUN_DIR/.lock, which the kernel drops
-    however the holder exits. A second process gets a one-line RunLocked naming the holder's pid."""
+    however the holder exits. A second process gets a one-line RunLocked naming the holder's pid.
+    A lock file this creates is removed again when the block raises."""
     import fcntl
-    key = os.path.realpath(run_dir)
+    key, path = os.path.realpath(run_dir), os.path.join(run_dir, LOCK_FILE)
     if key in _HELD:
         yield
         return
-    fd = os.open(os.path.join(run_dir, LOCK_FILE), os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
-        os.close(fd)
-        raise RunLocked(f"another process (pid {holder}) is training in {run_dir}; wait for it to finish or "
-                        "stop it first") from None
+    while True:
+        created = not os.path.lexists(path)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunLocked(f"another process (pid {holder}) is training in {run_dir}; wait for it to finish or "
+                            "stop it first") from None
+        with contextlib.suppress(FileNotFoundError):
+            if os.path.samestat(os.fstat(fd), os.stat(path)):
+                break
+        os.close(fd)  # a holder that failed removed the file it had created: lock the one there now
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
     _HELD[key] = fd
     try:
         yield
+    except BaseException:
+        if created:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(path)
+        raise
     finally:
         del _HELD[key]
         os.close(fd)
+
+
+def check_out(run_dir: str, resume: bool = False) -> None:
+    """A one-line RunDirError unless `run_dir` can be created for a new run (or, with `resume`,
+    is a directory); writes nothing."""
+    if os.path.exists(run_dir) and not os.path.isdir(run_dir):
+        raise RunDirError(f"--out {run_dir} is a file; give a directory")
+    if resume:
+        if not os.path.isdir(run_dir):
+            raise RunDirError(f"cannot resume: run directory {run_dir} does not exist")
+        return
+    if holds_files(run_dir):
+        raise RunDirError(f"{run_dir} already exists and is not empty; continue it with --resume {run_dir} "
+                          "or choose another --out")
+    parent = missing_dirs(run_dir)[1]
+    if not os.path.isdir(parent):
+        raise RunDirError(f"--out {run_dir} is under {parent}, which is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RunDirError(f"--out {run_dir} cannot be created: {parent} is not writable")
+
+
+def missing_dirs(path: str) -> tuple[list[str], str]:
+    """(the directories from `path` up that do not exist, deepest first; the first that exists)."""
+    missing, path = [], os.path.abspath(path)
+    while not os.path.lexists(path):
+        missing.append(path)
+        path = os.path.dirname(path)
+    return missing, path
+
+
+@contextlib.contextmanager
+def created(run_dir: str):
+    """Create a new run's directory (with its missing parents) and hold its lock; where the block
+    raises before anything is written there, remove them again."""
+    missing = missing_dirs(run_dir)[0]
+    os.makedirs(run_dir, exist_ok=True)
+    try:
+        with locked(run_dir):
+            check_out(run_dir)  # another process may have started a run here meanwhile
+            yield
+    except BaseException:
+        for path in missing:
+            with contextlib.suppress(OSError):  # not empty: the run wrote there
+                os.rmdir(path)
+        raise
 
 
 def holds_files(run_dir: str) -> bool:
