@@ -87,6 +87,11 @@ class LoopState:
     eval_key: PRNGKey  # evaluation only, so evaluating never changes training
     env_steps: jax.Array  # int32, summed over this replica's envs
     grad_steps: jax.Array  # int32
+    # The training return of the latest chunk in which episodes ended (mean over them and the
+    # replicas; NaN before any did), and the run's env step (all replicas) of the last of those
+    # ends (-1 before): a long episode leaves most chunks without a return of their own.
+    last_return: jax.Array  # float32
+    last_return_step: jax.Array  # int32
 
 
 class Loop(NamedTuple):
@@ -150,7 +155,8 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
             buffer=ReplayBuffer.create(buffer_capacity(cfg), example, batch_size=cfg.batch_size, num_envs=num_envs),
             env_state=jax.vmap(env.reset)(jax.random.split(key_env, num_envs)),
             obs_stats=RunningStats.create(env.observation_size), key=key_loop, eval_key=key_eval,
-            env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
+            env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32),
+            last_return=jnp.full((), jnp.nan, jnp.float32), last_return_step=jnp.full((), -1, jnp.int32))
 
     def update_all(agent_state, buffer: ReplayBuffer, stats: RunningStats, key):
         # The iteration's batches in one gather and one normalization, then the updates in turn.
@@ -181,20 +187,30 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
         ts = ts.replace(agent=agent_state, buffer=buffer, env_state=env_state, obs_stats=stats, key=key,
                         env_steps=env_steps, grad_steps=ts.grad_steps + learning.astype(jnp.int32) * updates)
         # NaN/inf physics (`StepResult.invalid`): the driver stops the run before the chunk is saved.
-        return ts, {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
-                    "return_sum": jnp.sum(step.done * step.episode_return),
-                    "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(step.invalid)}
+        out = {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
+               "return_sum": jnp.sum(step.done * step.episode_return),
+               "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(step.invalid)}
+        return ts, out
 
     def run_chunk(ts: LoopState) -> tuple[LoopState, dict]:
         ts, out = jax.lax.scan(iteration, ts, None, length=iterations_per_chunk)
         learned = jnp.sum(out["learning"])
         # Sum, then divide: a constant (v1's alpha) averages to itself.
         metrics = {k: jnp.sum(v * out["learning"]) / jnp.maximum(learned, 1.0) for k, v in out["metrics"].items()}
-        episodes = psum(jnp.sum(out["episodes"]))
+        ended = psum(out["episodes"])  # [iterations]: episodes ended in each
+        episodes = jnp.sum(ended)
         per_episode = lambda x: jnp.where(episodes > 0, psum(jnp.sum(x)) / jnp.maximum(episodes, 1.0), jnp.nan)  # noqa: E731
-        metrics.update(env_steps=psum(ts.env_steps), grad_steps=ts.grad_steps, episodes=episodes,
-                       episode_return=per_episode(out["return_sum"]), episode_length=per_episode(out["length_sum"]),
-                       invalid_steps=psum(jnp.sum(out["invalid"])))
+        episode_return, steps = per_episode(out["return_sum"]), psum(ts.env_steps)
+        # The iterations after the last one in which an episode ended, each one step of every env.
+        after = jnp.argmax(ended[::-1] > 0).astype(jnp.int32)
+        ts = ts.replace(last_return=jnp.where(episodes > 0, episode_return, ts.last_return),
+                        last_return_step=jnp.where(episodes > 0, steps - after * psum(jnp.int32(num_envs)),
+                                                   ts.last_return_step))
+        metrics.update(env_steps=steps, grad_steps=ts.grad_steps, episodes=episodes, episode_return=episode_return,
+                       episode_length=per_episode(out["length_sum"]), invalid_steps=psum(jnp.sum(out["invalid"])),
+                       last_episode_return=ts.last_return,
+                       last_episode_env_steps_ago=jnp.where(ts.last_return_step >= 0, steps - ts.last_return_step,
+                                                            jnp.nan).astype(jnp.float32))
         return ts, metrics
 
     def act(agent_state, stats: RunningStats, obs, key=None, deterministic: bool = True):

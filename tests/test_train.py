@@ -9,7 +9,7 @@ import jaxsac
 from jaxsac import agents, losses
 from jaxsac.agents import sac
 from jaxsac.config import ConfigError, TrainConfig
-from jaxsac.run import driver, population
+from jaxsac.run import driver, population, rundir
 from jaxsac.types import Transition
 
 TINY = dict(hidden_sizes=(16, 16), total_steps=400, log_every=100, eval_every=200, eval_episodes=2,
@@ -246,3 +246,24 @@ def test_unknown_env_is_a_clear_error():
 def test_negative_seed_is_refused():
     with pytest.raises(ConfigError, match="seed must be a non-negative integer, got -1"):
         TrainConfig(seed=-1)
+
+
+def test_every_row_holds_the_latest_training_return_and_how_long_ago_it_ended(capsys):
+    # Episodes of 7 iterations, chunks of 3: most chunks see no episode end of their own.
+    cfg = TrainConfig(episode_length=7, num_envs=2, hidden_sizes=(8, 8), total_steps=30, log_every=6,
+                      learning_starts=10_000, batch_size=8, eval_every=6, eval_episodes=1)
+    rows = train(cfg).history
+    assert [r["env_steps"] for r in rows] == [6, 12, 18, 24, 30]
+    assert [float(r["episodes"][0]) for r in rows] == [0, 0, 2, 0, 2]  # both envs end at env steps 14 and 28
+    own = [float(r["episode_return"][0]) for r in rows]
+    latest = [float(r["last_episode_return"][0]) for r in rows]
+    np.testing.assert_array_equal(latest, [np.nan, np.nan, own[2], own[2], own[4]])
+    assert own[2] != own[4]
+    np.testing.assert_array_equal([float(r["last_episode_env_steps_ago"][0]) for r in rows], [np.nan, np.nan, 4, 10, 2])
+    # The progress line says it with its age.
+    progress = rundir.Progress(30, 0, "SAC v1")
+    for row in rows[1:4:2]:
+        progress.update(row)
+    lines = capsys.readouterr().err.splitlines()
+    assert "train return -  eval return" in lines[0]
+    assert f"train return {own[2]:.1f} (10 steps ago)  eval return" in lines[1]

@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxsac.run.population import all_processes, barrier, is_key, is_primary
 
-FORMAT = 2
+FORMAT = 3  # 3: the loop state carries the latest training return
 CHECKSUMS = "checksums.json"
 _STEP = re.compile(r"^step_(\d+)$")
 

@@ -28,7 +28,8 @@ DIVERGED = 1e10
 # What a resumed run may change: nothing that alters the steps already taken.
 RESUMABLE = ("total_steps", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
 # Metrics of the loop (not of the agent's update), some NaN by design.
-LOOP_METRICS = ("env_steps", "grad_steps", "episodes", "episode_return", "episode_length", "invalid_steps")
+LOOP_METRICS = ("env_steps", "grad_steps", "episodes", "episode_return", "episode_length", "invalid_steps",
+                "last_episode_return", "last_episode_env_steps_ago")
 
 
 class RunStopped(Exception):

@@ -273,8 +273,8 @@ def compiling(what: str, show: bool = True, stream=None):
 
 
 class Progress:
-    """A rich progress bar (env steps, steps/s, ETA, latest eval return) on a terminal; plain
-    lines at every evaluation elsewhere."""
+    """A rich progress bar (env steps, steps/s, the latest training and eval returns, ETA) on a
+    terminal; plain lines at every evaluation elsewhere."""
 
     def __init__(self, total: int, start: int, label: str, show: bool = True, stream=None):
         self.stream, self.total, self.label = stream or sys.stderr, total, label
@@ -283,21 +283,33 @@ class Progress:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress as Bar, TextColumn, TimeRemainingColumn
             self._bar = Bar(TextColumn("[bold]{task.description}"), BarColumn(bar_width=12), MofNCompleteColumn(),
-                            TextColumn("env steps · {task.fields[sps]}/s · eval {task.fields[eval]} · ETA"),
+                            TextColumn("env steps · {task.fields[sps]}/s · train {task.fields[train]} · eval "
+                                       "{task.fields[eval]} · ETA"),
                             TimeRemainingColumn(compact=True), console=Console(file=self.stream))
-            self._task = self._bar.add_task(label, total=total, completed=start, sps="-", eval="-")
+            self._task = self._bar.add_task(label, total=total, completed=start, sps="-", train="-", eval="-")
             self._bar.start()
+
+    @staticmethod
+    def train_return(row: dict) -> str:
+        """The latest training return (mean over the agents) and how long ago its episodes ended."""
+        mean = _nanmean(row.get("last_episode_return", []))
+        if mean is None:
+            return "-"
+        ago = np.nanmax(np.asarray(row["last_episode_env_steps_ago"], np.float64))
+        return f"{mean:.1f} ({int(ago):,} steps ago)"
 
     def update(self, row: dict) -> None:
         mean = _nanmean(row["eval_return_mean"]) if "eval_return_mean" in row else None
         shown = "-" if mean is None else f"{mean:.1f}"
         if self._bar is not None:
-            fields = {"sps": f"{row['steps_per_second']:,.0f}", **({"eval": shown} if "eval_return_mean" in row else {})}
+            fields = {"sps": f"{row['steps_per_second']:,.0f}", "train": self.train_return(row),
+                      **({"eval": shown} if "eval_return_mean" in row else {})}
             self._bar.update(self._task, completed=row["env_steps"], **fields)
         elif self.show and "eval_return_mean" in row:
             eta = (self.total - row["env_steps"]) / max(row["steps_per_second"], 1e-9)
             print(f"{self.label}: env step {row['env_steps']:,}/{self.total:,}  {row['steps_per_second']:,.0f} steps/s"
-                  f"  eval return {shown}  ETA {eta:.0f} s  ({time.strftime('%H:%M:%S')})", file=self.stream, flush=True)
+                  f"  train return {self.train_return(row)}  eval return {shown}  ETA {eta:.0f} s  "
+                  f"({time.strftime('%H:%M:%S')})", file=self.stream, flush=True)
 
     def close(self) -> None:
         if self._bar is not None:
