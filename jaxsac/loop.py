@@ -190,6 +190,8 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
         out = {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
                "return_sum": jnp.sum(step.done * step.episode_return),
                "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(step.invalid)}
+        if env.solver_limits:
+            out["solver_limited"] = jnp.sum(step.solver_limited)
         return ts, out
 
     def run_chunk(ts: LoopState) -> tuple[LoopState, dict]:
@@ -211,6 +213,8 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
                        last_episode_return=ts.last_return,
                        last_episode_env_steps_ago=jnp.where(ts.last_return_step >= 0, steps - ts.last_return_step,
                                                             jnp.nan).astype(jnp.float32))
+        if env.solver_limits:
+            metrics["solver_limit_steps"] = psum(jnp.sum(out["solver_limited"]))
         return ts, metrics
 
     def act(agent_state, stats: RunningStats, obs, key=None, deterministic: bool = True):

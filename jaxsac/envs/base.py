@@ -30,6 +30,8 @@ class StepResult(NamedTuple):
     `invalid` (float32 0/1) marks a transition not to learn from: `next_obs` or `reward` not
     finite, or broken physics flagged by the simulator (Playground's DMC `done`: NaN qpos/qvel).
     It is neither a termination nor a truncation: the env is not reset and the run should stop.
+    `solver_limited` (float32 0/1) marks a step whose physics solver stopped at its iteration
+    limit (`RawEnv.solver_limited`; always 0 where the env does not report it).
     """
 
     next_obs: jax.Array
@@ -40,6 +42,7 @@ class StepResult(NamedTuple):
     episode_return: jax.Array
     episode_length: jax.Array
     invalid: jax.Array
+    solver_limited: jax.Array
 
 
 class RawEnv(abc.ABC):
@@ -53,6 +56,7 @@ class RawEnv(abc.ABC):
     action_low: np.ndarray
     action_high: np.ndarray
     default_episode_length: int
+    solver_limits = False  # whether `solver_limited` reports anything
 
     @abc.abstractmethod
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
@@ -66,6 +70,11 @@ class RawEnv(abc.ABC):
         """`step` plus `invalid`: 1 where the simulator itself flags broken physics (here never)."""
         inner, obs, reward, terminated = self.step(inner, action)
         return inner, obs, reward, terminated, jnp.zeros((), jnp.float32)
+
+    def solver_limited(self, inner: Any) -> jax.Array:
+        """1 (float32) where the step that led to `inner` stopped its physics solver at an iteration
+        limit (here never)."""
+        return jnp.zeros((), jnp.float32)
 
 
 def check_positive_int(value, what: str) -> None:
@@ -82,6 +91,7 @@ class AutoResetEnv:
         check_positive_int(episode_length, "episode_length")
         self.raw, self.name, self.backend = raw, raw.name, raw.backend
         self.impl = getattr(raw, "impl", None)  # MuJoCo Playground's physics (jax or warp)
+        self.solver_limits = bool(raw.solver_limits)
         self.observation_size = int(raw.observation_size)
         self.action_size = int(raw.action_size)
         self.episode_length = int(episode_length)
@@ -125,7 +135,7 @@ class AutoResetEnv:
         stepped = EnvState(inner=inner, obs=next_obs, step_count=step_count, episode_return=episode_return, key=key)
         result = StepResult(next_obs=next_obs, reward=reward, terminated=terminated, truncated=truncated,
                             done=jnp.maximum(terminated, truncated), episode_return=episode_return,
-                            episode_length=step_count, invalid=invalid)
+                            episode_length=step_count, invalid=invalid, solver_limited=self.raw.solver_limited(inner))
         return stepped, result, reset_key
 
     def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:

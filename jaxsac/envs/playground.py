@@ -50,6 +50,8 @@ _MENAGERIE_REASON = (
 )
 
 INSTALL_HINT = f"pip install 'jaxsac[playground]' (playground=={PLAYGROUND_VERSION})"
+# Set (to anything but 0) to keep MuJoCo Warp's own message at each step that reaches its solver's limit.
+WARP_MESSAGES = "JAXSAC_WARP_MESSAGES"
 
 
 def is_playground(name: str) -> bool:
@@ -163,6 +165,23 @@ def _is_none(x) -> bool:
     return x is None
 
 
+def _solver_limit_bits(env) -> int:
+    """The bits of MuJoCo Warp's overflow mask that mean "solver or linesearch iterations limit
+    reached"; the model of `env` (a Playground env) stops printing them unless WARP_MESSAGES is set.
+    Warp prints from inside its kernel, a line (and a hint) per env and physics step: Playground's DMC
+    models allow 4 solver iterations for speed, and a GPU run printed thousands of lines. The loop
+    counts those steps instead (`solver_limit_steps`)."""
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+    bits = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    env = getattr(env, "unwrapped", env)
+    model = getattr(env, "_mjx_model", None)
+    opt = getattr(getattr(model, "opt", None), "_impl", None)
+    if os.environ.get(WARP_MESSAGES, "0") == "0" and hasattr(opt, "warn_overflow"):
+        quiet = opt.replace(warn_overflow=opt.warn_overflow & ~bits)
+        env._mjx_model = model.replace(opt=model.opt.replace(_impl=quiet))
+    return bits
+
+
 class PlaygroundEnv(RawEnv):
     """A MuJoCo Playground env; inner state is Playground's own `State`.
 
@@ -211,6 +230,8 @@ class PlaygroundEnv(RawEnv):
         self._warp_template = impl_data if type(impl_data).__name__ == "DataWarp" else None
         if self._warp_template is not None:
             abstract = self._from_warp(abstract)
+        self._limit_bits = _solver_limit_bits(env) if self._warp_template is not None else 0
+        self.solver_limits = self._limit_bits != 0
         # MJX's state holds zero-size arrays (e.g. the contacts of a model without any), which
         # checkpoints cannot store: the inner state keeps None in their place (see `_pack`).
         leaves, self._full_treedef = jax.tree.flatten(abstract, is_leaf=_is_none)
@@ -250,6 +271,8 @@ class PlaygroundEnv(RawEnv):
         """Inverse of `_from_warp`: the template's DataWarp with this env's fields put back."""
         template = self._warp_template
         fresh = dict(state.data._impl)
+        # Warp only ever sets bits of its overflow mask: cleared, they tell of the next step alone.
+        fresh["overflow"] = jnp.zeros_like(fresh["overflow"])
         for f in dataclasses.fields(template):
             like = getattr(template, f.name)
             if f.name not in fresh and isinstance(like, jax.ShapeDtypeStruct):
@@ -284,6 +307,11 @@ class PlaygroundEnv(RawEnv):
     def step(self, inner, action):
         inner, obs, reward, terminated, _ = self.step_checked(inner, action)
         return inner, obs, reward, terminated
+
+    def solver_limited(self, inner) -> jax.Array:
+        if not self._limit_bits:
+            return super().solver_limited(inner)
+        return ((inner.data._impl["overflow"] & self._limit_bits) != 0).astype(jnp.float32)
 
     def step_checked(self, inner, action):
         inner = self._unpack(inner)

@@ -17,6 +17,7 @@ import numpy as np
 
 from jaxsac import agents, sweep
 from jaxsac.config import ConfigError, TrainConfig
+from jaxsac.envs import playground
 from jaxsac.plotting import plot_runs
 from jaxsac.run import checkpoint, memory, rundir
 from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_primary, make_mesh, make_program,
@@ -29,7 +30,7 @@ DIVERGED = 1e10
 RESUMABLE = ("total_steps", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
 # Metrics of the loop (not of the agent's update), some NaN by design.
 LOOP_METRICS = ("env_steps", "grad_steps", "episodes", "episode_return", "episode_length", "invalid_steps",
-                "last_episode_return", "last_episode_env_steps_ago")
+                "last_episode_return", "last_episode_env_steps_ago", "solver_limit_steps")
 
 
 class RunStopped(Exception):
@@ -327,7 +328,7 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
     progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
     finite = jax.jit(_finite_by_part)
     result = Result(cfg, members, program, state, history)
-    last_eval, last_ckpt = done // cfg.eval_every, done // cfg.checkpoint_every
+    last_eval, last_ckpt, limited = done // cfg.eval_every, done // cfg.checkpoint_every, 0
 
     def name(a: int) -> str:
         m, k = divmod(a, cfg.num_seeds)
@@ -343,7 +344,7 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
             row = {"env_steps": step, "grad_steps": int(metrics.pop("grad_steps")[0]),
                    "steps_per_second": (step - done) / max(chunk_s, 1e-9)}
             row.update(metrics)
-            done = step
+            chunk_steps, done = step - done, step
             bad = _first_bad(row, to_host(finite(state.agent)), num_agents)
             if bad is not None:
                 what, a = bad
@@ -362,6 +363,13 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
                     if show:
                         print(f"jaxsac: warning: {name(a)} is diverging: {result.diverged[a]} (no healthy run passes "
                               f"|x| > {DIVERGED:.0e})", file=sys.stderr, flush=True)
+            chunk_limited = int(np.sum(row.get("solver_limit_steps", 0)))
+            if show and chunk_limited and not limited:  # said once, and summed up at the end
+                print(f"jaxsac: MuJoCo Warp's solver stopped at its iteration limit in "
+                      f"{_share(chunk_limited, chunk_steps * num_agents)} of the chunk to env step {step:,}; "
+                      f"metrics.jsonl counts them (solver_limit_steps); {playground.WARP_MESSAGES}=1 prints Warp's "
+                      "own message at each", file=sys.stderr, flush=True)
+            limited += chunk_limited
             history.append(row)
             if log is not None:
                 log.write({k: v for k, v in row.items() if k != "eval_returns"})
@@ -387,9 +395,16 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
                 plot_runs([out], os.path.join(out, rundir.CURVES_FILE))
             except ValueError as error:
                 print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
+    if show and limited:
+        print(f"jaxsac: MuJoCo Warp's solver stopped at its iteration limit in "
+              f"{_share(limited, (done - (run.saved or 0)) * num_agents)} of the run", file=sys.stderr, flush=True)
     if writes and num_members > 1 and not result.stopped:
         sweep.write_summary(out, result)
     return result
+
+
+def _share(n: int, steps: int) -> str:
+    return f"{n:,} of {steps:,} env steps ({100 * n / max(steps, 1):.1f}%)"
 
 
 def _first_bad(row: dict, finite: dict, n: int) -> Optional[tuple[str, int]]:
