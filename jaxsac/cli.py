@@ -36,6 +36,69 @@ commands:
 """
 
 
+# JAX's persistent compilation cache: "off", or the directory (default: the user's cache directory).
+CACHE_VARIABLE = "JAXSAC_COMPILATION_CACHE"
+
+
+def compilation_cache() -> Optional[str]:
+    """Turn on JAX's persistent compilation cache for the commands that compile (train, sweep, eval,
+    render), so that a run of programs compiled before (a rerun, a resume, another seed or learning
+    rate, eval, render) reads them back. Where it goes: JAXSAC_COMPILATION_CACHE (a directory, or
+    "off"), else the directory JAX was given (JAX_COMPILATION_CACHE_DIR), else
+    $XDG_CACHE_HOME/jaxsac/jax (~/.cache/jaxsac/jax). A directory that cannot be created leaves it
+    off. Returns the directory, None where off."""
+    import jax
+    chosen = os.environ.get(CACHE_VARIABLE, "").strip()
+    if chosen.lower() == "off":
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    if not chosen and jax.config.jax_compilation_cache_dir:
+        _replace_damaged_entries()
+        return jax.config.jax_compilation_cache_dir
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    path = chosen or os.path.join(xdg if os.path.isabs(xdg) else os.path.expanduser(os.path.join("~", ".cache")),
+                                  "jaxsac", "jax")
+    from jaxsac.run import rundir
+    existing = rundir.missing_dirs(path)[1]
+    if not (os.path.isdir(existing) and os.access(existing, os.W_OK | os.X_OK)):
+        if chosen:
+            print(f"jaxsac: warning: {CACHE_VARIABLE}={chosen} is not a directory that can be written: the "
+                  "compilation cache is off", file=sys.stderr)
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        # Every program worth reading back: the small ones compile in well under a second.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    _replace_damaged_entries()
+    return path
+
+
+def _replace_damaged_entries() -> None:
+    """JAX reads a damaged cache entry (a file truncated by a full disk or a killed write, or
+    corrupted) with a two-line warning, compiles the program anew and keeps the entry, so every
+    later run would do the same: here the entry is removed, in one line, and the new compile takes
+    its place. JAX has no hook for it: this wraps its reader, and does nothing where that is gone."""
+    from jax._src import compilation_cache as cache
+    read = getattr(cache, "get_executable_and_time", None)
+    if read is None or getattr(read, "jaxsac", False):
+        return
+
+    def read_or_replace(cache_key, *args, **kwargs):
+        try:
+            return read(cache_key, *args, **kwargs)
+        except Exception as error:
+            import jax
+            path = os.path.join(str(jax.config.jax_compilation_cache_dir), f"{cache_key}-cache")
+            with contextlib.suppress(OSError):
+                os.remove(path)
+            print(f"jaxsac: warning: compilation cache entry {path} is damaged ({' '.join(str(error).split())[:120]}): "
+                  "compiled anew", file=sys.stderr, flush=True)
+            return None, None
+
+    read_or_replace.jaxsac = True
+    cache.get_executable_and_time = read_or_replace
+
+
 class UsageError(Exception):
     """Bad input: one line, exit status 2."""
 
@@ -454,6 +517,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         if argv[0] not in COMMANDS:
             raise UsageError(f"unknown command {argv[0]!r}; choose one of {', '.join(COMMANDS)}")
+        if argv[0] != "plot" and not {"-h", "--help"} & set(argv):
+            compilation_cache()
         return COMMANDS[argv[0]](argv[1:])
     except (UsageError, ConfigError, RunDirError, CheckpointError) as error:
         what = "cannot resume: " if isinstance(error, CheckpointError) and "--resume" in argv else ""

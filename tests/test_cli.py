@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from _runs import SMALL, TINY, cli_env, fails, run_cli, snapshot, step_dir, trained_copy
+from _runs import SMALL, TINY, cli_env, fails, flip_byte, run_cli, snapshot, step_dir, trained_copy
 from jaxsac import cli, presets
 from jaxsac.cli import main
 from jaxsac.config import TrainConfig
@@ -632,3 +632,84 @@ def test_a_compile_shows_a_transient_spinner_on_a_terminal_and_two_lines_elsewhe
     assert hidden.getvalue() == ""
     # Logs, nohup and CI see when the compile starts and how long it took.
     assert re.fullmatch(r"jaxsac: compiling the programs \.\.\.\njaxsac: compiled in 0\.\d s\n", log.getvalue())
+
+
+@pytest.fixture
+def jax_cache_config(monkeypatch):
+    """`cli.compilation_cache` sets JAX's global config: it is put back afterwards."""
+    names = ("jax_compilation_cache_dir", "jax_enable_compilation_cache", "jax_persistent_cache_min_compile_time_secs")
+    saved = {name: getattr(jax.config, name) for name in names}
+    for variable in (cli.CACHE_VARIABLE, "XDG_CACHE_HOME", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        monkeypatch.delenv(variable, raising=False)
+    yield
+    for name, value in saved.items():
+        jax.config.update(name, value)
+
+
+def test_the_compilation_cache_is_on_in_the_users_cache_directory_unless_moved_or_off(tmp_path, monkeypatch, capsys,
+                                                                                      jax_cache_config):
+    # A directory JAX was given (JAX_COMPILATION_CACHE_DIR; here the tests' own) is kept.
+    assert cli.compilation_cache() == jax.config.jax_compilation_cache_dir is not None
+    jax.config.update("jax_compilation_cache_dir", None)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cli.compilation_cache() == jax.config.jax_compilation_cache_dir == str(tmp_path / "home/.cache/jaxsac/jax")
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.2
+    assert not (tmp_path / "home").exists()  # made by the first program written to it
+    jax.config.update("jax_compilation_cache_dir", None)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.compilation_cache() == str(tmp_path / "xdg/jaxsac/jax")
+    # Moved: JAXSAC_COMPILATION_CACHE wins over JAX's own.
+    monkeypatch.setenv(cli.CACHE_VARIABLE, str(tmp_path / "mine"))
+    assert cli.compilation_cache() == jax.config.jax_compilation_cache_dir == str(tmp_path / "mine")
+    # A directory that cannot be written leaves it off, in a line where the user chose it.
+    (tmp_path / "afile").write_text("")
+    jax.config.update("jax_compilation_cache_dir", None)
+    monkeypatch.setenv(cli.CACHE_VARIABLE, str(tmp_path / "afile/cache"))
+    capsys.readouterr()
+    assert cli.compilation_cache() is None and jax.config.jax_compilation_cache_dir is None
+    assert capsys.readouterr().err == (f"jaxsac: warning: {cli.CACHE_VARIABLE}={tmp_path / 'afile/cache'} is not a "
+                                       "directory that can be written: the compilation cache is off\n")
+    monkeypatch.delenv(cli.CACHE_VARIABLE)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "afile"))
+    assert cli.compilation_cache() is None and capsys.readouterr().err == ""
+    # Off.
+    monkeypatch.setenv(cli.CACHE_VARIABLE, "off")
+    assert cli.compilation_cache() is None and jax.config.jax_enable_compilation_cache is False
+    assert os.listdir(tmp_path) == ["afile"]
+
+
+@pytest.fixture
+def own_compilation_cache(tmp_path, jax_cache_config):
+    """This process compiling through a cache directory of its own, every program written to it
+    (the session's cache again afterwards)."""
+    from jax.experimental.compilation_cache import compilation_cache as cache
+    cache.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    yield tmp_path / "cache"
+    cache.reset_cache()
+
+
+def test_eval_reads_its_program_back_and_past_a_damaged_entry(trained, own_compilation_cache, tmp_path, capsys):
+    cache = own_compilation_cache
+
+    def evaluate() -> str:
+        capsys.readouterr()
+        assert main(["eval", str(trained), "--episodes", "3", "--out", str(tmp_path / "eval.json")]) == 0
+        return capsys.readouterr().err
+
+    def entries() -> dict:
+        return {path.name: path.read_bytes() for path in cache.iterdir()}
+
+    evaluate()
+    written = entries()
+    (program,) = cache.glob("jit_eval_agent-*")
+    assert evaluate() == "" and entries() == written  # read back: nothing compiled anew
+    flip_byte(program)
+    broken = program.read_bytes()
+    (line,) = evaluate().splitlines()
+    assert re.fullmatch(rf"jaxsac: warning: compilation cache entry {re.escape(str(program))} is damaged \(.+\): "
+                        r"compiled anew", line), line
+    now = entries()
+    assert set(now) == set(written) and now[program.name] != broken  # the new compile took its place
+    assert evaluate() == "" and entries() == now
