@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from _runs import SMALL, TINY, cli_env, fails, run_cli, snapshot, step_dir, trained_copy
+from _runs import SMALL, TINY, cli_env, fails, flip_byte, run_cli, snapshot, step_dir, trained_copy
 from jaxsac import cli, presets
 from jaxsac.cli import main
 from jaxsac.config import TrainConfig
@@ -283,6 +283,34 @@ def test_bad_train_flags_are_one_line_errors(tmp_path, monkeypatch, capsys, flag
     assert list(tmp_path.iterdir()) == []  # no run directory, no runs/
 
 
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env", "NoSuchEnv-v0", "--total-steps", "5000"], r"unknown env 'NoSuchEnv-v0'"),
+        (["--buffer-size", "2000000000", "--total-steps", "2000000000", "--num-seeds", "1000"],
+         r"the replay buffer \(2,000,000,000 transitions x 1000 agents\) needs .* lower --buffer-size"),
+        (["--num-envs", "-4"], r"--num-envs must be > 0, got -4"),
+        (["--tau", "2"], r"--tau must be in \(0, 1\], got 2.0"),
+        (["--config", "elsewhere/config.json"], r"elsewhere/config.json is not readable JSON"),
+        (["--config", "elsewhere/notes.txt"], r"--config takes a run directory's config.json"),
+        (["--resume", "elsewhere"], r"elsewhere/config.json is not readable JSON"),
+        (["--resume", "nowhere"], r"run directory nowhere does not exist"),
+    ],
+)
+def test_bad_input_leaves_the_file_system_as_it_was(tmp_path, monkeypatch, capsys, flags, message):
+    # With the default run directory (runs/...) and with an --out whose parents do not exist.
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "config.json").write_text("{not json")
+    (tmp_path / "elsewhere" / "notes.txt").write_text("notes")
+    monkeypatch.chdir(tmp_path)
+    before = snapshot(tmp_path)
+    for out in ([], ["--out", str(tmp_path / "new" / "parents" / "run")]):
+        if flags[0] == "--resume" and out:
+            continue  # a resume continues in its own directory
+        fails(capsys, ["train", *flags, *out], message)
+        assert snapshot(tmp_path) == before
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     return trained_copy(tmp_path_factory)
@@ -378,10 +406,13 @@ def test_a_run_whose_programs_do_not_fit_is_refused_before_anything_is_written(t
     assert needs["eval"] == max(needs.values()) and needs["eval"] > lower + 1_000_000
     limit_to((lower + needs["eval"]) / 2)
     # The programs compile before XLA can count what they need: the compile's lines come first.
-    fails(capsys, ["train", *flags, "--out", tmp_path / "new"],
-          r"evaluating 20,000 episodes at once x 1 agent needs .* MB with the run's state, more than the .* MB of "
-          r"test memory; lower --eval-episodes", progress=True)
-    assert not (tmp_path / "new").exists()
+    # Neither the default run directory nor an --out and its parents are created.
+    monkeypatch.chdir(tmp_path)
+    for out in (["--out", tmp_path / "new" / "run"], []):
+        fails(capsys, ["train", *flags, *out],
+              r"evaluating 20,000 episodes at once x 1 agent needs .* MB with the run's state, more than the .* MB of "
+              r"test memory; lower --eval-episodes", progress=True)
+        assert not (tmp_path / "new").exists() and not (tmp_path / "runs").exists()
 
     # A resumed run: the training chunk needs more than the state, and the run stays as it was.
     run = shutil.copytree(trained, tmp_path / "run")
@@ -545,7 +576,8 @@ def test_other_commands_report_bad_input_in_one_line(trained, tmp_path, capsys):
     assert snapshot(trained) == before and os.listdir(tmp_path) == []
     # File-system errors are one line too.
     (tmp_path / "afile").write_text("")
-    fails(capsys, ["train", *TINY, "--out", tmp_path / "afile" / "run"], r"Not a directory \(.*afile/run\)")
+    fails(capsys, ["train", *TINY, "--out", tmp_path / "afile" / "run" / "deeper"],
+          r"--out .*afile/run/deeper is under .*afile, which is not a directory$")
     # A bad metrics row is named.
     bad = shutil.copytree(trained, tmp_path / "bad")
     (bad / "metrics.jsonl").write_text('{"env_steps": 1, "eval_return_mean": 3.0, "wall_time": 1}\n')
@@ -601,3 +633,84 @@ def test_a_compile_shows_a_transient_spinner_on_a_terminal_and_two_lines_elsewhe
     assert hidden.getvalue() == ""
     # Logs, nohup and CI see when the compile starts and how long it took.
     assert re.fullmatch(r"jaxsac: compiling the programs \.\.\.\njaxsac: compiled in 0\.\d s\n", log.getvalue())
+
+
+@pytest.fixture
+def jax_cache_config(monkeypatch):
+    """`cli.compilation_cache` sets JAX's global config: it is put back afterwards."""
+    names = ("jax_compilation_cache_dir", "jax_enable_compilation_cache", "jax_persistent_cache_min_compile_time_secs")
+    saved = {name: getattr(jax.config, name) for name in names}
+    for variable in (cli.CACHE_VARIABLE, "XDG_CACHE_HOME", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        monkeypatch.delenv(variable, raising=False)
+    yield
+    for name, value in saved.items():
+        jax.config.update(name, value)
+
+
+def test_the_compilation_cache_is_on_in_the_users_cache_directory_unless_moved_or_off(tmp_path, monkeypatch, capsys,
+                                                                                      jax_cache_config):
+    # A directory JAX was given (JAX_COMPILATION_CACHE_DIR; here the tests' own) is kept.
+    assert cli.compilation_cache() == jax.config.jax_compilation_cache_dir is not None
+    jax.config.update("jax_compilation_cache_dir", None)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cli.compilation_cache() == jax.config.jax_compilation_cache_dir == str(tmp_path / "home/.cache/jaxsac/jax")
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.2
+    assert not (tmp_path / "home").exists()  # made by the first program written to it
+    jax.config.update("jax_compilation_cache_dir", None)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.compilation_cache() == str(tmp_path / "xdg/jaxsac/jax")
+    # Moved: JAXSAC_COMPILATION_CACHE wins over JAX's own.
+    monkeypatch.setenv(cli.CACHE_VARIABLE, str(tmp_path / "mine"))
+    assert cli.compilation_cache() == jax.config.jax_compilation_cache_dir == str(tmp_path / "mine")
+    # A directory that cannot be written leaves it off, in a line where the user chose it.
+    (tmp_path / "afile").write_text("")
+    jax.config.update("jax_compilation_cache_dir", None)
+    monkeypatch.setenv(cli.CACHE_VARIABLE, str(tmp_path / "afile/cache"))
+    capsys.readouterr()
+    assert cli.compilation_cache() is None and jax.config.jax_compilation_cache_dir is None
+    assert capsys.readouterr().err == (f"jaxsac: warning: {cli.CACHE_VARIABLE}={tmp_path / 'afile/cache'} is not a "
+                                       "directory that can be written: the compilation cache is off\n")
+    monkeypatch.delenv(cli.CACHE_VARIABLE)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "afile"))
+    assert cli.compilation_cache() is None and capsys.readouterr().err == ""
+    # Off.
+    monkeypatch.setenv(cli.CACHE_VARIABLE, "off")
+    assert cli.compilation_cache() is None and jax.config.jax_enable_compilation_cache is False
+    assert os.listdir(tmp_path) == ["afile"]
+
+
+@pytest.fixture
+def own_compilation_cache(tmp_path, jax_cache_config):
+    """This process compiling through a cache directory of its own, every program written to it
+    (the session's cache again afterwards)."""
+    from jax.experimental.compilation_cache import compilation_cache as cache
+    cache.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    yield tmp_path / "cache"
+    cache.reset_cache()
+
+
+def test_eval_reads_its_program_back_and_past_a_damaged_entry(trained, own_compilation_cache, tmp_path, capsys):
+    cache = own_compilation_cache
+
+    def evaluate() -> str:
+        capsys.readouterr()
+        assert main(["eval", str(trained), "--episodes", "3", "--out", str(tmp_path / "eval.json")]) == 0
+        return capsys.readouterr().err
+
+    def entries() -> dict:
+        return {path.name: path.read_bytes() for path in cache.iterdir()}
+
+    evaluate()
+    written = entries()
+    (program,) = cache.glob("jit_eval_agent-*")
+    assert evaluate() == "" and entries() == written  # read back: nothing compiled anew
+    flip_byte(program)
+    broken = program.read_bytes()
+    (line,) = evaluate().splitlines()
+    assert re.fullmatch(rf"jaxsac: warning: compilation cache entry {re.escape(str(program))} is damaged \(.+\): "
+                        r"compiled anew", line), line
+    now = entries()
+    assert set(now) == set(written) and now[program.name] != broken  # the new compile took its place
+    assert evaluate() == "" and entries() == now
