@@ -9,7 +9,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from jaxsac.run.rundir import METRICS_FILE, RunDirError, read_record, read_rows
+from jaxsac.run.rundir import METRICS_FILE, RunDirError, read_record, read_rows, replacing
 
 
 @dataclasses.dataclass
@@ -92,5 +92,6 @@ def plot_runs(run_dirs: Sequence[str], out: str, labels: Optional[Sequence[str]]
     if not os.path.splitext(out)[1]:
         out += ".png"  # what matplotlib would write; the caller reports the real name
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    fig.savefig(out)
+    with replacing(out) as tmp:
+        fig.savefig(tmp)
     return out

@@ -13,6 +13,7 @@ import numpy as np
 
 from jaxsac.envs import BraxEnv, Pendulum
 from jaxsac.envs.playground import PlaygroundEnv
+from jaxsac.run.rundir import replacing
 
 
 def rollout(loop, state, index: int = 0) -> tuple[Any, np.ndarray, float]:
@@ -127,12 +128,13 @@ def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
     inners, shown, ret = rollout(loop, state, index)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     frames = np.flatnonzero(shown)
-    if isinstance(raw, BraxEnv):
-        pipeline = jax.tree.map(lambda x: x[frames], inners.pipeline_state)
-        write_brax_html(raw.env.sys, pipeline, out)
-    elif isinstance(raw, PlaygroundEnv):
-        qpos = np.asarray(inners.data.qpos)[frames]
-        write_mujoco_gif(raw.env.mj_model, qpos, out, control_dt=raw.control_dt)
-    else:
-        write_pendulum_gif(np.asarray(inners)[frames, 0], out, title=f"return {ret:.1f}")
+    with replacing(out) as tmp:
+        if isinstance(raw, BraxEnv):
+            pipeline = jax.tree.map(lambda x: x[frames], inners.pipeline_state)
+            write_brax_html(raw.env.sys, pipeline, tmp)
+        elif isinstance(raw, PlaygroundEnv):
+            qpos = np.asarray(inners.data.qpos)[frames]
+            write_mujoco_gif(raw.env.mj_model, qpos, tmp, control_dt=raw.control_dt)
+        else:
+            write_pendulum_gif(np.asarray(inners)[frames, 0], tmp, title=f"return {ret:.1f}")
     return out, ret

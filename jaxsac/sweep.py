@@ -13,6 +13,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from jaxsac.config import ConfigError
+from jaxsac.run.rundir import replacing
 
 LR_FIELDS = ("policy_lr", "q_lr", "v_lr", "alpha_lr")
 # Fields that some agent traces, so that a sweep refused them only because this one does not.
@@ -137,7 +138,7 @@ def write_summary(out: str, result) -> list[dict]:
     def hparams(row) -> list[str]:
         return [f"{row['hparams'][n]:g}" if n in row["hparams"] else "" for n in names]
 
-    with open(os.path.join(out, SUMMARY_CSV), "w", newline="") as f:
+    with replacing(os.path.join(out, SUMMARY_CSV)) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["rank", "member", *names, "eval_return_mean", "eval_return_std", *[f"seed_{s}" for s in seeds]])
         for row in summary:
@@ -150,7 +151,7 @@ def write_summary(out: str, result) -> list[dict]:
     lines += ["| " + " | ".join([str(row["rank"]), str(row["member"]), *hparams(row),
                                  f"{row['eval_return_mean']:.1f} ± {row['eval_return_std']:.1f}",
                                  *[f"{x:.1f}" for x in row["eval_returns"]]]) + " |" for row in summary]
-    with open(os.path.join(out, SUMMARY_MD), "w") as f:
+    with replacing(os.path.join(out, SUMMARY_MD)) as tmp, open(tmp, "w") as f:
         f.write("\n".join(lines) + "\n")
     _plot_ranking(summary, os.path.join(out, RANKING_PNG), f"{cfg.algo} on {cfg.env}, {cfg.total_steps} steps")
     return summary
@@ -175,5 +176,8 @@ def _plot_ranking(summary: list[dict], path: str, title: str) -> None:
     ax.set_title(title, fontsize=10)
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        with replacing(path) as tmp:
+            fig.savefig(tmp, dpi=120)
+    finally:
+        plt.close(fig)

@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import json
 import math
 import os
+import socket
 import sys
 import time
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -29,6 +31,51 @@ COUNTERS = ("env_steps", "grad_steps", "wall_time", "steps_per_second")
 
 class RunDirError(Exception):
     """A run directory that cannot be used as asked; the message is one line."""
+
+
+class WriteFailed(Exception):
+    """A file could not be written (no space, a read-only or vanished directory, permission denied); one line."""
+
+
+@contextlib.contextmanager
+def writing(what: str, where: str, then: Callable[[], str] = lambda: ""):
+    """An OSError of the writes inside becomes one WriteFailed line: `{what} {path} failed: {why}; {then()}`,
+    the path the error names (`where` if none)."""
+    try:
+        yield
+    except OSError as error:
+        hint = then()
+        why = error.strerror or " ".join(str(error).split()) or type(error).__name__
+        raise WriteFailed(f"{what} {error.filename or where} failed: {why}" + (f"; {hint}" if hint else "")) from None
+
+
+@contextlib.contextmanager
+def naming(path: str):
+    """An OSError inside that names no file (a failed flush) names `path`."""
+    try:
+        yield
+    except OSError as error:
+        if error.filename is None:
+            error.filename = path
+        raise
+
+
+@contextlib.contextmanager
+def replacing(path: str):
+    """A temporary path beside `path` (with its extension, which some writers read the format from)
+    that replaces `path` once written; where the write fails it is removed, `path` stays as it was,
+    and the OSError names `path`."""
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{ext}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except OSError as error:
+        error.filename, error.filename2 = path, None
+        raise
+    finally:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
 
 
 def clean(value: Any) -> Any:
@@ -44,15 +91,9 @@ def clean(value: Any) -> Any:
 
 def write_json(path: str, value) -> None:
     """Atomic: the old file stays whole until the new one is complete."""
-    tmp = path + ".tmp"
-    try:
-        with open(tmp, "w") as f:
-            json.dump(clean(value), f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.lexists(tmp):
-            os.remove(tmp)
+    with replacing(path) as tmp, open(tmp, "w") as f:
+        json.dump(clean(value), f, indent=2)
+        f.write("\n")
 
 
 class RunLocked(RunDirError):
@@ -80,7 +121,8 @@ def locked(run_dir: str):
         raise RunLocked(f"another process (pid {holder}) is training in {run_dir}; wait for it to finish or "
                         "stop it first") from None
     os.ftruncate(fd, 0)
-    os.write(fd, f"{os.getpid()}\n".encode())
+    with contextlib.suppress(OSError):  # the pid only names the holder; a full disk must not stop a resume
+        os.write(fd, f"{os.getpid()}\n".encode())
     _HELD[key] = fd
     try:
         yield
@@ -151,10 +193,8 @@ def read_rows(run_dir: str) -> list[dict]:
 
 def keep_rows(run_dir: str, rows: list[dict]) -> None:
     """Replace metrics.jsonl by `rows` (the ones up to a resumed checkpoint), atomically."""
-    path = os.path.join(run_dir, METRICS_FILE)
-    with open(path + ".tmp", "w") as f:
+    with replacing(os.path.join(run_dir, METRICS_FILE)) as tmp, open(tmp, "w") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)
-    os.replace(path + ".tmp", path)
 
 
 def _nanmean(values) -> Optional[float]:
@@ -163,21 +203,42 @@ def _nanmean(values) -> Optional[float]:
 
 
 class MetricsLog:
-    """Appends rows to metrics.jsonl (flushed per row: a killed run keeps them) and to TensorBoard."""
+    """Appends rows to metrics.jsonl (flushed per row: a killed run keeps them) and to a TensorBoard
+    event file, both in this thread: a write that fails raises here, not later in another thread."""
 
     def __init__(self, run_dir: str, num_members: int, resume_step: Optional[int] = None):
-        from tensorboardX import SummaryWriter
-        self._file = open(os.path.join(run_dir, METRICS_FILE), "a")
+        from tensorboardX.proto.event_pb2 import Event, SessionLog
+        from tensorboardX.record_writer import RecordWriter
         self.num_members = num_members
-        # Events a dead run wrote past the resumed checkpoint are hidden, not duplicated.
-        self._tb = SummaryWriter(os.path.join(run_dir, TB_DIR), purge_step=None if resume_step is None else resume_step + 1)
+        self.path = os.path.join(run_dir, METRICS_FILE)
+        self.tb_path = os.path.join(run_dir, TB_DIR, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}")
+        self._file = open(self.path, "a")
+        os.makedirs(os.path.dirname(self.tb_path), exist_ok=True)
+        self._tb = RecordWriter(self.tb_path)
+        events = [Event(wall_time=time.time(), file_version="brain.Event:2")]
+        if resume_step is not None:  # TensorBoard hides the events a dead run wrote past the resumed checkpoint
+            start = SessionLog(status=SessionLog.START)
+            events.append(Event(wall_time=time.time(), step=resume_step + 1, session_log=start))
+        self._write_events(events)
+
+    def _write_events(self, events) -> None:
+        with naming(self.tb_path):
+            for event in events:
+                self._tb.write(event.SerializeToString())
+            self._tb.flush()
 
     def write(self, row: dict) -> None:
-        self._file.write(json.dumps(clean(row)) + "\n")
-        self._file.flush()
+        from tensorboardX.proto.event_pb2 import Event
+        from tensorboardX.proto.summary_pb2 import Summary
+        if os.fstat(self._file.fileno()).st_nlink == 0:  # the run directory was deleted under the run
+            raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), self.path)
+        with naming(self.path):
+            self._file.write(json.dumps(clean(row)) + "\n")
+            self._file.flush()
+        values = []
         for name, value in row.items():
             if name in COUNTERS and name != "env_steps":
-                self._tb.add_scalar(f"time/{name}", value, row["env_steps"])
+                values.append(Summary.Value(tag=f"time/{name}", simple_value=float(value)))
             if name in COUNTERS or name == "eval_returns":
                 continue
             tag = f"eval/{name.removeprefix('eval_')}" if name.startswith("eval_") else f"train/{name}"
@@ -185,12 +246,17 @@ class MetricsLog:
             for prefix, part in [("", value)] + [(f"member_{m}/", split) for m, split in enumerate(members)]:
                 mean = _nanmean(part)
                 if mean is not None:
-                    self._tb.add_scalar(prefix + tag, mean, row["env_steps"])
-        self._tb.flush()
+                    values.append(Summary.Value(tag=prefix + tag, simple_value=mean))
+        self._write_events([Event(wall_time=time.time(), step=row["env_steps"], summary=Summary(value=values))])
 
     def close(self) -> None:
-        self._file.close()
-        self._tb.close()
+        """Both files are closed even where writing what they still hold fails (which then raises)."""
+        try:
+            with naming(self.path):
+                self._file.close()
+        finally:
+            with naming(self.tb_path):
+                self._tb.close()
 
 
 def _tty(stream) -> bool:
