@@ -1,13 +1,16 @@
 """One checkpoint format for every run: `checkpoints/step_<env_steps>/`, an orbax directory of the
 whole population state (the buffer optional), its layout and metadata, and `checksums.json`, the
-SHA-256 of every file. Orbax renames a finished save into place, so a killed save leaves nothing;
-the checksums come last, so a checkpoint without them, or whose files no longer match them, is
-damaged: it is set aside and the next older one restores.
+SHA-256 of every file. Orbax renames a finished save into place, so a killed save leaves only its
+`step_<n>.orbax-checkpoint-tmp` (which a resume removes); the checksums come last, so a checkpoint
+without them, or whose files no longer match them, is damaged: it is set aside and the next older
+one restores. A save that fails (no space, a read-only or vanished directory) removes what it wrote.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import gc
 import hashlib
 import json
 import logging
@@ -15,6 +18,8 @@ import os
 import re
 import shutil
 import sys
+import threading
+import time
 import traceback
 import warnings
 from typing import Any, Callable
@@ -28,6 +33,9 @@ from jaxsac.run.population import all_processes, barrier, is_key, is_primary
 FORMAT = 2
 CHECKSUMS = "checksums.json"
 _STEP = re.compile(r"^step_(\d+)$")
+# How tensorstore (in orbax's exceptions) says which of these stopped a write.
+_WRITE_ERRORS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOENT, errno.ENOTDIR,
+                 errno.EFBIG, errno.EIO)
 
 
 class CheckpointError(Exception):
@@ -81,13 +89,53 @@ def list_steps(directory: str) -> list[tuple[int, str]]:
     return sorted(found)
 
 
+def step_path(directory: str, env_steps: int) -> str:
+    return os.path.join(directory, f"step_{int(env_steps)}")
+
+
 def save(directory: str, state, metadata: dict, *, keep: int, with_buffer: bool = True) -> str:
     """Write `state` (every process calls this) as the checkpoint of `metadata["env_steps"]`, then
-    its checksums, then drop all but the newest `keep`. Returns when complete: `state` may be donated."""
+    its checksums, then drop all but the newest `keep`. Returns when complete: `state` may be donated.
+    Where a write fails it raises an OSError once every write of orbax's threads has ended and
+    nothing of this checkpoint is left; the older checkpoints stay as they were."""
+    path = step_path(directory, metadata["env_steps"])
+    try:
+        _save(directory, path, state, metadata, keep, with_buffer)
+        return path
+    except BaseException as error:
+        failed = _write_error(error)
+        if failed is None:
+            _discard(directory, path)
+            raise
+        failure = OSError(failed.errno, failed.strerror, path)
+    _discard(directory, path)  # now that the failure's traceback no longer holds orbax's abandoned writes
+    raise failure
+
+
+def _discard(directory: str, path: str, calm_s: float = 0.2, limit_s: float = 60.0) -> None:
+    """What a failed save left: the coroutines of orbax's abandoned writes end now (at interpreter exit
+    they would fail on its teardown, each with a traceback), then its files go. Tensorstore's writes
+    that orbax abandoned run on in C++ threads and make the directories they need, so its temporary
+    directory is removed until nothing has come back for `calm_s`."""
+    with _quiet():
+        gc.collect()
+    if not is_primary():
+        return
+    if not os.path.isfile(os.path.join(path, CHECKSUMS)):
+        _remove(path)
+    start = calm = time.monotonic()
+    while time.monotonic() - calm < calm_s and time.monotonic() - start < limit_s:
+        for partial in _partials(directory, os.path.basename(path)):
+            _remove(partial)
+            calm = time.monotonic()
+        time.sleep(0.01)
+
+
+def _save(directory: str, path: str, state, metadata: dict, keep: int, with_buffer: bool) -> None:
     import orbax.checkpoint as ocp
-    path = os.path.join(directory, f"step_{int(metadata['env_steps'])}")
     if is_primary():
-        os.makedirs(directory, exist_ok=True)
+        if not os.path.isdir(directory):
+            os.mkdir(directory)  # not makedirs: a run directory deleted under the run is not made anew
         if os.path.lexists(path):  # a step saved again after a resume from an older checkpoint
             shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
     barrier("jaxsac-checkpoint-dir")
@@ -97,8 +145,20 @@ def save(directory: str, state, metadata: dict, *, keep: int, with_buffer: bool 
              "layout": ocp.args.JsonSave({"paths": paths, "key_impls": key_impls, "metadata": meta})}
     if with_buffer:
         items["buffer"] = ocp.args.StandardSave(_flatten(state.buffer)[0])
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        ckptr.save(os.path.abspath(path), args=ocp.args.Composite(**items))
+    threads = set(threading.enumerate())
+    with _quiet():  # orbax logs each failed write of its threads with a traceback; ours is one line
+        try:
+            with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+                ckptr.save(os.path.abspath(path), args=ocp.args.Composite(**items))
+        except BaseException:
+            # The first failed write raises here while orbax's other writes go on in its threads:
+            # they end now, not while the partial checkpoint is removed, nor at interpreter exit.
+            deadline = time.monotonic() + 120
+            while (running := set(threading.enumerate()) - threads) and time.monotonic() < deadline:
+                for thread in running:  # which may start others; Thread.join: orbax's own raises their errors
+                    with contextlib.suppress(RuntimeError):  # one still starting
+                        threading.Thread.join(thread, max(0.0, deadline - time.monotonic()))
+            raise
     barrier("jaxsac-checkpoint-saved")
     if is_primary():
         digests, tmp = _digests(path), os.path.join(path, CHECKSUMS + ".tmp")
@@ -106,9 +166,44 @@ def save(directory: str, state, metadata: dict, *, keep: int, with_buffer: bool 
             json.dump(digests, f)
         os.replace(tmp, os.path.join(path, CHECKSUMS))
         for _, old in list_steps(directory)[:-keep]:
-            shutil.rmtree(old, ignore_errors=True) if os.path.isdir(old) else os.remove(old)
+            _remove(old)
     barrier("jaxsac-checkpoint-done")
-    return path
+
+
+def _remove(path: str) -> None:
+    with contextlib.suppress(OSError):
+        shutil.rmtree(path) if os.path.isdir(path) and not os.path.islink(path) else os.remove(path)
+
+
+def _write_error(error: BaseException):
+    """The OSError behind a failed save, as raised or as tensorstore words it; None for another failure."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, OSError):
+            return error
+        code = next((c for c in _WRITE_ERRORS if os.strerror(c) in str(error)), None)
+        if code is not None:
+            return OSError(code, os.strerror(code))
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
+def _partials(directory: str, step: str = r"step_\d+") -> list[str]:
+    """Orbax's temporary directories of saves (of `step`) that were not renamed into place."""
+    with contextlib.suppress(OSError):
+        return [os.path.join(directory, n) for n in sorted(os.listdir(directory))
+                if re.match(rf"{step}\.orbax-checkpoint-tmp", n)]
+    return []
+
+
+def remove_partial(directory: str) -> list[str]:
+    """Remove what the saves that never finished left in `directory`; returns their paths. Only
+    while no process can be saving there (the run's lock held)."""
+    removed = _partials(directory)
+    for path in removed:
+        _remove(path)
+    return removed
 
 
 def verify(path: str) -> None:
