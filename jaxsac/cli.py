@@ -1,5 +1,6 @@
 """The `jaxsac` command: train, sweep, eval, plot and render, each a tyro dataclass whose field
-docstrings are its --help. Bad input: one line `jaxsac: error: ...`, exit 2; NaN/inf: exit 1."""
+docstrings are its --help. Bad input: one line `jaxsac: error: ...`, exit 2; NaN/inf: exit 1; a
+file that cannot be written (no space, read-only, permission denied): exit 74."""
 
 from __future__ import annotations
 
@@ -42,6 +43,9 @@ class UsageError(Exception):
 
 class Aborted(Exception):
     """A second interrupt: exit status 130."""
+
+
+WRITE_FAILED = 74  # sysexits.h's EX_IOERR: a file of the run (or an output) could not be written
 
 
 @dataclasses.dataclass(frozen=True)
@@ -389,8 +393,9 @@ def _eval_command(argv: Sequence[str]) -> int:
     report = {"env_steps": int(meta["env_steps"]), "episodes_per_agent": args.episodes, "agents": labels,
               "eval_return_mean": means.tolist(), "eval_return_std": stds.tolist(),
               "eval_returns": result["eval_returns"].tolist(), "mean_over_agents": float(means.mean())}
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    rundir.write_json(out, report)
+    with rundir.writing("writing", out):
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        rundir.write_json(out, report)
     per = ", ".join(f"{label}: {m:.1f} ± {s:.1f}" for label, m, s in zip(labels, means, stds))
     print(f"eval at env step {report['env_steps']:,} over {args.episodes} episodes per agent: mean {means.mean():.1f} "
           f"({per}); written to {out}")
@@ -399,10 +404,12 @@ def _eval_command(argv: Sequence[str]) -> int:
 
 def _plot_command(argv: Sequence[str]) -> int:
     from jaxsac.plotting import plot_runs
+    from jaxsac.run import rundir
     args = parse_flags(PlotArgs, argv, prog="jaxsac plot")
     _check_out(args.out, args.runs)
     try:
-        out = plot_runs(list(args.runs), args.out, labels=args.labels, title=args.title)
+        with rundir.writing("writing", args.out):
+            out = plot_runs(list(args.runs), args.out, labels=args.labels, title=args.title)
     except ValueError as error:
         raise UsageError(str(error)) from None
     print(f"plot of {len(args.runs)} run{'s' * (len(args.runs) > 1)} written to {out}")
@@ -426,7 +433,8 @@ def _render_command(argv: Sequence[str]) -> int:
     out = args.out or os.path.join(args.run_dir, "render" + (".html" if isinstance(program.loop.env.raw, BraxEnv) else ".gif"))
     _check_out(out, [args.run_dir])
     try:
-        path, ret = render_state(program.loop, state, out, args.member * seeds + args.seed)
+        with rundir.writing("writing", out):
+            path, ret = render_state(program.loop, state, out, args.member * seeds + args.seed)
     except ValueError as error:
         raise UsageError(str(error)) from None
     who = f"member {args.member}, " if members > 1 else ""
@@ -443,7 +451,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of the `jaxsac` console script; returns the exit status."""
     from jaxsac.run.checkpoint import CheckpointError
     from jaxsac.run.driver import RunStopped
-    from jaxsac.run.rundir import RunDirError
+    from jaxsac.run.rundir import RunDirError, WriteFailed
     argv = list(sys.argv[1:] if argv is None else argv)
     # Brax and its dependencies warn that they are unmaintained (the README says so): not ours.
     # Brax itself is imported only by a run on one of its envs, quietly (`jaxsac.envs`).
@@ -462,6 +470,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except RunStopped as error:
         print(f"jaxsac: error: {error}", file=sys.stderr)
         return 1
+    except WriteFailed as error:
+        print(f"jaxsac: error: {error}", file=sys.stderr)
+        return WRITE_FAILED
     except Aborted as error:
         print(f"jaxsac: {error}", file=sys.stderr)
         return 130

@@ -275,7 +275,24 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
     total = program.total_steps
     ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
     state, history, wall0, saved = None, [], 0.0, None
+
+    def kept() -> str:
+        if saved is None:
+            return "no checkpoint had been saved yet"
+        if not os.path.isdir(checkpoint.step_path(ckpt_dir, saved)):  # the run directory was deleted
+            return f"its checkpoint of env step {saved:,} is gone too"
+        if saved >= total:
+            return f"the run's last checkpoint (env step {saved:,}) is complete"
+        return f"the newest complete checkpoint is env step {saved:,}; resume from it with: jaxsac train --resume {out}"
+
+    def writing(what: str, where: str):
+        """A write of the run; its failure stops the run with one line that says what is kept."""
+        return rundir.writing(what, where, kept)
+
     if resume:
+        if writes:
+            for path in checkpoint.remove_partial(ckpt_dir):
+                print(f"jaxsac: removed {path}, left by a save that did not finish", file=sys.stderr, flush=True)
         state, meta, damaged = checkpoint.restore_newest(ckpt_dir, _like_at(like))
         saved, wall0 = int(meta["env_steps"]), float(meta.get("wall_time", 0.0))
         if state.buffer is None:
@@ -286,9 +303,12 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
                     for k, v in r.items()} for r in rows]
         if writes:
             for path, error in damaged:
-                print(f"jaxsac: warning: {error}; it is kept as {checkpoint.set_aside(path)} and the run resumes "
-                      f"from env step {saved:,}", file=sys.stderr, flush=True)
-            rundir.keep_rows(out, rows)
+                with writing("setting aside the damaged checkpoint", path):
+                    aside = checkpoint.set_aside(path)
+                print(f"jaxsac: warning: {error}; it is kept as {aside} and the run resumes from env step {saved:,}",
+                      file=sys.stderr, flush=True)
+            with writing("writing", os.path.join(out, rundir.METRICS_FILE)):
+                rundir.keep_rows(out, rows)
     done = saved or 0
     if show and done < total:
         agents_ = agents_text(num_agents)
@@ -302,12 +322,16 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         fresh = hparams[0] if state is None else None
         run_chunk, evaluate, init = compile_within_memory(program, like, state_bytes, fresh, show)
     if writes:
-        rundir.write_record(out, cfg, members, replicas)
+        with writing("writing", os.path.join(out, rundir.CONFIG_FILE)):
+            rundir.write_record(out, cfg, members, replicas)
     if done >= total:  # only a resumed run (a fresh one has total >= 1 steps to go), its state restored
         return Result(cfg, members, program, state, history, already_done=True)
     if state is None:
         state = init(*population_inputs(program, hparams, seeds))
-    log = rundir.MetricsLog(out, num_members, saved) if writes else None
+    log = None
+    if writes:
+        with writing("writing", os.path.join(out, rundir.METRICS_FILE)):
+            log = rundir.MetricsLog(out, num_members, saved)
     progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
     finite = jax.jit(_finite_by_part)
     result = Result(cfg, members, program, state, history)
@@ -317,6 +341,7 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
         m, k = divmod(a, cfg.num_seeds)
         return f"member {m}, seed {cfg.seed + k}" if num_members > 1 else f"seed {cfg.seed + k}"
 
+    failed = True
     try:
         while done < total:
             tc = time.perf_counter()
@@ -348,7 +373,8 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
                               f"|x| > {DIVERGED:.0e})", file=sys.stderr, flush=True)
             history.append(row)
             if log is not None:
-                log.write({k: v for k, v in row.items() if k != "eval_returns"})
+                with writing("writing", log.path):
+                    log.write({k: v for k, v in row.items() if k != "eval_returns"})
             progress.update(row)
             if callback is not None:
                 callback(row)
@@ -356,23 +382,30 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
             if done // cfg.checkpoint_every > last_ckpt or done >= total or stop:
                 last_ckpt = done // cfg.checkpoint_every
                 if ckpt_dir is not None:
-                    checkpoint.save(ckpt_dir, state, {"env_steps": done, "wall_time": wall0 + time.perf_counter() - t0},
-                                    keep=cfg.keep_checkpoints, with_buffer=cfg.checkpoint_buffer)
+                    with writing(f"saving the checkpoint of env step {done:,} to", checkpoint.step_path(ckpt_dir, done)):
+                        checkpoint.save(ckpt_dir, state, {"env_steps": done, "wall_time": wall0 + time.perf_counter() - t0},
+                                        keep=cfg.keep_checkpoints, with_buffer=cfg.checkpoint_buffer)
                     saved = done
             if stop:
                 result.stopped = True
                 break
+        failed = False
     finally:
         progress.close()
         result.state = state
         if log is not None:
-            log.close()
-            try:
-                plot_runs([out], os.path.join(out, rundir.CURVES_FILE))
-            except ValueError as error:
-                print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
+            # After a failure (a write, NaN, Ctrl-C) that one is said: on a full disk these fail too, unsaid.
+            curves = os.path.join(out, rundir.CURVES_FILE)
+            with contextlib.suppress(OSError) if failed else writing("writing", log.path):
+                log.close()
+            with contextlib.suppress(OSError) if failed else writing("writing", curves):
+                try:
+                    plot_runs([out], curves)
+                except ValueError as error:
+                    print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
     if writes and num_members > 1 and not result.stopped:
-        sweep.write_summary(out, result)
+        with writing("writing the sweep's summary in", out):
+            sweep.write_summary(out, result)
     return result
 
 
