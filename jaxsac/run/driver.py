@@ -247,8 +247,9 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
             return _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_stop, show, t0)
         except BaseException:
             if primary and not resume and created and not rundir.holds_files(out):
-                os.remove(os.path.join(out, rundir.LOCK_FILE))
-                os.rmdir(out)
+                with contextlib.suppress(OSError):  # a directory deleted under the run is gone already
+                    os.remove(os.path.join(out, rundir.LOCK_FILE))
+                    os.rmdir(out)
             raise
 
 
@@ -398,10 +399,11 @@ def _train(cfg, members, out, resume, mesh, replicas, devices, callback, should_
             curves = os.path.join(out, rundir.CURVES_FILE)
             with contextlib.suppress(OSError) if failed else writing("writing", log.path):
                 log.close()
-            with contextlib.suppress(OSError) if failed else writing("writing", curves):
-                try:
+            try:
+                with contextlib.suppress(OSError) if failed else writing("writing", curves):
                     plot_runs([out], curves)
-                except ValueError as error:
+            except ValueError as error:  # nothing to plot yet, or the run directory is gone
+                if not failed:
                     print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
     if writes and num_members > 1 and not result.stopped:
         with writing("writing the sweep's summary in", out):
