@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
@@ -194,3 +195,107 @@ def constant_action_rollout(env, steps: int):
         return s0, jax.lax.scan(body, s0, None, length=steps)[1]
 
     return run
+
+
+class _Full:
+    """A file under test whose flush (its own or its close's) may fail as on a full disk: the writes
+    before it sit in its buffer."""
+
+    def __init__(self, file, check):
+        self._file, self._check = file, check
+
+    def flush(self):
+        self._check("flush")
+        return self._file.flush()
+
+    def close(self):
+        try:
+            self._check("flush")
+        finally:
+            self._file.close()
+
+    def __getattr__(self, name):
+        return getattr(self._file, name)
+
+    def __iter__(self):
+        return iter(self._file)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@contextlib.contextmanager
+def disk_full(root, fails, code=errno.ENOSPC):
+    """The writes under `root` for which `fails(op, path)` is true fail as on a full disk (or with
+    `code`): op "open" (a file created for writing, left empty), "mkdir", "rename", "flush" (of a
+    file opened for writing, by itself or its close), and "tensorstore" (orbax's array data and
+    sharding files, written in its threads, failing with the ValueError tensorstore raises).
+    Yields every (op, path) seen."""
+    import builtins
+
+    import pytest
+    import tensorstore
+
+    root, seen = str(root), []
+    real_open, real_mkdir, real_rename, real_replace, real_ts_open = (
+        builtins.open, os.mkdir, os.rename, os.replace, tensorstore.open)
+
+    def check(op, path):
+        seen.append((op, path))
+        if fails(op, path):
+            raise OSError(code, os.strerror(code), path)
+
+    def open_(file, mode="r", *args, **kwargs):
+        if not (isinstance(file, (str, os.PathLike)) and os.fspath(file).startswith(root) and set(mode) & set("wax+")):
+            return real_open(file, mode, *args, **kwargs)
+        path = os.fspath(file)
+        try:
+            check("open", path)
+        except OSError:
+            real_open(path, mode, *args, **kwargs).close()
+            raise
+        return _Full(real_open(file, mode, *args, **kwargs), lambda op: check(op, path))
+
+    def mkdir(path, *args, **kwargs):
+        if os.fspath(path).startswith(root):
+            check("mkdir", os.fspath(path))
+        return real_mkdir(path, *args, **kwargs)
+
+    def renaming(real):
+        def rename(src, dst, *args, **kwargs):
+            if os.fspath(dst).startswith(root):
+                check("rename", os.fspath(dst))
+            return real(src, dst, *args, **kwargs)
+        return rename
+
+    async def refused(path):
+        raise ValueError(f'RESOURCE_EXHAUSTED: Error writing local file "{path}": Failed to write: {os.strerror(code)}')
+
+    def ts_open(spec, *args, **kwargs):
+        found = re.search(rf"{re.escape(root)}[^'\"]*", str(spec))
+        if found:
+            try:
+                check("tensorstore", found.group(0))
+            except OSError:
+                return refused(found.group(0))
+        return real_ts_open(spec, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        for module, name, fake in ((builtins, "open", open_), (os, "mkdir", mkdir), (os, "rename", renaming(real_rename)),
+                                   (os, "replace", renaming(real_replace)), (tensorstore, "open", ts_open)):
+            patch.setattr(module, name, fake)
+        yield seen
+
+
+def fills_at(stage, root):
+    """A disk that fills at `stage` (op, path under `root`): that write and every later one fail."""
+    full = {"now": False}
+
+    def fails(op, path):
+        full["now"] = full["now"] or (op, os.path.relpath(path, root)) == stage
+        return full["now"]
+
+    return fails

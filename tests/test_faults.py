@@ -1,22 +1,27 @@
 """Faults injected into runs: two resumes of one run, flipped bytes and empty files in
 checkpoints, a run that diverges but stays finite, an output path that cannot be a run
-directory. Each is caught, said in one line, and leaves the run's files as they were."""
+directory, a disk that fills (at each kind of write of a checkpoint, at metrics, TensorBoard,
+config.json, curves and the other commands' outputs). Each is caught, said in one line, and
+leaves the run's files as they were."""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import os
 import re
 import shutil
 import signal
 import subprocess
+import sys
+import threading
 import time
 
 import pytest
 
-from _runs import (SMALL, assert_trees_bitwise_equal, cli_env, data_file, fails, flip_byte, jaxsac_cmd, resign,
-                   restore_tree, run_cli, snapshot, step_dir, trained_copy)
+from _runs import (SMALL, assert_trees_bitwise_equal, cli_env, data_file, disk_full, fails, fills_at, flip_byte,
+                   jaxsac_cmd, resign, restore_tree, run_cli, snapshot, step_dir, trained_copy)
 from jaxsac.cli import main
 from jaxsac.run import checkpoint, driver, rundir
 
@@ -205,3 +210,198 @@ def test_an_out_that_is_a_file_or_under_one_fails_at_once(tmp_path, capsys, monk
     fails(capsys, ["render", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
     fails(capsys, ["train", "--resume", afile], rf"error: {re.escape(str(afile))} is a file, not a run directory$")
     assert afile.read_text() == "notes\n" and os.listdir(tmp_path) == ["afile.txt"]
+
+
+# ------------------------------------------------------------------ a full disk
+
+
+@pytest.fixture(scope="module")
+def save_stages(trained, tmp_path_factory):
+    """(state, checkpoints/ of the trained run, every write of saving `state` as step 400 there)."""
+    _, state, _, _, _ = driver.restore_run(str(trained), with_buffer=True)
+    clean = shutil.copytree(trained / "checkpoints", tmp_path_factory.mktemp("stages") / "checkpoints")
+    with disk_full(clean, lambda op, path: False) as seen:
+        checkpoint.save(str(clean), state, {"env_steps": 400}, keep=3)
+    stages = list(dict.fromkeys((op, os.path.relpath(path, clean)) for op, path in seen))
+    assert {"mkdir", "open", "rename", "tensorstore"} <= {op for op, _ in stages} and len(stages) > 10, stages
+    return state, trained / "checkpoints", stages
+
+
+def _fills_at_each(stages, state, kept, tmp_path, capfd) -> None:
+    """A save onto a disk that fills at each of `stages` raises an OSError, leaves the checkpoints
+    as they were, no thread of orbax's running and nothing printed; the next save is whole."""
+    capfd.readouterr()
+    threads = set(threading.enumerate())
+    for stage in stages:
+        ckpts = shutil.copytree(kept, tmp_path / "ckpts")
+        with disk_full(ckpts, fills_at(stage, ckpts)), pytest.raises(OSError) as error:
+            checkpoint.save(str(ckpts), state, {"env_steps": 400}, keep=3)
+        assert (error.value.errno, error.value.filename) == (errno.ENOSPC, str(ckpts / "step_400")), stage
+        assert snapshot(ckpts) == snapshot(kept), stage
+        assert set(threading.enumerate()) == threads, stage
+        # Orbax logs each failed write of its threads with a traceback; jaxsac's line is the caller's.
+        assert capfd.readouterr() == ("", ""), stage
+        shutil.rmtree(ckpts)
+    ckpts = shutil.copytree(kept, tmp_path / "ckpts")
+    checkpoint.verify(checkpoint.save(str(ckpts), state, {"env_steps": 400}, keep=3))
+
+
+def test_a_save_that_fails_leaves_no_trace_and_prints_nothing(save_stages, tmp_path, capfd):
+    state, kept, stages = save_stages
+    # Before orbax's threads (its temporary directory), in them (array data, as in a full disk's
+    # tracebacks), and jaxsac's checksums once orbax renamed the checkpoint into place.
+    picked = [next(s for s in stages if s[0] == "mkdir"), next(s for s in stages if s[0] == "tensorstore"),
+              ("open", os.path.join("step_400", checkpoint.CHECKSUMS + ".tmp"))]
+    assert all(s in stages for s in picked), stages
+    _fills_at_each(picked, state, kept, tmp_path, capfd)
+    # Another reason a write fails, which tensorstore gives in its own words.
+    ckpts = shutil.copytree(kept, tmp_path / "denied")
+    with disk_full(ckpts, lambda op, path: op == "tensorstore", errno.EACCES), pytest.raises(PermissionError):
+        checkpoint.save(str(ckpts), state, {"env_steps": 400}, keep=3)
+    assert snapshot(ckpts) == snapshot(kept)
+    # A run directory deleted under the run is not made anew.
+    with pytest.raises(FileNotFoundError):
+        checkpoint.save(str(tmp_path / "gone" / "checkpoints"), state, {"env_steps": 400}, keep=3)
+    assert not (tmp_path / "gone").exists()
+
+
+@pytest.mark.slow
+def test_a_save_that_fails_at_any_kind_of_its_writes_leaves_no_trace(save_stages, tmp_path, capfd):
+    state, kept, stages = save_stages
+    kinds = {}  # one stage per kind of write: the items alike, a file's creation with its write
+    for op, path in stages:
+        key = (op if op in ("mkdir", "rename", "tensorstore") else "file", re.sub(r"(state|buffer|layout)", "I", path))
+        if key not in kinds or op == "flush":
+            kinds[key] = (op, path)
+    _fills_at_each(list(kinds.values()), state, kept, tmp_path, capfd)
+
+
+def _stopped(status, err, message) -> None:
+    """The run stopped with exit status 74 and `message` as its one error line, after only its
+    progress lines."""
+    lines = err.strip().splitlines()
+    assert status == 74 and "Traceback" not in err, err
+    assert re.fullmatch(f"jaxsac: error: {message}", lines[-1]), err
+    assert all(re.match(r"(jaxsac: (training|resuming|compiling|compiled|removed) |SAC v1: env step )", line)
+               for line in lines[:-1]), err
+
+
+@pytest.mark.slow
+def test_a_full_disk_stops_the_run_in_one_line_and_it_resumes_bitwise_once_there_is_room(trained, tmp_path, env,
+                                                                                           capsys):
+    run, flushes = tmp_path / "run", []
+
+    def complete() -> list[str]:
+        names = sorted(os.listdir(run / "checkpoints"))
+        for name in names:
+            checkpoint.verify(str(run / "checkpoints" / name))
+        return names
+
+    def then(step) -> str:
+        return (f"No space left on device; the newest complete checkpoint is env step {step}; resume from it with: "
+                f"jaxsac train --resume {re.escape(str(run))}")
+
+    # The disk fills while orbax writes the checkpoint of env step 300, in its threads. In a process
+    # of its own: neither those threads nor the interpreter's exit may print anything.
+    script = (f"import sys; sys.path.insert(0, {os.path.dirname(__file__)!r}); from _runs import disk_full; "
+              "from jaxsac.cli import main\n"
+              f"with disk_full({str(run)!r}, lambda op, path: op == 'tensorstore' and 'step_300' in path):\n"
+              f"    status = main({['train', *SMALL, '--total-steps', '300', '--out', str(run)]!r})\n"
+              "sys.exit(status)\n")
+    proc = subprocess.run([sys.executable, "-c", script], env=env, cwd=tmp_path, capture_output=True, text=True,
+                          timeout=240)
+    assert proc.stdout == "", proc.stdout
+    _stopped(proc.returncode, proc.stderr, rf"saving the checkpoint of env step 300 to {re.escape(step_dir(run, 300))} "
+             "failed: " + then(200))
+    assert complete() == ["step_200"]
+    # A save killed mid-way leaves orbax's temporary directory: a resume removes it. Here the disk
+    # is still full at the metrics row of env step 300 (the first of the resumed run).
+    partial = run / "checkpoints" / "step_300.orbax-checkpoint-tmp"
+    (partial / "state").mkdir(parents=True)
+    (partial / "state" / "_METADATA").write_text("{")
+    with disk_full(run, lambda op, path: op == "flush" and path.endswith(rundir.METRICS_FILE)):
+        status = main(["train", "--resume", str(run)])
+    err = capsys.readouterr().err
+    _stopped(status, err, f"writing {re.escape(str(run / rundir.METRICS_FILE))} failed: " + then(200))
+    assert f"jaxsac: removed {partial}, left by a save that did not finish" in err
+    assert complete() == ["step_200"]
+    # Then at TensorBoard's events of env step 300 (the event file's second flush: its first is its header).
+    with disk_full(run, lambda op, path: op == "flush" and "tfevents" in path and flushes.append(path) is None
+                   and len(flushes) == 2):
+        status = main(["train", "--resume", str(run)])
+    _stopped(status, capsys.readouterr().err,
+             rf"writing {re.escape(str(run / rundir.TB_DIR))}/events\.out\.tfevents\.\S+ failed: " + then(200))
+    assert complete() == ["step_200"]
+    # The run ends, but its curves cannot be drawn: those of the run before stay whole.
+    curves = snapshot(run)["./" + rundir.CURVES_FILE]
+    with disk_full(run, lambda op, path: path.startswith(str(run / "curves"))):
+        status = main(["train", "--resume", str(run)])
+    _stopped(status, capsys.readouterr().err, f"writing {re.escape(str(run / rundir.CURVES_FILE))} failed: No space "
+             "left on device; the run's last checkpoint \\(env step 300\\) is complete")
+    assert complete() == ["step_200", "step_300"] and snapshot(run)["./" + rundir.CURVES_FILE] == curves
+    assert not [p for p in run.rglob("*") if ".tmp" in p.name]
+    # It ends as the run that never failed: every leaf of its state, every metric.
+    assert_trees_bitwise_equal(restore_tree(run)[0], restore_tree(trained)[0])
+
+    def rows(r):
+        return [{k: v for k, v in row.items() if k not in ("wall_time", "steps_per_second")}
+                for row in rundir.read_rows(str(r))]
+
+    assert rows(run) == rows(trained)
+
+
+def test_a_run_that_cannot_write_its_config_stops_in_one_line_and_leaves_nothing(tmp_path, capsys):
+    run = tmp_path / "run"
+    with disk_full(run, lambda op, path: path.startswith(str(run / "config."))):
+        status = main(["train", *SMALL, "--total-steps", "300", "--out", str(run)])
+    _stopped(status, capsys.readouterr().err, f"writing {re.escape(str(run / rundir.CONFIG_FILE))} failed: No space "
+             "left on device; no checkpoint had been saved yet")
+    assert os.listdir(tmp_path) == []
+
+
+def test_eval_plot_and_render_outputs_that_cannot_be_written_say_so_and_keep_the_old_file(trained, tmp_path, capsys):
+    outs = tmp_path / "outs"
+    outs.mkdir()
+    for command, name in (("eval", "eval.json"), ("plot", "curves.png"), ("render", "episode.gif")):
+        (outs / name).write_text("the old one\n")
+        flags = ["--episodes", "1"] if command == "eval" else []
+        with disk_full(outs, lambda op, path: op in ("open", "flush")):
+            status = main([command, str(trained), *flags, "--out", str(outs / name)])
+        captured = capsys.readouterr()
+        assert status == 74 and captured.out == "", captured
+        assert captured.err == f"jaxsac: error: writing {outs / name} failed: No space left on device\n"
+    assert {p.name: p.read_text() for p in outs.iterdir()} == dict.fromkeys(["eval.json", "curves.png", "episode.gif"],
+                                                                          "the old one\n")
+
+
+def test_the_run_files_are_replaced_whole_or_not_at_all(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    run.mkdir()
+    rundir.write_json(str(run / rundir.CONFIG_FILE), {"old": 1})
+    (run / rundir.METRICS_FILE).write_text('{"env_steps": 100}\n')
+    before = snapshot(run)
+    with disk_full(run, lambda op, path: op == "flush"):
+        with pytest.raises(OSError) as error:
+            rundir.write_json(str(run / rundir.CONFIG_FILE), {"new": 2})
+        assert error.value.filename == str(run / rundir.CONFIG_FILE)  # not its temporary file
+        with pytest.raises(OSError):
+            rundir.keep_rows(str(run), [{"env_steps": 100}, {"env_steps": 200}])
+    assert snapshot(run) == before
+    # A full disk cannot stop a resume at the lock: the pid in it only names the holder.
+    real_write = os.write
+
+    def full(fd, data):
+        if fd > 2:  # not stdout and stderr
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", full)
+    with rundir.locked(str(run)):
+        monkeypatch.undo()
+        assert (run / rundir.LOCK_FILE).exists()
+    # The metrics of a run whose directory was deleted under it fail rather than go nowhere.
+    log = rundir.MetricsLog(str(run), 1)
+    shutil.rmtree(run)
+    with pytest.raises(FileNotFoundError):
+        log.write({"env_steps": 100, "q_loss": [1.0]})
+    log.close()
