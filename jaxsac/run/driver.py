@@ -320,22 +320,46 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
     history = [{k: np.asarray([np.nan if x is None else x for x in v], np.float64) if isinstance(v, list) else v
                 for k, v in r.items()} for r in run.rows or []]
     writes = is_primary() and out is not None
-    if writes:
-        for path, error in run.damaged:
-            print(f"jaxsac: warning: {error}; it is kept as {checkpoint.set_aside(path)} and the run resumes "
-                  f"from env step {saved:,}", file=sys.stderr, flush=True)
-        if run.rows is not None:
-            rundir.keep_rows(out, run.rows)
-        rundir.write_record(out, cfg, members, program.replicas, registry.origin(cfg.algo))
     total, done = program.total_steps, saved or 0
+    ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
+
+    def kept() -> str:
+        if saved is None:
+            return "no checkpoint had been saved yet"
+        if not os.path.isdir(checkpoint.step_path(ckpt_dir, saved)):  # the run directory was deleted
+            return f"its checkpoint of env step {saved:,} is gone too"
+        if saved >= total:
+            return f"the run's last checkpoint (env step {saved:,}) is complete"
+        return f"the newest complete checkpoint is env step {saved:,}; resume from it with: jaxsac train --resume {out}"
+
+    def writing(what: str, where: str):
+        """A write of the run; its failure stops the run with one line that says what is kept."""
+        return rundir.writing(what, where, kept)
+
+    if writes:
+        if run.rows is not None:  # a resume
+            for path in checkpoint.remove_partial(ckpt_dir):
+                print(f"jaxsac: removed {path}, left by a save that did not finish", file=sys.stderr, flush=True)
+        for path, error in run.damaged:
+            with writing("setting aside the damaged checkpoint", path):
+                aside = checkpoint.set_aside(path)
+            print(f"jaxsac: warning: {error}; it is kept as {aside} and the run resumes from env step {saved:,}",
+                  file=sys.stderr, flush=True)
+        if run.rows is not None:
+            with writing("writing", os.path.join(out, rundir.METRICS_FILE)):
+                rundir.keep_rows(out, run.rows)
+        with writing("writing", os.path.join(out, rundir.CONFIG_FILE)):
+            rundir.write_record(out, cfg, members, program.replicas, registry.origin(cfg.algo))
     if done >= total:  # only a resumed run (a fresh one has total >= 1 steps to go), its state restored
         return Result(cfg, members, program, state, history, already_done=True)
     run_chunk, evaluate, init = run.compiled
     if state is None:
         state = init(*population_inputs(program, run.hparams, run.seeds))
     num_agents, num_members = len(run.seeds), len(members)
-    ckpt_dir = None if out is None else os.path.join(out, rundir.CHECKPOINT_DIR)
-    log = rundir.MetricsLog(out, num_members, saved) if writes else None
+    log = None
+    if writes:
+        with writing("writing", os.path.join(out, rundir.METRICS_FILE)):
+            log = rundir.MetricsLog(out, num_members, saved)
     progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
     finite = jax.jit(_finite_by_part)
     result = Result(cfg, members, program, state, history)
@@ -345,6 +369,7 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
         m, k = divmod(a, cfg.num_seeds)
         return f"member {m}, seed {cfg.seed + k}" if num_members > 1 else f"seed {cfg.seed + k}"
 
+    failed = True
     try:
         while done < total:
             tc = time.perf_counter()
@@ -359,9 +384,9 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
             bad = _first_bad(row, to_host(finite(state.agent)), num_agents)
             if bad is not None:
                 what, a = bad
-                kept = (f"the last good checkpoint (env step {saved:,}) is kept in {ckpt_dir}" if saved is not None
+                last = (f"the last good checkpoint (env step {saved:,}) is kept in {ckpt_dir}" if saved is not None
                         else "no checkpoint had been saved yet")
-                raise RunStopped(f"{what} at env step {step:,} ({name(a)}); the run stopped without saving it and {kept}")
+                raise RunStopped(f"{what} at env step {step:,} ({name(a)}); the run stopped without saving it and {last}")
             if done // cfg.eval_every > last_eval or done >= total:
                 last_eval = done // cfg.eval_every
                 row.update({k: v[:num_agents] for k, v in to_host(evaluate(state)).items()})
@@ -383,7 +408,8 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
             limited += chunk_limited
             history.append(row)
             if log is not None:
-                log.write({k: v for k, v in row.items() if k != "eval_returns"})
+                with writing("writing", log.path):
+                    log.write({k: v for k, v in row.items() if k != "eval_returns"})
             progress.update(row)
             if callback is not None:
                 callback(row)
@@ -391,26 +417,34 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
             if done // cfg.checkpoint_every > last_ckpt or done >= total or stop:
                 last_ckpt = done // cfg.checkpoint_every
                 if ckpt_dir is not None:
-                    checkpoint.save(ckpt_dir, state, {"env_steps": done, "wall_time": wall0 + time.perf_counter() - t0},
-                                    keep=cfg.keep_checkpoints, with_buffer=cfg.checkpoint_buffer)
+                    with writing(f"saving the checkpoint of env step {done:,} to", checkpoint.step_path(ckpt_dir, done)):
+                        checkpoint.save(ckpt_dir, state, {"env_steps": done, "wall_time": wall0 + time.perf_counter() - t0},
+                                        keep=cfg.keep_checkpoints, with_buffer=cfg.checkpoint_buffer)
                     saved = done
             if stop:
                 result.stopped = True
                 break
+        failed = False
     finally:
         progress.close()
         result.state = state
         if log is not None:
-            log.close()
+            # After a failure (a write, NaN, Ctrl-C) that one is said: on a full disk these fail too, unsaid.
+            curves = os.path.join(out, rundir.CURVES_FILE)
+            with contextlib.suppress(OSError) if failed else writing("writing", log.path):
+                log.close()
             try:
-                plot_runs([out], os.path.join(out, rundir.CURVES_FILE))
-            except ValueError as error:
-                print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
+                with contextlib.suppress(OSError) if failed else writing("writing", curves):
+                    plot_runs([out], curves)
+            except ValueError as error:  # nothing to plot yet, or the run directory is gone
+                if not failed:
+                    print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
     if show and limited:
         print(f"jaxsac: MuJoCo Warp's solver stopped at its iteration limit in "
               f"{_share(limited, (done - (run.saved or 0)) * num_agents)} of the run", file=sys.stderr, flush=True)
     if writes and num_members > 1 and not result.stopped:
-        sweep.write_summary(out, result)
+        with writing("writing the sweep's summary in", out):
+            sweep.write_summary(out, result)
     return result
 
 
