@@ -70,6 +70,7 @@ sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 from benchmarks import bench_train  # noqa: E402
 from benchmarks.bench_train import CompileClock, brax_timeline, install_brax_shim, training_rate  # noqa: E402
 from benchmarks.common import card_name, environment, markdown_table, write_json  # noqa: E402
+from benchmarks.ttr import first_crossing  # noqa: E402
 from jaxsac.config import ConfigError  # noqa: E402
 from jaxsac.envs import playground  # noqa: E402
 
@@ -433,19 +434,26 @@ def brief(row: dict) -> dict:
 # --- headline numbers ----------------------------------------------------------------------------
 
 
-def summarize(paths: list[str]) -> dict:
-    """The `playground_` headline numbers of these result files (finished rows only)."""
-    rows, cards = [], set()
+def load_results(paths: list[str]) -> tuple[list[tuple[str, dict]], str | None]:
+    """((path, payload) of each bench_playground result file, their one card)."""
+    payloads = []
     for path in paths:
         with open(path) as f:
             payload = json.load(f)
         if payload.get("benchmark") != "playground":
             raise ConfigError(f"{path} is not a bench_playground result")
-        cards.add(payload["environment"]["card"])
-        rows += [r for r in payload["rows"] if not r.get("partial")]
+        payloads.append((path, payload))
+    cards = {payload["environment"]["card"] for _, payload in payloads}
     if len(cards) > 1:
         raise ConfigError(f"the files come from different cards: {', '.join(sorted(cards))}")
-    out = {"playground_card": cards.pop() if cards else None}
+    return payloads, (cards.pop() if cards else None)
+
+
+def summarize(paths: list[str]) -> dict:
+    """The `playground_` headline numbers of these result files (finished rows only)."""
+    payloads, card = load_results(paths)
+    rows = [r for _, payload in payloads for r in payload["rows"] if not r.get("partial")]
+    out = {"playground_card": card}
     for env, impl in sorted({(r["env"], r["impl"]) for r in rows}):
         p = f"playground_{env.lower()}_{impl}_"
         mine = [r for r in rows if r["env"] == env and r["impl"] == impl]
@@ -474,14 +482,6 @@ def summarize(paths: list[str]) -> dict:
     return out
 
 
-def _first_at(curve: list[dict], key: str, target: float) -> dict | None:
-    for point in curve:
-        value = point.get(key)
-        if value is not None and value == value and value >= target:
-            return point
-    return None
-
-
 def ttr_table(paths: list[str]) -> dict:
     """Time to return per env and physics: R = the mean final return of the files' Brax rows (one
     seed each); a row's time to R = its `startup_s` (the process start to the run's start) plus the
@@ -490,20 +490,13 @@ def ttr_table(paths: list[str]) -> dict:
     first does (each seed's own crossing beside it). Rows run beside others (`--concurrent`) and
     Brax rows evaluated only at the start and end give R, not times. Speed-ups are Brax's mean
     time to R (over its timed seeds that reached R) over each jaxsac row's."""
-    rows, cards, dates = [], set(), set()
-    for path in paths:
-        with open(path) as f:
-            payload = json.load(f)
-        if payload.get("benchmark") != "playground":
-            raise ConfigError(f"{path} is not a bench_playground result")
-        cards.add(payload["environment"]["card"])
-        dates.add(str(payload["environment"].get("date", ""))[:10])
+    payloads, card = load_results(paths)
+    rows, dates = [], {str(payload["environment"].get("date", ""))[:10] for _, payload in payloads}
+    for path, payload in payloads:
         concurrent = bool((payload.get("args") or {}).get("concurrent"))
         rows += [dict(r, concurrent=concurrent, file=path) for r in payload["rows"]
                  if not r.get("partial") and r["arm"] in ("jaxsac", "brax") and len(r.get("members") or [{}]) == 1]
-    if len(cards) > 1:
-        raise ConfigError(f"the files come from different cards: {', '.join(sorted(cards))}")
-    table = {"card": cards.pop() if cards else None, "dates": sorted(d for d in dates if d), "envs": {}}
+    table = {"card": card, "dates": sorted(d for d in dates if d), "envs": {}}
     for env, impl in sorted({(r["env"], r["impl"]) for r in rows}):
         mine = [r for r in rows if r["env"] == env and r["impl"] == impl]
         brax = [r for r in mine if r["arm"] == "brax"]
@@ -516,7 +509,7 @@ def ttr_table(paths: list[str]) -> dict:
         for r in mine:
             timed = not r["concurrent"] and len(r["eval_curve"]) > 2
             key = "eval_return" if r["arm"] == "brax" else "eval_return_mean"
-            hit = _first_at(r["eval_curve"], key, target) if timed else None
+            hit = first_crossing(r["eval_curve"], lambda point: point.get(key), target) if timed else None
             startup = r.get("startup_s") or 0.0
             out = {"label": r.get("label", r["arm"]), "arm": r["arm"], "seeds": r.get("seeds", 1),
                    "seed": r.get("seed"), "timed": timed, "final_return": r["eval_return_mean"],

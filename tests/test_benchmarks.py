@@ -637,15 +637,15 @@ def _pg_brax_row(env, final, curve=None, seed=0):
     curve = curve or [(0, 0.0, 5.0), (1_000_000, final, 50.0)]
     return {"arm": "brax", "label": "brax", "env": env, "impl": "warp", "seed": seed, "seeds": 1, "env_steps": curve[-1][0],
             "eval_return_mean": final, "startup_s": 4.0, "setup_s": 1.0, "compile_s": 9.0, "train_wall_s": curve[-1][2],
-            "eval_curve": [{"env_steps": s, "eval_return": r, "train_wall_s": w} for s, r, w in curve]}
+            "eval_curve": [{"env_steps": s, "eval_return": r, "train_wall_s": w, "wall_s": w + 1.0} for s, r, w in curve]}
 
 
 def _pg_jaxsac_row(env, label, curve, seeds=2, members=None):
     return {"arm": "jaxsac", "label": label, "env": env, "impl": "warp", "seeds": seeds, "members": members,
             "agents": seeds * len(members or [{}]), "env_steps": curve[-1][0], "startup_s": 3.0, "setup_s": 2.0,
             "compile_s": 10.0, "train_wall_s": curve[-1][2], "eval_return_mean": float(np.mean(curve[-1][1])),
-            "eval_curve": [{"env_steps": s, "eval_returns": r, "eval_return_mean": float(np.mean(r)), "train_wall_s": w}
-                           for s, r, w in curve]}
+            "eval_curve": [{"env_steps": s, "eval_returns": r, "eval_return_mean": float(np.mean(r)), "train_wall_s": w,
+                            "wall_s": w + 1.0} for s, r, w in curve]}
 
 
 def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_start(tmp_path):
