@@ -187,7 +187,8 @@ class _WriteLog:
                 path = os.path.abspath(os.fspath(file))
                 rel = os.path.relpath(path, log.root)
                 if not rel.startswith("..") and not rel.startswith("checkpoints"):
-                    log.paths.append(rel.removesuffix(".tmp"))  # atomic writes go through NAME.tmp
+                    root, ext = os.path.splitext(rel)  # atomic writes go through NAME.tmp.EXT
+                    log.paths.append(root.removesuffix(".tmp") + ext)
             return log._open(file, mode, *args, **kwargs)
 
         builtins.open = logging_open

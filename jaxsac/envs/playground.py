@@ -212,7 +212,8 @@ class PlaygroundEnv(RawEnv):
             with quiet():
                 env = registry().load(name, config_overrides=overrides)
         self.env = env
-        limit_bits = _solver_limit_bits(env)  # before any trace: the kernels print or not as traced
+        # Before any trace: Warp's kernels print or not as they are traced.
+        limit_bits = _solver_limit_bits(env) if self.impl == "warp" else 0
         # Playground's reset and step jitted once here: every program that vmaps them (init, the
         # chunk's autoreset, the evaluation) then batches one cached trace instead of tracing
         # MJX's physics in Python again, which made most of a run's setup and compile.
