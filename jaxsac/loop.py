@@ -192,6 +192,8 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
                "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(step.invalid)}
         if env.solver_limits:
             out["solver_limited"] = jnp.sum(step.solver_limited)
+        if env.pool_overflows:
+            out["pool_overflowed"] = jnp.sum(step.pool_overflowed)
         return ts, out
 
     def run_chunk(ts: LoopState) -> tuple[LoopState, dict]:
@@ -215,6 +217,8 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
                                                             jnp.nan).astype(jnp.float32))
         if env.solver_limits:
             metrics["solver_limit_steps"] = psum(jnp.sum(out["solver_limited"]))
+        if env.pool_overflows:
+            metrics["pool_overflow_steps"] = psum(jnp.sum(out["pool_overflowed"]))
         return ts, metrics
 
     def act(agent_state, stats: RunningStats, obs, key=None, deterministic: bool = True):

@@ -464,11 +464,14 @@ def test_warp_steps_a_population_as_it_steps_the_same_envs_one_batch():
 
 def _stalled_solver_env(episode_length: int):
     """PendulumSwingup on MuJoCo Warp with a friction constraint on its hinge and a solver that
-    stops at its limit on every step (one iteration and a tolerance of zero)."""
+    stops at its limit on every step (one iteration and a tolerance of zero), and a joint limit
+    whose margin keeps it active on every step, one row more than njmax allows (an overflow of
+    the constraint pool: the limit's rows are dropped, the friction row stays)."""
     from mujoco import mjx
-    env = playground.registry().load(ENV, config_overrides={"impl": "warp", "njmax": 2})
+    env = playground.registry().load(ENV, config_overrides={"impl": "warp", "njmax": 1})
     model = env.mj_model
     model.dof_frictionloss[:] = 1.0
+    model.jnt_limited[:], model.jnt_range[:], model.jnt_margin[:] = 1, [-1.0, 1.0], 10.0
     model.opt.iterations, model.opt.ls_iterations, model.opt.tolerance, model.opt.ls_tolerance = 1, 1, 0.0, 0.0
     env._mjx_model = mjx.put_model(model, impl="warp")
     return AutoResetEnv(playground.PlaygroundEnv(ENV, "warp", env=env), episode_length)
@@ -476,22 +479,29 @@ def _stalled_solver_env(episode_length: int):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not playground.warp_installed(), reason="warp-lang is not installed")
-def test_warps_solver_limit_is_counted_and_said_once_instead_of_printed_per_step(monkeypatch, capfd):
+def test_warps_solver_limits_and_pool_overflows_are_counted_and_said_once_instead_of_printed_per_step(monkeypatch, capfd):
     from mujoco.mjx.third_party.mujoco_warp import OverflowType
     from jaxsac.run import driver
 
     limits = OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS
     env = _stalled_solver_env(20)
-    assert env.solver_limits and not env.raw.env.mjx_model.opt._impl.warn_overflow & limits
-    assert env.raw.env.mjx_model.opt._impl.warn_overflow & OverflowType.NEFC  # the other warnings stay
+    assert env.solver_limits and env.pool_overflows and not env.raw.env.mjx_model.opt._impl.warn_overflow
     monkeypatch.setattr(envs, "make", lambda *args, **kwargs: env)
     cfg = TrainConfig(env=ENV, impl="warp", num_envs=2, episode_length=20, hidden_sizes=(8, 8), total_steps=8,
                       log_every=4, eval_every=8, eval_episodes=1, learning_starts=1_000, batch_size=4)
     capfd.readouterr()
     result = driver.train(cfg)
     assert [r["solver_limit_steps"].tolist() for r in result.history] == [[4.0], [4.0]]  # every env, every step
+    assert [r["pool_overflow_steps"].tolist() for r in result.history] == [[4.0], [4.0]]
     out = capfd.readouterr()
-    assert "limit reached" not in out.out + out.err, out  # Warp's own line (and hint) per env and step
+    # Warp's own line (and hint) per env and step.
+    assert "limit reached" not in out.out + out.err and "overflow - please" not in out.out + out.err, out
+    said = [line for line in out.err.splitlines() if "pools" in line]
+    assert said == ["jaxsac: MuJoCo Warp dropped contacts or constraints that did not fit its pools (the env config's "
+                    "njmax, naconmax) in 4 of 4 env steps (100.0%) of the chunk to env step 4; metrics.jsonl counts "
+                    "them (pool_overflow_steps); JAXSAC_WARP_MESSAGES=1 prints Warp's own message at each",
+                    "jaxsac: MuJoCo Warp dropped contacts or constraints that did not fit its pools in 8 of 8 env "
+                    "steps (100.0%) of the run"], out.err
     said = [line for line in out.err.splitlines() if "solver" in line]
     assert said == ["jaxsac: MuJoCo Warp's solver stopped at its iteration limit in 4 of 4 env steps (100.0%) of the "
                     "chunk to env step 4; metrics.jsonl counts them (solver_limit_steps); JAXSAC_WARP_MESSAGES=1 "
@@ -501,6 +511,7 @@ def test_warps_solver_limit_is_counted_and_said_once_instead_of_printed_per_step
     # Asked for, Warp prints its own messages.
     monkeypatch.setenv(playground.WARP_MESSAGES, "1")
     assert _stalled_solver_env(20).raw.env.mjx_model.opt._impl.warn_overflow & limits == limits
+    assert _stalled_solver_env(20).raw.env.mjx_model.opt._impl.warn_overflow & OverflowType.NEFC
 
 
 RENDER = """

@@ -31,7 +31,9 @@ class StepResult(NamedTuple):
     finite, or broken physics flagged by the simulator (Playground's DMC `done`: NaN qpos/qvel).
     It is neither a termination nor a truncation: the env is not reset and the run should stop.
     `solver_limited` (float32 0/1) marks a step whose physics solver stopped at its iteration
-    limit (`RawEnv.solver_limited`; always 0 where the env does not report it).
+    limit (`RawEnv.solver_limited`; always 0 where the env does not report it), and
+    `pool_overflowed` (float32 0/1) one whose contacts or constraints did not fit the simulator's
+    preallocated pools, so that some were dropped (`RawEnv.pool_overflowed`; likewise).
     """
 
     next_obs: jax.Array
@@ -43,6 +45,7 @@ class StepResult(NamedTuple):
     episode_length: jax.Array
     invalid: jax.Array
     solver_limited: jax.Array
+    pool_overflowed: jax.Array
 
 
 class RawEnv(abc.ABC):
@@ -57,6 +60,7 @@ class RawEnv(abc.ABC):
     action_high: np.ndarray
     default_episode_length: int
     solver_limits = False  # whether `solver_limited` reports anything
+    pool_overflows = False  # whether `pool_overflowed` reports anything
 
     @abc.abstractmethod
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
@@ -76,6 +80,11 @@ class RawEnv(abc.ABC):
         limit (here never)."""
         return jnp.zeros((), jnp.float32)
 
+    def pool_overflowed(self, inner: Any) -> jax.Array:
+        """1 (float32) where the step that led to `inner` dropped contacts or constraints that did
+        not fit the simulator's pools (here never)."""
+        return jnp.zeros((), jnp.float32)
+
 
 def check_positive_int(value, what: str) -> None:
     """Refuses anything but a positive int (a bool is no int here)."""
@@ -92,6 +101,7 @@ class AutoResetEnv:
         self.raw, self.name, self.backend = raw, raw.name, raw.backend
         self.impl = getattr(raw, "impl", None)  # MuJoCo Playground's physics (jax or warp)
         self.solver_limits = bool(raw.solver_limits)
+        self.pool_overflows = bool(getattr(raw, "pool_overflows", False))
         self.observation_size = int(raw.observation_size)
         self.action_size = int(raw.action_size)
         self.episode_length = int(episode_length)
@@ -135,7 +145,8 @@ class AutoResetEnv:
         stepped = EnvState(inner=inner, obs=next_obs, step_count=step_count, episode_return=episode_return, key=key)
         result = StepResult(next_obs=next_obs, reward=reward, terminated=terminated, truncated=truncated,
                             done=jnp.maximum(terminated, truncated), episode_return=episode_return,
-                            episode_length=step_count, invalid=invalid, solver_limited=self.raw.solver_limited(inner))
+                            episode_length=step_count, invalid=invalid, solver_limited=self.raw.solver_limited(inner),
+                            pool_overflowed=self.raw.pool_overflowed(inner))
         return stepped, result, reset_key
 
     def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:

@@ -165,21 +165,26 @@ def _is_none(x) -> bool:
     return x is None
 
 
-def _solver_limit_bits(env) -> int:
-    """The bits of MuJoCo Warp's overflow mask that mean "solver or linesearch iterations limit
-    reached"; the model of `env` (a Playground env) stops printing them unless WARP_MESSAGES is set.
-    Warp prints from inside its kernel, a line (and a hint) per env and physics step: Playground's DMC
-    models allow 4 solver iterations for speed, and a GPU run printed thousands of lines. The loop
-    counts those steps instead (`solver_limit_steps`)."""
+def _overflow_bits(env) -> tuple[int, int]:
+    """The bits of MuJoCo Warp's overflow mask that jaxsac counts instead of letting Warp print
+    them: (solver bits, pool bits). Solver: "solver or linesearch iterations limit reached"
+    (Playground's DMC models allow 4 solver iterations for speed). Pool: contacts or constraints
+    that did not fit the pools preallocated for them (njmax, naconmax, ...) and were dropped for
+    that step (Playground's ReacherHard sets njmax=0, so the rare joint-limit row of its finger
+    overflows). Warp prints from inside its kernels, a line and a hint per env and physics step,
+    millions of lines in a GPU run; the model of `env` (a Playground env) stops printing them
+    unless WARP_MESSAGES is set, and the loop counts those steps (`solver_limit_steps`,
+    `pool_overflow_steps`)."""
     from mujoco.mjx.third_party.mujoco_warp import OverflowType
-    bits = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    solver = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    pool = int(OverflowType.ALL) & ~solver
     env = getattr(env, "unwrapped", env)
     model = getattr(env, "_mjx_model", None)
     opt = getattr(getattr(model, "opt", None), "_impl", None)
     if os.environ.get(WARP_MESSAGES, "0") == "0" and hasattr(opt, "warn_overflow"):
-        quiet = opt.replace(warn_overflow=opt.warn_overflow & ~bits)
+        quiet = opt.replace(warn_overflow=opt.warn_overflow & ~(solver | pool))
         env._mjx_model = model.replace(opt=model.opt.replace(_impl=quiet))
-    return bits
+    return solver, pool
 
 
 class PlaygroundEnv(RawEnv):
@@ -213,7 +218,7 @@ class PlaygroundEnv(RawEnv):
                 env = registry().load(name, config_overrides=overrides)
         self.env = env
         # Before any trace: Warp's kernels print or not as they are traced.
-        limit_bits = _solver_limit_bits(env) if self.impl == "warp" else 0
+        limit_bits, pool_bits = _overflow_bits(env) if self.impl == "warp" else (0, 0)
         # Playground's reset and step jitted once here: every program that vmaps them (init, the
         # chunk's autoreset, the evaluation) then batches one cached trace instead of tracing
         # MJX's physics in Python again, which made most of a run's setup and compile.
@@ -237,7 +242,8 @@ class PlaygroundEnv(RawEnv):
         if self._warp_template is not None:
             abstract = self._from_warp(abstract)
         self._limit_bits = limit_bits if self._warp_template is not None else 0
-        self.solver_limits = self._limit_bits != 0
+        self._pool_bits = pool_bits if self._warp_template is not None else 0
+        self.solver_limits, self.pool_overflows = self._limit_bits != 0, self._pool_bits != 0
         # MJX's state holds zero-size arrays (e.g. the contacts of a model without any), which
         # checkpoints cannot store: the inner state keeps None in their place (see `_pack`).
         leaves, self._full_treedef = jax.tree.flatten(abstract, is_leaf=_is_none)
@@ -318,6 +324,11 @@ class PlaygroundEnv(RawEnv):
         if not self._limit_bits:
             return super().solver_limited(inner)
         return ((inner.data._impl["overflow"] & self._limit_bits) != 0).astype(jnp.float32)
+
+    def pool_overflowed(self, inner) -> jax.Array:
+        if not self._pool_bits:
+            return super().pool_overflowed(inner)
+        return ((inner.data._impl["overflow"] & self._pool_bits) != 0).astype(jnp.float32)
 
     def step_checked(self, inner, action):
         inner = self._unpack(inner)

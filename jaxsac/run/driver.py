@@ -31,7 +31,8 @@ DIVERGED = 1e10
 RESUMABLE = ("total_steps", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
 # Metrics of the loop (not of the agent's update), some NaN by design.
 LOOP_METRICS = ("env_steps", "grad_steps", "episodes", "episode_return", "episode_length", "invalid_steps",
-                "last_episode_return", "last_episode_env_steps_ago", "solver_limit_steps")
+                "last_episode_return", "last_episode_env_steps_ago", "solver_limit_steps",
+                "pool_overflow_steps")
 
 
 class RunStopped(Exception):
@@ -363,7 +364,7 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
     progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
     finite = jax.jit(_finite_by_part)
     result = Result(cfg, members, program, state, history)
-    last_eval, last_ckpt, limited = done // cfg.eval_every, done // cfg.checkpoint_every, 0
+    last_eval, last_ckpt, limited, overflowed = done // cfg.eval_every, done // cfg.checkpoint_every, 0, 0
 
     def name(a: int) -> str:
         m, k = divmod(a, cfg.num_seeds)
@@ -406,6 +407,13 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
                       f"metrics.jsonl counts them (solver_limit_steps); {playground.WARP_MESSAGES}=1 prints Warp's "
                       "own message at each", file=sys.stderr, flush=True)
             limited += chunk_limited
+            chunk_overflowed = int(np.sum(row.get("pool_overflow_steps", 0)))
+            if show and chunk_overflowed and not overflowed:
+                print(f"jaxsac: MuJoCo Warp dropped contacts or constraints that did not fit its pools (the env "
+                      f"config's njmax, naconmax) in {_share(chunk_overflowed, chunk_steps * num_agents)} of the "
+                      f"chunk to env step {step:,}; metrics.jsonl counts them (pool_overflow_steps); "
+                      f"{playground.WARP_MESSAGES}=1 prints Warp's own message at each", file=sys.stderr, flush=True)
+            overflowed += chunk_overflowed
             history.append(row)
             if log is not None:
                 with writing("writing", log.path):
@@ -442,6 +450,9 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
     if show and limited:
         print(f"jaxsac: MuJoCo Warp's solver stopped at its iteration limit in "
               f"{_share(limited, (done - (run.saved or 0)) * num_agents)} of the run", file=sys.stderr, flush=True)
+    if show and overflowed:
+        print(f"jaxsac: MuJoCo Warp dropped contacts or constraints that did not fit its pools in "
+              f"{_share(overflowed, (done - (run.saved or 0)) * num_agents)} of the run", file=sys.stderr, flush=True)
     if writes and num_members > 1 and not result.stopped:
         with writing("writing the sweep's summary in", out):
             sweep.write_summary(out, result)
