@@ -489,7 +489,8 @@ def ttr_table(paths: list[str]) -> dict:
     sides). A jaxsac row's seeds share one wall-clock: it reaches R where the mean over its seeds
     first does (each seed's own crossing beside it). Rows run beside others (`--concurrent`) and
     Brax rows evaluated only at the start and end give R, not times. Speed-ups are Brax's mean
-    time to R (over its timed seeds that reached R) over each jaxsac row's."""
+    time to R (over its timed seeds that reached R) over each jaxsac row's; where none reached R,
+    `speedup_vs_brax_lower_bound` is their shortest whole run over the jaxsac row's time."""
     payloads, card = load_results(paths)
     rows, dates = [], {str(payload["environment"].get("date", ""))[:10] for _, payload in payloads}
     for path, payload in payloads:
@@ -529,9 +530,13 @@ def ttr_table(paths: list[str]) -> dict:
         timed_brax = [o for o in entry["rows"] if o["arm"] == "brax" and o["timed"]]
         entry["brax_ttr_s"] = float(np.mean(reached)) if reached else None
         entry["brax_timed_seeds"], entry["brax_timed_reached"] = len(timed_brax), len(reached)
+        # Where no timed Brax seed reached R, their shortest whole run bounds the speed-up from below.
+        bounds = [o["ttr_lower_bound_s"] for o in timed_brax]
         for o in entry["rows"]:
             if o["arm"] == "jaxsac" and entry["brax_ttr_s"] and o["ttr_s"]:
                 o["speedup_vs_brax"] = entry["brax_ttr_s"] / o["ttr_s"]
+            elif o["arm"] == "jaxsac" and o["ttr_s"] and timed_brax and not reached:
+                o["speedup_vs_brax_lower_bound"] = min(bounds) / o["ttr_s"]
         table["envs"][f"{env}/{impl}"] = entry
     return table
 
@@ -552,8 +557,10 @@ def ttr_markdown(table: dict) -> str:
             if not o["timed"]:
                 continue
             ttr = f(o["ttr_s"]) if o["ttr_s"] is not None else f"> {f(o['ttr_lower_bound_s'])}"
+            speedup = (f"> {f(o['speedup_vs_brax_lower_bound'], 2)}" if "speedup_vs_brax_lower_bound" in o
+                       else f(o.get("speedup_vs_brax"), 2))
             lines.append(f"| {name} | {r} | {o['label']} | {o['seeds']} | {ttr} | {f(o['ttr_env_steps'], 0)} | "
-                         f"{f(o.get('speedup_vs_brax'), 2)} | {f(o['final_return'])} | {f(o['env_steps'], 0)} | "
+                         f"{speedup} | {f(o['final_return'])} | {f(o['env_steps'], 0)} | "
                          f"{f(o['setup_s'])} | {f(o['compile_s'])} |")
     return "\n".join(lines)
 

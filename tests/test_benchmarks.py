@@ -661,17 +661,20 @@ def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_star
     # Brax's timed seed never reached 650: its whole run from the process start bounds its time from below.
     assert rows["brax"]["ttr_s"] is None and rows["brax"]["ttr_lower_bound_s"] == pytest.approx(49.0)
     assert entry["brax_ttr_s"] is None and "speedup_vs_brax" not in rows["fast"]
+    assert rows["fast"]["speedup_vs_brax_lower_bound"] == pytest.approx(49.0 / (3.0 + 17.5))
     # The mean over the seeds first reaches R (650 >= 650) at 524k steps; seed 1 alone there too, seed 0 at 786k.
     assert rows["fast"]["ttr_s"] == pytest.approx(3.0 + 17.5) and rows["fast"]["ttr_env_steps"] == 524_288
     assert rows["fast"]["seed_ttr_s"] == [pytest.approx(23.0), pytest.approx(20.5)]
     assert [o["timed"] for o in entry["rows"] if o["arm"] == "brax"].count(False) == 2  # side by side: R only
-    assert "CheetahRun/warp" in bench_playground.ttr_markdown(table) and "> 49.0" in bench_playground.ttr_markdown(table)
+    markdown = bench_playground.ttr_markdown(table)
+    assert "CheetahRun/warp" in markdown and "> 49.0" in markdown and "> 2.39" in markdown
     timed["eval_curve"][-1]["eval_return"] = 700.0
     table = bench_playground.ttr_table([_pg_file(tmp_path / "c.json", [timed, fast]), files[1]])
     entry = table["envs"]["CheetahRun/warp"]
     assert entry["R"] == pytest.approx((600.0 + 660.0 + 690.0) / 3)  # R: the final returns as the rows give them
     fast_row = next(o for o in entry["rows"] if o["label"] == "fast")
     assert fast_row["speedup_vs_brax"] == pytest.approx((4.0 + 45.0) / (3.0 + 17.5))
+    assert "speedup_vs_brax_lower_bound" not in fast_row
     with pytest.raises(ConfigError, match="different cards"):
         bench_playground.ttr_table([files[0], _pg_file(tmp_path / "d.json", r_only, card="other")])
 
