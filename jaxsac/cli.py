@@ -405,15 +405,17 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
     if cfg.env in PENDULUM_NAMES and cfg.backend is not None:
         raise UsageError(f"--backend is for Brax envs; {cfg.env} has none (got {cfg.backend!r})")
     _setup_devices(args)
+    # Said once the run is checked whole (an unknown env is one error line, not a warning and an error).
+    warnings = []
     for name in ("policy_lr", "q_lr", "v_lr", "alpha_lr", "target_entropy", "target_entropy_per_action", "alpha"):
         if _given(argv, name) and name not in sweepable:
             why = " without a learned temperature" if cfg.algo == "v2" and name != "v_lr" else ""
-            print(f"jaxsac: warning: --{name.replace('_', '-')} is ignored: algo {cfg.algo}{why} does not use it",
-                  file=sys.stderr)
+            warnings.append(f"jaxsac: warning: --{name.replace('_', '-')} is ignored: algo {cfg.algo}{why} does not use it")
     if cfg.learning_starts >= cfg.total_steps:
-        print(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's {cfg.total_steps:,} "
-              "env steps: it takes no gradient step", file=sys.stderr)
-    return _run(cfg, members if (args.grid or args.members) else None, args.out or _default_out(cfg), False, args)
+        warnings.append(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's "
+                        f"{cfg.total_steps:,} env steps: it takes no gradient step")
+    return _run(cfg, members if (args.grid or args.members) else None, args.out or _default_out(cfg), False, args,
+                warnings)
 
 
 def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
@@ -441,7 +443,7 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
         return _run(cfg, members, run_dir, True, args.replace(replicas=record["replicas"]))
 
 
-def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs) -> int:
+def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs, warnings: Sequence[str] = ()) -> int:
     import numpy as np
 
     from jaxsac.run import driver
@@ -449,7 +451,7 @@ def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs) -> 
     with stop_on_interrupt() as stop:
         try:
             result = driver.train(cfg, members, out=out, resume=resume, replicas=args.replicas, devices=args.devices,
-                                  should_stop=lambda: stop.requested)
+                                  should_stop=lambda: stop.requested, warnings=warnings)
         except KeyboardInterrupt:
             raise Aborted("interrupted again: quit without saving; --resume continues from the last checkpoint") from None
     if not is_primary():

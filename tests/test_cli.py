@@ -12,6 +12,7 @@ import math
 import os
 import re
 import shutil
+import sys
 import zlib
 from unittest import mock
 
@@ -41,8 +42,9 @@ def _parse_train(argv) -> tuple[TrainConfig, cli.TrainArgs, str]:
     """(config, flags, stderr) that `jaxsac train ARGV` would run, without running it."""
     seen, err = {}, io.StringIO()
 
-    def run(cfg, members, out, resume, args):
+    def run(cfg, members, out, resume, args, warnings=()):
         seen.update(cfg=cfg, args=args)
+        print(*warnings, sep="\n", file=sys.stderr)  # what the driver prints once the run is checked
         return 0
 
     with mock.patch.object(cli, "_run", run), contextlib.redirect_stderr(err):
@@ -287,6 +289,9 @@ def test_bad_train_flags_are_one_line_errors(tmp_path, monkeypatch, capsys, flag
     "flags, message",
     [
         (["--env", "NoSuchEnv-v0", "--total-steps", "5000"], r"unknown env 'NoSuchEnv-v0'"),
+        # A warning about the flags waits for the checks: bad input is its one error line alone.
+        (["--env", "NoSuchEnv-v0", "--total-steps", "1000"], r"unknown env 'NoSuchEnv-v0'"),
+        (["--algo", "v2", "--v-lr", "1e-3", "--tau", "2"], r"--tau must be in \(0, 1\], got 2.0"),
         (["--buffer-size", "2000000000", "--total-steps", "2000000000", "--num-seeds", "1000"],
          r"the replay buffer \(2,000,000,000 transitions x 1000 agents\) needs .* lower --buffer-size"),
         (["--num-envs", "-4"], r"--num-envs must be > 0, got -4"),

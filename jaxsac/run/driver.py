@@ -240,7 +240,7 @@ def compile_within_memory(program: Program, like, state_bytes: int, hparams: Opt
 
 def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] = None, resume: bool = False,
           mesh=None, replicas: int = 1, devices: Optional[int] = None, callback: Optional[Callable[[dict], Any]] = None,
-          should_stop: Optional[Callable[[], bool]] = None, show: bool = True) -> Result:
+          should_stop: Optional[Callable[[], bool]] = None, show: bool = True, warnings: Sequence[str] = ()) -> Result:
     """Train len(members) x cfg.num_seeds agents for cfg.total_steps env steps each.
 
     `members`: per-member values of the agent's traced hyperparameters (default: the config
@@ -248,13 +248,14 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
     with `resume`. `callback(row)` sees every chunk's metrics; `should_stop()`, asked after
     every chunk, ends the run there with a checkpoint. Nothing is written before the run is
     checked whole (config, members, checkpoint, memory, compiled programs): a new `out` and its
-    parents are created only then."""
+    parents are created only then. `warnings`: lines printed (with `show`) once the config, env and
+    memory have passed their checks, so that bad input gets its one error line alone."""
     t0 = time.perf_counter()
     writes = is_primary() and out is not None
     if writes:
         rundir.check_out(out, resume)
     with rundir.locked(out) if writes and resume else contextlib.nullcontext():
-        run = _prepare(cfg, members, out, resume, mesh, replicas, devices, show and is_primary())
+        run = _prepare(cfg, members, out, resume, mesh, replicas, devices, show and is_primary(), warnings)
         with rundir.created(out) if writes and not resume else contextlib.nullcontext():
             return _train(run, out, callback, should_stop, show and is_primary(), t0)
 
@@ -276,7 +277,7 @@ class _Run:
     wall0: float = 0.0
 
 
-def _prepare(cfg, members, out, resume, mesh, replicas, devices, show) -> _Run:
+def _prepare(cfg, members, out, resume, mesh, replicas, devices, show, warnings=()) -> _Run:
     """The run's checks, reads and compiles, in one pass that writes nothing."""
     if resume:
         record = rundir.read_record(out)
@@ -292,6 +293,8 @@ def _prepare(cfg, members, out, resume, mesh, replicas, devices, show) -> _Run:
     like = program.abstract_state(hparams[0])
     state_bytes = checkpoint.nbytes(like)
     agree(lambda: check_memory(program, like, state_bytes))
+    for line in warnings if show else ():
+        print(line, file=sys.stderr, flush=True)
     meta: dict = {}
     if resume:
         state, meta, run.damaged = checkpoint.restore_newest(os.path.join(out, rundir.CHECKPOINT_DIR), _like_at(like))
