@@ -190,10 +190,7 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
         out = {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
                "return_sum": jnp.sum(step.done * step.episode_return),
                "length_sum": jnp.sum(step.done * step.episode_length), "invalid": jnp.sum(step.invalid)}
-        if env.solver_limits:
-            out["solver_limited"] = jnp.sum(step.solver_limited)
-        if env.pool_overflows:
-            out["pool_overflowed"] = jnp.sum(step.pool_overflowed)
+        out["warned"] = {kind: jnp.sum(flag) for kind, flag in step.warned.items()}
         return ts, out
 
     def run_chunk(ts: LoopState) -> tuple[LoopState, dict]:
@@ -215,10 +212,7 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
                        last_episode_return=ts.last_return,
                        last_episode_env_steps_ago=jnp.where(ts.last_return_step >= 0, steps - ts.last_return_step,
                                                             jnp.nan).astype(jnp.float32))
-        if env.solver_limits:
-            metrics["solver_limit_steps"] = psum(jnp.sum(out["solver_limited"]))
-        if env.pool_overflows:
-            metrics["pool_overflow_steps"] = psum(jnp.sum(out["pool_overflowed"]))
+        metrics.update({f"{kind}_steps": psum(jnp.sum(n)) for kind, n in out["warned"].items()})
         return ts, metrics
 
     def act(agent_state, stats: RunningStats, obs, key=None, deterministic: bool = True):

@@ -485,7 +485,8 @@ def test_warps_solver_limits_and_pool_overflows_are_counted_and_said_once_instea
 
     limits = OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS
     env = _stalled_solver_env(20)
-    assert env.solver_limits and env.pool_overflows and not env.raw.env.mjx_model.opt._impl.warn_overflow
+    assert set(env.step_warnings) == {"solver_limit", "pool_overflow"}
+    assert not env.raw.env.mjx_model.opt._impl.warn_overflow
     monkeypatch.setattr(envs, "make", lambda *args, **kwargs: env)
     cfg = TrainConfig(env=ENV, impl="warp", num_envs=2, episode_length=20, hidden_sizes=(8, 8), total_steps=8,
                       log_every=4, eval_every=8, eval_episodes=1, learning_starts=1_000, batch_size=4)

@@ -30,10 +30,9 @@ class StepResult(NamedTuple):
     `invalid` (float32 0/1) marks a transition not to learn from: `next_obs` or `reward` not
     finite, or broken physics flagged by the simulator (Playground's DMC `done`: NaN qpos/qvel).
     It is neither a termination nor a truncation: the env is not reset and the run should stop.
-    `solver_limited` (float32 0/1) marks a step whose physics solver stopped at its iteration
-    limit (`RawEnv.solver_limited`; always 0 where the env does not report it), and
-    `pool_overflowed` (float32 0/1) one whose contacts or constraints did not fit the simulator's
-    preallocated pools, so that some were dropped (`RawEnv.pool_overflowed`; likewise).
+    `warned` holds, per kind of the env's `step_warnings`, a float32 0/1 that marks a step the
+    simulator warned about (`RawEnv.warned`: MuJoCo Warp's solver at its iteration limit, its
+    pools full); the loop counts them instead of letting the simulator print a line per step.
     """
 
     next_obs: jax.Array
@@ -44,8 +43,7 @@ class StepResult(NamedTuple):
     episode_return: jax.Array
     episode_length: jax.Array
     invalid: jax.Array
-    solver_limited: jax.Array
-    pool_overflowed: jax.Array
+    warned: dict
 
 
 class RawEnv(abc.ABC):
@@ -59,8 +57,9 @@ class RawEnv(abc.ABC):
     action_low: np.ndarray
     action_high: np.ndarray
     default_episode_length: int
-    solver_limits = False  # whether `solver_limited` reports anything
-    pool_overflows = False  # whether `pool_overflowed` reports anything
+    # The kinds of per-step warnings `warned` reports, each with (what the steps did, a detail for
+    # the first line that says it, how to see the simulator's own messages): `<kind>_steps` counts them.
+    step_warnings: dict = {}
 
     @abc.abstractmethod
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
@@ -75,15 +74,9 @@ class RawEnv(abc.ABC):
         inner, obs, reward, terminated = self.step(inner, action)
         return inner, obs, reward, terminated, jnp.zeros((), jnp.float32)
 
-    def solver_limited(self, inner: Any) -> jax.Array:
-        """1 (float32) where the step that led to `inner` stopped its physics solver at an iteration
-        limit (here never)."""
-        return jnp.zeros((), jnp.float32)
-
-    def pool_overflowed(self, inner: Any) -> jax.Array:
-        """1 (float32) where the step that led to `inner` dropped contacts or constraints that did
-        not fit the simulator's pools (here never)."""
-        return jnp.zeros((), jnp.float32)
+    def warned(self, inner: Any) -> dict:
+        """Per kind of `step_warnings`, 1 (float32) where the step that led to `inner` was warned about."""
+        return {}
 
 
 def check_positive_int(value, what: str) -> None:
@@ -100,8 +93,7 @@ class AutoResetEnv:
         check_positive_int(episode_length, "episode_length")
         self.raw, self.name, self.backend = raw, raw.name, raw.backend
         self.impl = getattr(raw, "impl", None)  # MuJoCo Playground's physics (jax or warp)
-        self.solver_limits = bool(raw.solver_limits)
-        self.pool_overflows = bool(getattr(raw, "pool_overflows", False))
+        self.step_warnings = dict(raw.step_warnings)
         self.observation_size = int(raw.observation_size)
         self.action_size = int(raw.action_size)
         self.episode_length = int(episode_length)
@@ -145,8 +137,7 @@ class AutoResetEnv:
         stepped = EnvState(inner=inner, obs=next_obs, step_count=step_count, episode_return=episode_return, key=key)
         result = StepResult(next_obs=next_obs, reward=reward, terminated=terminated, truncated=truncated,
                             done=jnp.maximum(terminated, truncated), episode_return=episode_return,
-                            episode_length=step_count, invalid=invalid, solver_limited=self.raw.solver_limited(inner),
-                            pool_overflowed=self.raw.pool_overflowed(inner))
+                            episode_length=step_count, invalid=invalid, warned=self.raw.warned(inner))
         return stepped, result, reset_key
 
     def _reset_where_done(self, stepped: EnvState, done: jax.Array, reset_key: jax.Array) -> EnvState:

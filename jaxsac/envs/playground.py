@@ -50,8 +50,15 @@ _MENAGERIE_REASON = (
 )
 
 INSTALL_HINT = f"pip install 'jaxsac[playground]' (playground=={PLAYGROUND_VERSION})"
-# Set (to anything but 0) to keep MuJoCo Warp's own message at each step that reaches its solver's limit.
+# Set (to anything but 0) to keep MuJoCo Warp's own message at each step it warns about.
 WARP_MESSAGES = "JAXSAC_WARP_MESSAGES"
+# What jaxsac says of the steps MuJoCo Warp warns about (`RawEnv.step_warnings`).
+_SEE = f"{WARP_MESSAGES}=1 prints Warp's own message at each"
+WARP_WARNINGS = {
+    "solver_limit": ("MuJoCo Warp's solver stopped at its iteration limit", "", _SEE),
+    "pool_overflow": ("MuJoCo Warp dropped contacts or constraints that did not fit its pools",
+                      " (the env config's njmax, naconmax)", _SEE),
+}
 
 
 def is_playground(name: str) -> bool:
@@ -165,9 +172,9 @@ def _is_none(x) -> bool:
     return x is None
 
 
-def _overflow_bits(env) -> tuple[int, int]:
+def _overflow_bits(env) -> dict[str, int]:
     """The bits of MuJoCo Warp's overflow mask that jaxsac counts instead of letting Warp print
-    them: (solver bits, pool bits). Solver: "solver or linesearch iterations limit reached"
+    them, per kind of `WARP_WARNINGS`. Solver: "solver or linesearch iterations limit reached"
     (Playground's DMC models allow 4 solver iterations for speed). Pool: contacts or constraints
     that did not fit the pools preallocated for them (njmax, naconmax, ...) and were dropped for
     that step (Playground's ReacherHard sets njmax=0, so the rare joint-limit row of its finger
@@ -184,7 +191,7 @@ def _overflow_bits(env) -> tuple[int, int]:
     if os.environ.get(WARP_MESSAGES, "0") == "0" and hasattr(opt, "warn_overflow"):
         quiet = opt.replace(warn_overflow=opt.warn_overflow & ~(solver | pool))
         env._mjx_model = model.replace(opt=model.opt.replace(_impl=quiet))
-    return solver, pool
+    return {"solver_limit": solver, "pool_overflow": pool}
 
 
 class PlaygroundEnv(RawEnv):
@@ -218,7 +225,7 @@ class PlaygroundEnv(RawEnv):
                 env = registry().load(name, config_overrides=overrides)
         self.env = env
         # Before any trace: Warp's kernels print or not as they are traced.
-        limit_bits, pool_bits = _overflow_bits(env) if self.impl == "warp" else (0, 0)
+        warning_bits = _overflow_bits(env) if self.impl == "warp" else {}
         # Playground's reset and step jitted once here: every program that vmaps them (init, the
         # chunk's autoreset, the evaluation) then batches one cached trace instead of tracing
         # MJX's physics in Python again, which made most of a run's setup and compile.
@@ -241,9 +248,8 @@ class PlaygroundEnv(RawEnv):
         self._warp_template = impl_data if type(impl_data).__name__ == "DataWarp" else None
         if self._warp_template is not None:
             abstract = self._from_warp(abstract)
-        self._limit_bits = limit_bits if self._warp_template is not None else 0
-        self._pool_bits = pool_bits if self._warp_template is not None else 0
-        self.solver_limits, self.pool_overflows = self._limit_bits != 0, self._pool_bits != 0
+        self._warning_bits = warning_bits if self._warp_template is not None else {}
+        self.step_warnings = {kind: WARP_WARNINGS[kind] for kind in self._warning_bits}
         # MJX's state holds zero-size arrays (e.g. the contacts of a model without any), which
         # checkpoints cannot store: the inner state keeps None in their place (see `_pack`).
         leaves, self._full_treedef = jax.tree.flatten(abstract, is_leaf=_is_none)
@@ -320,15 +326,11 @@ class PlaygroundEnv(RawEnv):
         inner, obs, reward, terminated, _ = self.step_checked(inner, action)
         return inner, obs, reward, terminated
 
-    def solver_limited(self, inner) -> jax.Array:
-        if not self._limit_bits:
-            return super().solver_limited(inner)
-        return ((inner.data._impl["overflow"] & self._limit_bits) != 0).astype(jnp.float32)
-
-    def pool_overflowed(self, inner) -> jax.Array:
-        if not self._pool_bits:
-            return super().pool_overflowed(inner)
-        return ((inner.data._impl["overflow"] & self._pool_bits) != 0).astype(jnp.float32)
+    def warned(self, inner) -> dict:
+        if not self._warning_bits:
+            return {}
+        overflow = inner.data._impl["overflow"]
+        return {kind: ((overflow & bits) != 0).astype(jnp.float32) for kind, bits in self._warning_bits.items()}
 
     def step_checked(self, inner, action):
         inner = self._unpack(inner)

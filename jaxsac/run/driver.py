@@ -18,7 +18,6 @@ import numpy as np
 from jaxsac import agents, sweep
 from jaxsac.agents import registry
 from jaxsac.config import ConfigError, TrainConfig
-from jaxsac.envs import playground
 from jaxsac.plotting import plot_runs
 from jaxsac.run import checkpoint, memory, rundir
 from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_primary, make_mesh, make_program,
@@ -29,10 +28,14 @@ from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_pri
 DIVERGED = 1e10
 # What a resumed run may change: nothing that alters the steps already taken.
 RESUMABLE = ("total_steps", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer")
-# Metrics of the loop (not of the agent's update), some NaN by design.
+# Metrics of the loop (not of the agent's update), some NaN by design; counts of steps
+# (`<kind>_steps` of the env's warnings too) are the loop's as well.
 LOOP_METRICS = ("env_steps", "grad_steps", "episodes", "episode_return", "episode_length", "invalid_steps",
-                "last_episode_return", "last_episode_env_steps_ago", "solver_limit_steps",
-                "pool_overflow_steps")
+                "last_episode_return", "last_episode_env_steps_ago")
+
+
+def _of_loop(name: str) -> bool:
+    return name in LOOP_METRICS or name.endswith("_steps")
 
 
 class RunStopped(Exception):
@@ -367,7 +370,10 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
     progress = rundir.Progress(total, done, f"SAC {cfg.algo}", show)
     finite = jax.jit(_finite_by_part)
     result = Result(cfg, members, program, state, history)
-    last_eval, last_ckpt, limited, overflowed = done // cfg.eval_every, done // cfg.checkpoint_every, 0, 0
+    last_eval, last_ckpt = done // cfg.eval_every, done // cfg.checkpoint_every
+    # The env's warned-about steps (`RawEnv.step_warnings`): said at the first chunk, summed at the end.
+    kinds = program.loop.env.step_warnings
+    warned = dict.fromkeys(kinds, 0)
 
     def name(a: int) -> str:
         m, k = divmod(a, cfg.num_seeds)
@@ -396,27 +402,19 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
                 row.update({k: v[:num_agents] for k, v in to_host(evaluate(state)).items()})
             row["wall_time"] = wall0 + time.perf_counter() - t0
             for a in range(num_agents):
-                loss = next(((k, v[a]) for k, v in row.items() if k not in LOOP_METRICS and not k.startswith("eval_")
+                loss = next(((k, v[a]) for k, v in row.items() if not _of_loop(k) and not k.startswith("eval_")
                              and np.ndim(v) == 1 and abs(v[a]) > DIVERGED), None)
                 if loss is not None and a not in result.diverged:
                     result.diverged[a] = f"{loss[0]} is {loss[1]:.3g} at env step {step:,}"
                     if show:
                         print(f"jaxsac: warning: {name(a)} is diverging: {result.diverged[a]} (no healthy run passes "
                               f"|x| > {DIVERGED:.0e})", file=sys.stderr, flush=True)
-            chunk_limited = int(np.sum(row.get("solver_limit_steps", 0)))
-            if show and chunk_limited and not limited:  # said once, and summed up at the end
-                print(f"jaxsac: MuJoCo Warp's solver stopped at its iteration limit in "
-                      f"{_share(chunk_limited, chunk_steps * num_agents)} of the chunk to env step {step:,}; "
-                      f"metrics.jsonl counts them (solver_limit_steps); {playground.WARP_MESSAGES}=1 prints Warp's "
-                      "own message at each", file=sys.stderr, flush=True)
-            limited += chunk_limited
-            chunk_overflowed = int(np.sum(row.get("pool_overflow_steps", 0)))
-            if show and chunk_overflowed and not overflowed:
-                print(f"jaxsac: MuJoCo Warp dropped contacts or constraints that did not fit its pools (the env "
-                      f"config's njmax, naconmax) in {_share(chunk_overflowed, chunk_steps * num_agents)} of the "
-                      f"chunk to env step {step:,}; metrics.jsonl counts them (pool_overflow_steps); "
-                      f"{playground.WARP_MESSAGES}=1 prints Warp's own message at each", file=sys.stderr, flush=True)
-            overflowed += chunk_overflowed
+            for kind, (what, detail, see) in kinds.items():
+                n = int(np.sum(row[f"{kind}_steps"]))
+                if show and n and not warned[kind]:
+                    print(f"jaxsac: {what}{detail} in {_share(n, chunk_steps * num_agents)} of the chunk to env step "
+                          f"{step:,}; metrics.jsonl counts them ({kind}_steps); {see}", file=sys.stderr, flush=True)
+                warned[kind] += n
             history.append(row)
             if log is not None:
                 with writing("writing", log.path):
@@ -450,12 +448,10 @@ def _train(run: _Run, out, callback, should_stop, show, t0) -> Result:
             except ValueError as error:  # nothing to plot yet, or the run directory is gone
                 if not failed:
                     print(f"jaxsac: no {rundir.CURVES_FILE}: {error}", file=sys.stderr)
-    if show and limited:
-        print(f"jaxsac: MuJoCo Warp's solver stopped at its iteration limit in "
-              f"{_share(limited, (done - (run.saved or 0)) * num_agents)} of the run", file=sys.stderr, flush=True)
-    if show and overflowed:
-        print(f"jaxsac: MuJoCo Warp dropped contacts or constraints that did not fit its pools in "
-              f"{_share(overflowed, (done - (run.saved or 0)) * num_agents)} of the run", file=sys.stderr, flush=True)
+    for kind, n in warned.items():
+        if show and n:
+            print(f"jaxsac: {kinds[kind][0]} in {_share(n, (done - (run.saved or 0)) * num_agents)} of the run",
+                  file=sys.stderr, flush=True)
     if writes and num_members > 1 and not result.stopped:
         with writing("writing the sweep's summary in", out):
             sweep.write_summary(out, result)
@@ -473,7 +469,7 @@ def _first_bad(row: dict, finite: dict, n: int) -> Optional[tuple[str, int]]:
         a = int(np.flatnonzero(invalid)[0])
         return f"the physics went NaN or inf in {int(invalid[a])} env steps (the env's state is invalid)", a
     for name, values in row.items():
-        if name in LOOP_METRICS or np.ndim(values) != 1:
+        if _of_loop(name) or np.ndim(values) != 1:
             continue
         bad = np.flatnonzero(~np.isfinite(np.asarray(values, np.float64)))
         if bad.size:
