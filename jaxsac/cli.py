@@ -281,6 +281,7 @@ def _preparse(argv: Sequence[str]) -> argparse.Namespace:
     parser = Parser(add_help=False, allow_abbrev=False)
     for flag in ("--preset", "--config", "--env", "--algo", "--resume"):
         parser.add_argument(flag)
+    parser.add_argument("--plugin", action="append", default=[])
     return parser.parse_known_args(list(argv))[0]
 
 
@@ -302,16 +303,6 @@ def _as_flags(message: str, argv: Sequence[str]) -> str:
     if not any(message.startswith(name + " ") for name in fields):
         return message
     return re.sub(r"\b(" + "|".join(fields) + r")\b", lambda match: _flag(match.group(0), argv), message)
-
-
-def _plugin_flags(argv: Sequence[str]) -> list[str]:
-    modules = []
-    for i, token in enumerate(argv):
-        if token == "--plugin" and i + 1 < len(argv):
-            modules.append(argv[i + 1])
-        elif token.startswith("--plugin="):
-            modules.append(token.split("=", 1)[1])
-    return modules
 
 
 def _args_for(algo: str, values: dict, argv: Sequence[str], source: str) -> type:
@@ -406,16 +397,16 @@ def _train_command(argv: Sequence[str], sweep: bool = False) -> int:
         raise UsageError(f"--backend is for Brax envs; {cfg.env} has none (got {cfg.backend!r})")
     _setup_devices(args)
     # Said once the run is checked whole (an unknown env is one error line, not a warning and an error).
-    warnings = []
+    notes = []
     for name in ("policy_lr", "q_lr", "v_lr", "alpha_lr", "target_entropy", "target_entropy_per_action", "alpha"):
         if _given(argv, name) and name not in sweepable:
             why = " without a learned temperature" if cfg.algo == "v2" and name != "v_lr" else ""
-            warnings.append(f"jaxsac: warning: --{name.replace('_', '-')} is ignored: algo {cfg.algo}{why} does not use it")
+            notes.append(f"jaxsac: warning: --{name.replace('_', '-')} is ignored: algo {cfg.algo}{why} does not use it")
     if cfg.learning_starts >= cfg.total_steps:
-        warnings.append(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's "
+        notes.append(f"jaxsac: warning: learning_starts ({cfg.learning_starts:,}) is not below the run's "
                         f"{cfg.total_steps:,} env steps: it takes no gradient step")
     return _run(cfg, members if (args.grid or args.members) else None, args.out or _default_out(cfg), False, args,
-                warnings)
+                notes)
 
 
 def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
@@ -443,7 +434,7 @@ def _resume(argv: Sequence[str], pre: argparse.Namespace) -> int:
         return _run(cfg, members, run_dir, True, args.replace(replicas=record["replicas"]))
 
 
-def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs, warnings: Sequence[str] = ()) -> int:
+def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs, notes: Sequence[str] = ()) -> int:
     import numpy as np
 
     from jaxsac.run import driver
@@ -451,7 +442,7 @@ def _run(cfg: TrainConfig, members, out: str, resume: bool, args: TrainArgs, war
     with stop_on_interrupt() as stop:
         try:
             result = driver.train(cfg, members, out=out, resume=resume, replicas=args.replicas, devices=args.devices,
-                                  should_stop=lambda: stop.requested, warnings=warnings)
+                                  should_stop=lambda: stop.requested, warnings=notes)
         except KeyboardInterrupt:
             raise Aborted("interrupted again: quit without saving; --resume continues from the last checkpoint") from None
     if not is_primary():
@@ -591,7 +582,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     # Brax itself is imported only by a run on one of its envs, quietly (`jaxsac.envs`).
     warnings.filterwarnings("ignore", message=".*(no longer|not actively) (being )?maintained.*")
     try:
-        registry.load_named(_plugin_flags(argv[1:]))
+        registry.load_named(_preparse(argv[1:]).plugin)
         if not argv or argv[0] in ("-h", "--help"):
             print(USAGE.format(algos=", ".join(registry.names())), end="", file=sys.stdout if argv else sys.stderr)
             return 0 if argv else 2

@@ -42,9 +42,9 @@ def _parse_train(argv) -> tuple[TrainConfig, cli.TrainArgs, str]:
     """(config, flags, stderr) that `jaxsac train ARGV` would run, without running it."""
     seen, err = {}, io.StringIO()
 
-    def run(cfg, members, out, resume, args, warnings=()):
+    def run(cfg, members, out, resume, args, notes=()):
         seen.update(cfg=cfg, args=args)
-        print(*warnings, sep="\n", file=sys.stderr)  # what the driver prints once the run is checked
+        print(*notes, sep="\n", file=sys.stderr)  # what the driver prints once the run is checked
         return 0
 
     with mock.patch.object(cli, "_run", run), contextlib.redirect_stderr(err):
