@@ -128,6 +128,8 @@ class Run(NamedTuple):
     # Runs of one stage that share a group run side by side, each on a share of the GPU's memory
     # (for results whose times do not count, such as Brax's seeds that only give R).
     group: str = ""
+    # Environment variables set for this run alone, as (name, value) pairs.
+    env: tuple = ()
 
 
 # The time-to-return table on Playground's DM Control Suite (MuJoCo Warp): its envs (HopperHop or,
@@ -184,10 +186,28 @@ def ttr_stages() -> dict[str, list[Run]]:
             Run(f"pg_ttr_{low}_dmc", "bench_playground",
                 ["--arm", "jaxsac", *full, "--num-seeds", "3", "--total-steps", "1000000", "--eval-every", "100000"])]
     # 64 agents x 128 envs hold 8,192 CheetahRun envs in one contact pool: 4x the env config's.
-    out["pg_warp_pop"] = [Run(f"pg_pop_{n}", "bench_playground",
-                              ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--num-seeds", str(n), "--total-steps",
-                               "1000000", "--eval-every", "1000000", "--eval-episodes", "16",
-                               *(["--naconmax", "400000"] if n > 16 else [])]) for n in (16, 64)]
+    once = ["--total-steps", "1000000", "--eval-every", "1000000", "--eval-episodes", "16"]
+    out["pg_warp_pop"] = [*[Run(f"pg_pop_{n}", "bench_playground",
+                                ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--num-seeds", str(n), *once,
+                                 *(["--naconmax", "400000"] if n > 16 else [])]) for n in (16, 64)],
+                          Run("pg_pop_brax0", "bench_playground",
+                              ["--arm", "brax", *warp, "--env", "CheetahRun", "--brax-seeds", "0", *once])]
+    # The fast preset's CheetahRun row twice with one JAX compilation cache, empty at the first
+    # run (the suite's own directory): the second is what a repeated `jaxsac train`, whose cache
+    # is on by default, pays to reach R.
+    cache = os.path.join(tempfile.gettempdir(), f"jaxsac-suite-jax-cache-{os.getpid()}")
+    fast = next(r for r in out["pg_warp_env_cheetahrun"] if r.name == "pg_ttr_cheetahrun_fast")
+    out["pg_warp_cached"] = [fast._replace(name=f"pg_cached_cheetahrun_fast_{i}", env=(("JAX_COMPILATION_CACHE_DIR", cache),))
+                             for i in (1, 2)]
+    # CheetahRun on MJX-JAX: Brax's seed 2 timed (its seeds 0 and 1 ran on 2026-12-22 for R), then
+    # the fast preset's 3 seeds.
+    jax_full = ["--physics", "jax", "--env", "CheetahRun", "--eval-episodes", "128"]
+    out["pg_jax_fast"] = [
+        Run("pg_ttr_cheetahrun_jax_brax2", "bench_playground",
+            ["--arm", "brax", *jax_full, "--brax-seeds", "2", "--total-steps", "1000000", "--eval-every", "100000"]),
+        fast._replace(name="pg_ttr_cheetahrun_jax_fast", argv=["--arm", "jaxsac", *jax_full, "--preset", "fast",
+                                                               "--num-seeds", "3", "--total-steps", "3145728",
+                                                               "--eval-every", "262144", *FAST_CHUNK])]
     # Setup's phases (bench_setup.py), twice each: the second run finds Warp's kernels cached.
     for physics in ("jax", "warp"):
         out[f"pg_setup_{physics}"] = [Run(f"pg_setup_cheetahrun_{physics}_{i}", "bench_setup",
@@ -321,7 +341,8 @@ def command(run: Run, tag: str) -> list[str]:
 
 
 def describe(run: Run, tag: str) -> str:
-    flags = f"XLA_FLAGS={shlex.quote(run.xla_flags)} " if run.xla_flags else ""
+    flags = "".join(f"{k}={shlex.quote(v)} " for k, v in run.env)
+    flags += f"XLA_FLAGS={shlex.quote(run.xla_flags)} " if run.xla_flags else ""
     return flags + " ".join(shlex.quote(a) for a in ["python", *command(run, tag)[1:]])
 
 
@@ -340,7 +361,7 @@ def run_batch(batch: list[Run], tag: str, timeout) -> list[str]:
     """Runs `batch` side by side (one run: alone), each stopped after `timeout` seconds; the failed ones."""
     procs = []
     for run in batch:
-        env = dict(os.environ)
+        env = {**os.environ, **dict(run.env)}
         if run.xla_flags:
             env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + run.xla_flags).strip()
         if len(batch) > 1:  # each process takes the GPU memory it needs, not JAX's default 75%
