@@ -170,6 +170,7 @@ class _State:
     keys: Any
     none: Any
     step: Any
+    empty: Any = None
 
 
 def test_save_and_restore_a_state_with_typed_keys(tmp_path):
@@ -177,7 +178,9 @@ def test_save_and_restore_a_state_with_typed_keys(tmp_path):
                                                np.float32(0), np.zeros(3, np.float32), np.float32(0)))
     keys = jax.random.split(jax.random.key(3), 2)
     rows = Transition(np.ones((2, 3)), np.ones((2, 1)), np.arange(2.0), np.ones((2, 3)), np.zeros(2))
-    state = _State(buffer=buffer.add(rows), keys=keys, none=None, step=jax.numpy.int32(7))
+    # Zero-size leaves (an MJX state's contacts in a model without any) hold nothing to save.
+    empty = (np.zeros((2, 0, 3), np.float32), jax.random.split(jax.random.key(1), (0, 2)))
+    state = _State(buffer=buffer.add(rows), keys=keys, none=None, step=jax.numpy.int32(7), empty=empty)
     one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), state)
     ckpts = str(tmp_path / "checkpoints")
@@ -188,6 +191,8 @@ def test_save_and_restore_a_state_with_typed_keys(tmp_path):
     assert meta == {"env_steps": 7, "format": checkpoint.FORMAT, "has_buffer": True, "buffer_capacity": 4}
     assert jax.tree.structure(restored) == jax.tree.structure(state) and restored.buffer.capacity == 4
     assert jax.dtypes.issubdtype(restored.keys.dtype, jax.dtypes.prng_key) and restored.none is None
+    assert restored.empty[0].shape == (2, 0, 3) and restored.empty[0].dtype == np.float32
+    assert restored.empty[1].shape == (0, 2) and jax.dtypes.issubdtype(restored.empty[1].dtype, jax.dtypes.prng_key)
     np.testing.assert_array_equal(jax.random.key_data(restored.keys), jax.random.key_data(keys))
     for a, b in zip(jax.tree.leaves(population.to_host(restored)), jax.tree.leaves(population.to_host(state))):
         np.testing.assert_array_equal(a, b)

@@ -1,5 +1,7 @@
 """The training loop: learning, seeds, compile count, time limits, donation, the Python API."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -188,12 +190,14 @@ def test_truncated_transitions_keep_their_last_obs_and_bootstrap():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["generalized", "mjx"])
-def test_short_brax_run_improves(backend):
+def test_short_brax_run_improves(backend, tmp_path):
     cfg = TrainConfig(algo="v2", env="inverted_pendulum", backend=backend, episode_length=100,
                       hidden_sizes=(32, 32), total_steps=3000, num_envs=4, log_every=500, eval_every=500,
                       eval_episodes=4, learning_starts=400, batch_size=64, policy_lr=1e-3, q_lr=1e-3,
                       alpha_lr=1e-3)
-    result = train(cfg)
+    # With a run directory: its checkpoint holds MJX's zero-size arrays (a model without contacts).
+    result = train(cfg, out=str(tmp_path / "run"))
+    assert os.path.isfile(os.path.join(tmp_path, "run", "checkpoints", "step_3000", "checksums.json"))
     evals = [float(row["eval_return_mean"][0]) for row in result.history]
     train_returns = [float(row["episode_return"][0]) for row in result.history]
     print(backend, "eval returns:", evals, "training returns:", train_returns)

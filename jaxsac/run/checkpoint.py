@@ -52,7 +52,9 @@ def _one_line(error: BaseException) -> str:
 
 
 def _flatten(tree):
-    """Leaves under index names (orbax keys must be plain), their paths, and each typed key's PRNG impl."""
+    """Leaves under index names (orbax keys must be plain), their paths, and each typed key's PRNG impl.
+    Zero-size leaves (an env state's empty contact arrays, say) are left out of the leaves: they
+    hold no data, orbax refuses them, and a restore takes them from the target's shapes."""
     path_leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
     flat, paths, key_impls = {}, [], {}
     for i, (path, leaf) in enumerate(path_leaves):
@@ -65,8 +67,19 @@ def _flatten(tree):
             else:
                 data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(leaf.shape, leaf.dtype))
                 leaf = jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=leaf.sharding)
-        flat[name] = leaf
+        if 0 not in np.shape(leaf):
+            flat[name] = leaf
     return flat, paths, key_impls, treedef
+
+
+def _empty(like, impl=None):
+    """The zero-size array that `like` (an abstract leaf of a restore's target) describes; a typed
+    key's with the PRNG `impl` saved for it."""
+    if is_key(like):
+        data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(like.shape, like.dtype))
+        return jax.random.wrap_key_data(jnp.zeros(data.shape, data.dtype), impl=impl)
+    sharding = getattr(like, "sharding", None)
+    return jnp.zeros(like.shape, like.dtype) if sharding is None else jax.device_put(np.zeros(like.shape, like.dtype), sharding)
 
 
 def _digests(path: str) -> dict[str, str]:
@@ -302,11 +315,16 @@ def restore(path: str, like: Callable[[dict], Any], with_buffer: bool = True) ->
         items["buffer"] = ocp.args.StandardRestore(flat_buffer)
     restored = _read(path, "cannot be restored", **items)
     keys = layout["key_impls"]
-    leaves = [jax.random.wrap_key_data(restored["state"][n], impl=keys[n]) if n in keys else restored["state"][n]
-              for n in flat]
-    state = jax.tree_util.tree_unflatten(treedef, leaves)
+
+    def leaves(part, target):
+        got = restored[part]
+        return [(jax.random.wrap_key_data(got[n], impl=keys[n]) if part == "state" and n in keys else got[n])
+                if n in got else _empty(like, keys.get(n)) for n, like in zip((f"{i:05d}" for i in range(len(target))), target)]
+
+    state = jax.tree_util.tree_unflatten(treedef, leaves("state", jax.tree_util.tree_leaves(template.replace(buffer=None))))
     if read_buffer:
-        state = state.replace(buffer=jax.tree_util.tree_unflatten(buffer_def, [restored["buffer"][n] for n in flat_buffer]))
+        state = state.replace(buffer=jax.tree_util.tree_unflatten(
+            buffer_def, leaves("buffer", jax.tree_util.tree_leaves(template.buffer))))
     return state, meta
 
 
