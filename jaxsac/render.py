@@ -88,19 +88,31 @@ def write_pendulum_gif(thetas: np.ndarray, path: str, *, fps: int = 20, title: s
     return path
 
 
-def write_mujoco_gif(mj_model, qpos: np.ndarray, path: str, *, control_dt: float, size=(240, 320)) -> str:
-    """An animated GIF of `mj_model` at the configurations `qpos` [frames, nq], at most 30
-    frames per second of simulated time; the model's first camera (the DM Control Suite's
-    tracking ones), or the free camera where it has none."""
+GIF_SIZE = (240, 320)
+
+
+def mujoco_renderer(mj_model, size=GIF_SIZE):
+    """MuJoCo's offscreen renderer for `mj_model`, or a ValueError saying why this machine has none."""
     import mujoco
-    from PIL import Image
 
     try:
-        renderer = mujoco.Renderer(mj_model, *size)
+        return mujoco.Renderer(mj_model, *size)
     except Exception as e:  # no GL context on this machine: EGL missing, no display for GLFW
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ValueError(f"no MuJoCo renderer on this machine (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}: "
                          f"{reason}); rendering a Playground env needs EGL or OSMesa") from None
+
+
+def write_mujoco_gif(mj_model, qpos: np.ndarray, path: str, *, control_dt: float, size=GIF_SIZE,
+                     renderer=None) -> str:
+    """An animated GIF of `mj_model` at the configurations `qpos` [frames, nq], at most 30
+    frames per second of simulated time; the model's first camera (the DM Control Suite's
+    tracking ones), or the free camera where it has none. `renderer`: one made by
+    `mujoco_renderer` (default: made here), closed once the GIF is written."""
+    import mujoco
+    from PIL import Image
+
+    renderer = renderer or mujoco_renderer(mj_model, size)
     stride = max(1, round(1.0 / (30.0 * control_dt)))
     data = mujoco.MjData(mj_model)
     frames = []
@@ -125,7 +137,14 @@ def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
             raise ValueError(f"{name} renders to an animated GIF; use an --out ending in .gif, got {out}")
     if not isinstance(raw, (BraxEnv, Pendulum, PlaygroundEnv)):
         raise ValueError(f"no renderer for env {loop.env.name!r}")
-    inners, shown, ret = rollout(loop, state, index)
+    # A machine without a renderer says so before the rollout (its compile and its steps).
+    renderer = mujoco_renderer(raw.env.mj_model) if isinstance(raw, PlaygroundEnv) else None
+    try:
+        inners, shown, ret = rollout(loop, state, index)
+    except BaseException:
+        if renderer is not None:
+            renderer.close()
+        raise
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     frames = np.flatnonzero(shown)
     with replacing(out) as tmp:
@@ -134,7 +153,7 @@ def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
             write_brax_html(raw.env.sys, pipeline, tmp)
         elif isinstance(raw, PlaygroundEnv):
             qpos = np.asarray(inners.data.qpos)[frames]
-            write_mujoco_gif(raw.env.mj_model, qpos, tmp, control_dt=raw.control_dt)
+            write_mujoco_gif(raw.env.mj_model, qpos, tmp, control_dt=raw.control_dt, renderer=renderer)
         else:
             write_pendulum_gif(np.asarray(inners)[frames, 0], tmp, title=f"return {ret:.1f}")
     return out, ret

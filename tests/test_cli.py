@@ -54,7 +54,9 @@ def _parse_train(argv) -> tuple[TrainConfig, cli.TrainArgs, str]:
 
 
 @pytest.mark.slow
-def test_train_eval_plot_render_end_to_end(tmp_path):
+def test_train_eval_plot_render_end_to_end(tmp_path, capsys):
+    # train as a user starts it (a process of its own); eval, plot and render of its directory
+    # through the same command, in this process.
     env = cli_env()
     run = tmp_path / "run"
     train = run_cli(["train", *TINY, "--total-steps", "600", "--num-seeds", "2", "--checkpoint-every", "300",
@@ -82,27 +84,31 @@ def test_train_eval_plot_render_end_to_end(tmp_path):
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step_300", "step_600"]
     assert _not_blank(_decode_png(run / "curves.png"))
 
-    evaluated = run_cli(["eval", run, "--episodes", "2"], env, tmp_path)
-    assert evaluated.returncode == 0, evaluated.stderr
+    def command(*argv):
+        capsys.readouterr()
+        status = main([str(a) for a in argv])
+        out = capsys.readouterr()
+        assert status == 0 and "Traceback" not in out.err, out.err
+        return out
+
+    evaluated = command("eval", run, "--episodes", "2")
     report = json.loads((run / "eval.json").read_text())
     assert report["env_steps"] == 600 and report["episodes_per_agent"] == 2
     assert report["agents"] == ["seed 0", "seed 1"]
     # Evaluation is deterministic: the same episodes as the run's own final evaluation.
     np.testing.assert_allclose(report["eval_return_mean"], evals[-1]["eval_return_mean"], rtol=1e-6)
-    assert "eval at env step 600 over 2 episodes per agent" in evaluated.stdout
+    assert "eval at env step 600 over 2 episodes per agent" in evaluated.out
 
-    plot = run_cli(["plot", run, run, "--labels", "first", "second", "--out", tmp_path / "cmp.png"], env, tmp_path)
-    assert plot.returncode == 0, plot.stderr
+    command("plot", run, run, "--labels", "first", "second", "--out", tmp_path / "cmp.png")
     assert _not_blank(_decode_png(tmp_path / "cmp.png"))
 
-    render = run_cli(["render", run, "--seed", "1", "--out", tmp_path / "episode.gif"], env, tmp_path)
-    assert render.returncode == 0, render.stderr
-    assert f"episode of seed {cfg['seed'] + 1} at env step 600" in render.stdout
+    render = command("render", run, "--seed", "1", "--out", tmp_path / "episode.gif")
+    assert f"episode of seed {cfg['seed'] + 1} at env step 600" in render.out
     with Image.open(tmp_path / "episode.gif") as gif:
         assert gif.format == "GIF" and gif.n_frames == 51  # the reset state and 50 steps
         gif.seek(25)
         assert _not_blank(np.asarray(gif.convert("RGB"), np.float32)) or np.asarray(gif.convert("L")).std() > 5
-    ret = float(re.search(r"return (-?[\d.]+)\)", render.stdout).group(1))
+    ret = float(re.search(r"return (-?[\d.]+)\)", render.out).group(1))
     assert ret == pytest.approx(report["eval_returns"][1][0], abs=0.06)  # eval episode 0 of seed 1
 
 

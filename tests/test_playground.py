@@ -524,7 +524,8 @@ from jaxsac.run import driver, population
 cfg = TrainConfig(env="PendulumSwingup", episode_length=20, hidden_sizes=(8, 8), total_steps=100, log_every=100,
                   batch_size=8, eval_episodes=1, num_envs=1)
 program, _, hparams, seeds = driver.build(cfg)
-state = program.init(*population.population_inputs(program, hparams, seeds))
+# Without EGL both refusals must come before the state is read (before the rollout's compile).
+state = program.init(*population.population_inputs(program, hparams, seeds)) if sys.argv[3] == "egl" else None
 try:
     render_state(program.loop, state, sys.argv[2])
     raise SystemExit("a Playground env rendered to something other than a GIF")
@@ -545,12 +546,13 @@ def test_render_writes_a_gif_of_mujocos_renderer_or_says_why_not(tmp_path):
     from PIL import Image
 
     gif = tmp_path / "episode.gif"
-    done = subprocess.run([sys.executable, "-c", RENDER, str(gif), str(tmp_path / "episode.html")],
+    probe = subprocess.run([sys.executable, "-c", "import os; os.environ['MUJOCO_GL'] = 'egl'\n"
+                            "import mujoco; mujoco.GLContext(8, 8).make_current()"], capture_output=True)
+    done = subprocess.run([sys.executable, "-c", RENDER, str(gif), str(tmp_path / "episode.html"),
+                           "egl" if probe.returncode == 0 else "none"],
                           capture_output=True, text=True, env=cli_env(tmp_path), timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "refused: A Playground env renders to an animated GIF; use an --out ending in .gif" in done.stdout
-    probe = subprocess.run([sys.executable, "-c", "import os; os.environ['MUJOCO_GL'] = 'egl'\n"
-                            "import mujoco; mujoco.GLContext(8, 8).make_current()"], capture_output=True)
     if probe.returncode != 0:  # no EGL here: the refusal is one line naming what is missing
         (line,) = [s for s in done.stdout.splitlines() if s.startswith("no renderer:")]
         assert "no MuJoCo renderer on this machine" in line and "EGL" in line

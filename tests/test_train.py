@@ -113,7 +113,7 @@ def _rolled_out_by_hand(loop, ts, num):
 def test_evaluation_counts_each_episode_up_to_its_first_end():
     # The evaluation steps without resets; the same episodes stepped with autoreset and summed
     # up to each env's first end give the same returns (the pole falls at different steps).
-    cfg = TrainConfig(env="inverted_pendulum", backend="generalized", episode_length=30, eval_episodes=5,
+    cfg = TrainConfig(env="inverted_pendulum", backend="spring", episode_length=100, eval_episodes=5,
                       hidden_sizes=(8, 8), total_steps=100, log_every=100, eval_every=100)
     loop = population.make_program(cfg).loop  # the functions of one agent, unjitted
     ts = jax.jit(loop.init)(jax.random.key(2), loop.agent.hparams(cfg))
