@@ -38,8 +38,7 @@ def whole(tmp_path_factory, env):
         run = root / "whole"
         if not (run / "checkpoints" / f"step_{TOTAL}" / checkpoint.CHECKSUMS).is_file():
             shutil.rmtree(run, ignore_errors=True)
-            done = run_cli(["train", *EXACT, "--total-steps", TOTAL, "--out", run], env, root)
-            assert done.returncode == 0, done.stderr
+            assert main(["train", *map(str, EXACT), "--total-steps", str(TOTAL), "--out", str(run)]) == 0
     return run
 
 
@@ -63,7 +62,7 @@ def _complete(run_dir) -> list[int]:
 
 
 @pytest.mark.slow
-def test_resume_after_sigkill_mid_chunk_is_bitwise_exact(tmp_path, env, whole):
+def test_resume_after_sigkill_mid_chunk_is_bitwise_exact(tmp_path, env, whole, capsys):
     killed = tmp_path / "killed"
     proc = subprocess.Popen(jaxsac_cmd("train", *EXACT, "--total-steps", TOTAL, "--out", killed), env=env,
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -76,8 +75,9 @@ def test_resume_after_sigkill_mid_chunk_is_bitwise_exact(tmp_path, env, whole):
     saved = _complete(killed)
     assert saved and saved[-1] < TOTAL, saved  # killed before the end
 
-    resumed = run_cli(["train", "--resume", killed], env, tmp_path)
-    assert resumed.returncode == 0, resumed.stderr
+    capsys.readouterr()
+    assert main(["train", "--resume", str(killed)]) == 0  # in this process: the lock died with the killed one
+    resumed = capsys.readouterr().err
 
     a, meta_a = restore_tree(whole)
     b, meta_b = restore_tree(killed)
@@ -87,17 +87,15 @@ def test_resume_after_sigkill_mid_chunk_is_bitwise_exact(tmp_path, env, whole):
     # The metrics the killed run logged past its checkpoint were replaced by the replayed ones.
     assert _rows(killed) == _rows(whole)
     assert [r["env_steps"] for r in _rows(killed)] == list(range(100, TOTAL + 1, 100))
-    assert f"resuming {killed} at env step {saved[-1]:,} of {TOTAL:,}" in resumed.stderr
+    assert f"resuming {killed} at env step {saved[-1]:,} of {TOTAL:,}" in resumed
 
 
 @pytest.mark.slow
 def test_extending_a_finished_run_equals_running_it_longer(tmp_path, env, whole):
     short = tmp_path / "short"
     # The short run's buffer has 1500 slots; resuming it to TOTAL steps grows it to TOTAL.
-    done = run_cli(["train", *EXACT, "--total-steps", TOTAL // 2, "--out", short], env, tmp_path)
-    assert done.returncode == 0, done.stderr
-    extended = run_cli(["train", "--resume", short, "--total-steps", TOTAL], env, tmp_path)
-    assert extended.returncode == 0, extended.stderr
+    assert main(["train", *map(str, EXACT), "--total-steps", str(TOTAL // 2), "--out", str(short)]) == 0
+    assert main(["train", "--resume", str(short), "--total-steps", str(TOTAL)]) == 0
     assert json.loads((short / "config.json").read_text())["config"]["total_steps"] == TOTAL
     assert_trees_bitwise_equal(restore_tree(whole)[0], restore_tree(short)[0])
     assert _rows(short) == _rows(whole)

@@ -21,7 +21,7 @@ import time
 import pytest
 
 from _runs import (SMALL, assert_trees_bitwise_equal, cli_env, data_file, disk_full, fails, fills_at, flip_byte,
-                   jaxsac_cmd, resign, restore_tree, run_cli, snapshot, step_dir, trained_copy)
+                   jaxsac_cmd, resign, restore_tree, snapshot, step_dir, trained_copy)
 from jaxsac.cli import main
 from jaxsac.run import checkpoint, driver, rundir
 
@@ -62,14 +62,15 @@ def test_a_second_resume_of_a_held_run_is_refused_and_changes_no_byte(trained, t
         # Frozen while it holds the lock, it writes nothing: what changes now is the second's doing.
         first.send_signal(signal.SIGSTOP)
         before = snapshot(run)
-        second = run_cli(["train", "--resume", run], env, tmp_path)
+        capsys.readouterr()
+        second = main(["train", "--resume", str(run)]), capsys.readouterr()
         after = snapshot(run)
     finally:
         first.kill()
         first.wait(timeout=30)
         first.stderr.close()
-    assert second.returncode == 2 and second.stdout == ""
-    assert second.stderr == (f"jaxsac: error: another process (pid {first.pid}) is training in {run}; wait for it to "
+    assert second[0] == 2 and second[1].out == ""
+    assert second[1].err == (f"jaxsac: error: another process (pid {first.pid}) is training in {run}; wait for it to "
                              "finish or stop it first\n")
     assert after == before
     # Once the holder has exited, however it exited (killed here), the run is free again.
