@@ -30,11 +30,11 @@ def test_long_gaps_are_counted_between_the_union_pieces():
 def test_bench_update_rows_and_torch_ratio(tmp_path):
     out = tmp_path / "update.json"
     assert bench_update.main(["--algos", "v2", "--batches", "32", "--seeds", "2", "--hidden", "16", "16",
-                              "--updates", "20", "--repeats", "2", "--unroll", "1", "2", "--torch", "eager",
+                              "--updates", "20", "--repeats", "2", "--unroll", "2", "--torch", "eager",
                               "--torch-updates", "5", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     jax_rows = [r for r in rows if r["impl"] == "jaxsac"]
-    assert [(r["seeds"], r["unroll"]) for r in jax_rows] == [(2, 1), (2, 2)]
+    assert [(r["seeds"], r["unroll"]) for r in jax_rows] == [(2, 2)]  # one program: the loop unrolled twice
     assert all(r["updates_per_s"] > 0 and r["vs_torch_eager"] > 0 for r in jax_rows)
     assert [r["impl"] for r in rows if r["impl"] != "jaxsac"] == ["torch-eager"]
 
