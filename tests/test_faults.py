@@ -240,7 +240,8 @@ def _fills_at_each(stages, state, kept, tmp_path, capfd) -> None:
             checkpoint.save(str(ckpts), state, {"env_steps": 400}, keep=3)
         assert (error.value.errno, error.value.filename) == (errno.ENOSPC, str(ckpts / "step_400")), stage
         assert snapshot(ckpts) == snapshot(kept), stage
-        assert set(threading.enumerate()) == threads, stage
+        # No thread the save started is left running (one that was already ending may be gone).
+        assert not set(threading.enumerate()) - threads, stage
         # Orbax logs each failed write of its threads with a traceback; jaxsac's line is the caller's.
         assert capfd.readouterr() == ("", ""), stage
         shutil.rmtree(ckpts)
