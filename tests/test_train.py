@@ -189,8 +189,10 @@ def test_truncated_transitions_keep_their_last_obs_and_bootstrap():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["generalized", "mjx"])
-def test_short_brax_run_improves(backend, tmp_path):
+def test_short_brax_run_improves(tmp_path):
+    # On MJX, the backend whose model has zero-size arrays; every Brax backend's step under jit
+    # and vmap is tests/test_envs.py's, and the loop does not depend on the backend.
+    backend = "mjx"
     cfg = TrainConfig(algo="v2", env="inverted_pendulum", backend=backend, episode_length=100,
                       hidden_sizes=(32, 32), total_steps=3000, num_envs=4, log_every=500, eval_every=500,
                       eval_episodes=4, learning_starts=400, batch_size=64, policy_lr=1e-3, q_lr=1e-3,
