@@ -154,7 +154,7 @@ def test_bench_train_profiles_the_first_chunk_past_warm_up(tmp_path):
     assert bench_train.main(["--impl", "jaxsac", "--env", "Pendulum-v1", "--backend", "none", "--num-envs", "4",
                              "--total-steps", "3000", "--chunk-steps", "1000", "--learning-starts", "1000",
                              "--batch-size", "32", "--buffer-size", "4000", "--updates-per-iteration", "2",
-                             "--eval-episodes", "2", "--profile", str(tmp_path / "trace"),
+                             "--eval-episodes", "2", "--hidden", "16", "16", "--profile", str(tmp_path / "trace"),
                              "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["args"]["profile"] == str(tmp_path / "trace")  # the file records how it was run
