@@ -15,6 +15,7 @@ from scipy import stats
 
 import jaxsac.envs as envs
 from _runs import constant_action_rollout
+from _walk import walk
 from jaxsac.envs import brax_env
 from jaxsac.envs.base import AutoResetEnv, EnvState, RawEnv
 
@@ -479,9 +480,9 @@ def test_step_batch_equals_vmapped_step():
 
 @pytest.mark.slow
 def test_advance_batch_equals_step_batch_until_each_episode_ends():
-    # The pole falls at different steps in different envs: up to and including each env's
-    # first end the two agree; advance_batch then keeps stepping instead of resetting.
-    env = envs.make("inverted_pendulum", backend="generalized", episode_length=40)
+    # The walks end at different steps in different envs: up to and including each env's first
+    # end the two agree; advance_batch then keeps stepping instead of resetting.
+    env = walk(episode_length=40)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 6))  # one program, not op by op
     actions = jax.random.uniform(jax.random.key(1), (40, 6, env.action_size), minval=-1, maxval=1)
 

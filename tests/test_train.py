@@ -14,6 +14,8 @@ from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.run import driver, population, rundir
 from jaxsac.types import Transition
 
+from _walk import walk
+
 TINY = dict(hidden_sizes=(16, 16), total_steps=400, log_every=100, eval_every=200, eval_episodes=2,
             learning_starts=100, batch_size=32, episode_length=50)
 
@@ -110,26 +112,11 @@ def _rolled_out_by_hand(loop, ts, num):
 
 
 @pytest.mark.slow
-class _Walk(envs.RawEnv):
-    """A walk towards 1 from a random start in [0, 0.5], at a speed the action sets: it ends
-    (terminates) where it crosses 1, after a number of steps that differs per start and policy."""
-    name, backend, observation_size, action_size, default_episode_length = "walk", None, 1, 1, 100
-    action_low, action_high = np.array([-1.0], np.float32), np.array([1.0], np.float32)
-
-    def reset(self, key):
-        x = jax.random.uniform(key, (), minval=0.0, maxval=0.5)
-        return x, x[None]
-
-    def step(self, x, action):
-        x = x + 0.02 + 0.015 * action[0]
-        return x, x[None], 1.0 + action[0], (x >= 1.0).astype(jnp.float32)
-
-
 def test_evaluation_counts_each_episode_up_to_its_first_end(monkeypatch):
     # The evaluation steps without resets; the same episodes stepped with autoreset and summed
     # up to each env's first end give the same returns (the walks end at different steps; the
     # loop does not depend on the env, and a toy one compiles in a fraction of a physics engine's).
-    monkeypatch.setattr(envs, "make", lambda *args, episode_length, **kwargs: envs.AutoResetEnv(_Walk(), episode_length))
+    monkeypatch.setattr(envs, "make", lambda *args, episode_length, **kwargs: walk(episode_length))
     cfg = TrainConfig(episode_length=100, eval_episodes=5, hidden_sizes=(8, 8), total_steps=100, log_every=100,
                       eval_every=100)
     loop = population.make_program(cfg).loop  # the functions of one agent, unjitted
