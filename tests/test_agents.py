@@ -87,8 +87,9 @@ def registered():
 
 @pytest.mark.slow
 def test_a_variant_registered_in_a_test_trains_checkpoints_and_resumes_exactly(tmp_path):
+    # A 200-slot buffer: the 200-step run and its resume to 400 are the 400-step run's programs.
     cfg = TrainConfig(algo="toy", total_steps=400, log_every=100, eval_every=200, eval_episodes=2, learning_starts=100,
-                      batch_size=32, episode_length=50, checkpoint_every=200)
+                      batch_size=32, episode_length=50, checkpoint_every=200, buffer_size=200)
     whole = driver.train(cfg, out=str(tmp_path / "whole"), show=False)
     assert [r["env_steps"] for r in whole.history] == [100, 200, 300, 400]
     assert whole.history[-1]["grad_steps"] == 301 and np.isfinite(whole.history[-1]["q_loss"]).all()
