@@ -15,4 +15,4 @@ def pytest_configure(config):
     cache = os.environ.get("JAXSAC_TEST_JAX_CACHE") or os.path.join(
         tempfile.gettempdir(), f"jaxsac-test-jax-cache-{os.getuid()}")
     jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)

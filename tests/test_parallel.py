@@ -39,7 +39,7 @@ def _env(devices: int) -> dict:
     # The compilation cache of the in-process tests (tests/conftest.py), for the workers too.
     env.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get("JAXSAC_TEST_JAX_CACHE") or os.path.join(
         tempfile.gettempdir(), f"jaxsac-test-jax-cache-{os.getuid()}"))
-    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
     return env
 
 
