@@ -52,9 +52,7 @@ def _one_line(error: BaseException) -> str:
 
 
 def _flatten(tree):
-    """Leaves under index names (orbax keys must be plain), their paths, and each typed key's PRNG impl.
-    Zero-size leaves (an env state's empty contact arrays, say) are left out of the leaves: they
-    hold no data, orbax refuses them, and a restore takes them from the target's shapes."""
+    """Leaves under index names (orbax keys must be plain), their paths, and each typed key's PRNG impl."""
     path_leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
     flat, paths, key_impls = {}, [], {}
     for i, (path, leaf) in enumerate(path_leaves):
@@ -67,19 +65,24 @@ def _flatten(tree):
             else:
                 data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(leaf.shape, leaf.dtype))
                 leaf = jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=leaf.sharding)
-        if 0 not in np.shape(leaf):
-            flat[name] = leaf
+        flat[name] = leaf
     return flat, paths, key_impls, treedef
 
 
-def _empty(like, impl=None):
-    """The zero-size array that `like` (an abstract leaf of a restore's target) describes; a typed
-    key's with the PRNG `impl` saved for it."""
-    if is_key(like):
-        data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(like.shape, like.dtype))
-        return jax.random.wrap_key_data(jnp.zeros(data.shape, data.dtype), impl=impl)
-    sharding = getattr(like, "sharding", None)
-    return jnp.zeros(like.shape, like.dtype) if sharding is None else jax.device_put(np.zeros(like.shape, like.dtype), sharding)
+def _stored(flat: dict) -> dict:
+    """What orbax saves of `_flatten`'s leaves: zero-size ones (an env state's empty contact arrays,
+    say) hold no data and orbax refuses them; `_unflatten` makes them again from their shapes."""
+    return {name: leaf for name, leaf in flat.items() if 0 not in np.shape(leaf)}
+
+
+def _unflatten(treedef, flat: dict, got: dict, key_impls: dict):
+    """The tree of `_flatten`'s abstract leaves `flat` from orbax's restored `got`, typed keys
+    wrapped again with their saved PRNG impl."""
+    def leaf(name, like):
+        x = got[name] if name in got else jax.device_put(np.zeros(like.shape, like.dtype), like.sharding)
+        return jax.random.wrap_key_data(x, impl=key_impls[name]) if name in key_impls else x
+
+    return jax.tree_util.tree_unflatten(treedef, [leaf(n, like) for n, like in flat.items()])
 
 
 def _digests(path: str) -> dict[str, str]:
@@ -154,10 +157,10 @@ def _save(directory: str, path: str, state, metadata: dict, keep: int, with_buff
     barrier("jaxsac-checkpoint-dir")
     meta = dict(metadata, format=FORMAT, has_buffer=with_buffer, buffer_capacity=int(state.buffer.capacity))
     flat, paths, key_impls, _ = _flatten(state.replace(buffer=None))
-    items = {"state": ocp.args.StandardSave(flat),
+    items = {"state": ocp.args.StandardSave(_stored(flat)),
              "layout": ocp.args.JsonSave({"paths": paths, "key_impls": key_impls, "metadata": meta})}
     if with_buffer:
-        items["buffer"] = ocp.args.StandardSave(_flatten(state.buffer)[0])
+        items["buffer"] = ocp.args.StandardSave(_stored(_flatten(state.buffer)[0]))
     threads = set(threading.enumerate())
     with _quiet():  # orbax logs each failed write of its threads with a traceback; ours is one line
         try:
@@ -308,23 +311,15 @@ def restore(path: str, like: Callable[[dict], Any], with_buffer: bool = True) ->
     flat, paths, _, treedef = _flatten(template.replace(buffer=None))
     if layout.get("paths") != paths:
         raise CheckpointError(f"checkpoint {path} holds another state than this run's config builds")
-    items = {"state": ocp.args.StandardRestore(flat)}
+    items = {"state": ocp.args.StandardRestore(_stored(flat))}
     read_buffer = bool(meta.get("has_buffer")) and with_buffer
     if read_buffer:
         flat_buffer, _, _, buffer_def = _flatten(template.buffer)
-        items["buffer"] = ocp.args.StandardRestore(flat_buffer)
+        items["buffer"] = ocp.args.StandardRestore(_stored(flat_buffer))
     restored = _read(path, "cannot be restored", **items)
-    keys = layout["key_impls"]
-
-    def leaves(part, target):
-        got = restored[part]
-        return [(jax.random.wrap_key_data(got[n], impl=keys[n]) if part == "state" and n in keys else got[n])
-                if n in got else _empty(like, keys.get(n)) for n, like in zip((f"{i:05d}" for i in range(len(target))), target)]
-
-    state = jax.tree_util.tree_unflatten(treedef, leaves("state", jax.tree_util.tree_leaves(template.replace(buffer=None))))
+    state = _unflatten(treedef, flat, restored["state"], layout["key_impls"])
     if read_buffer:
-        state = state.replace(buffer=jax.tree_util.tree_unflatten(
-            buffer_def, leaves("buffer", jax.tree_util.tree_leaves(template.buffer))))
+        state = state.replace(buffer=_unflatten(buffer_def, flat_buffer, restored["buffer"], {}))
     return state, meta
 
 
