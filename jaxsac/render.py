@@ -4,6 +4,7 @@ headless through EGL: `jaxsac render` sets MUJOCO_GL=egl unless it is set)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Any
 
@@ -88,10 +89,7 @@ def write_pendulum_gif(thetas: np.ndarray, path: str, *, fps: int = 20, title: s
     return path
 
 
-GIF_SIZE = (240, 320)
-
-
-def mujoco_renderer(mj_model, size=GIF_SIZE):
+def mujoco_renderer(mj_model, size=(240, 320)):
     """MuJoCo's offscreen renderer for `mj_model`, or a ValueError saying why this machine has none."""
     import mujoco
 
@@ -103,25 +101,21 @@ def mujoco_renderer(mj_model, size=GIF_SIZE):
                          f"{reason}); rendering a Playground env needs EGL or OSMesa") from None
 
 
-def write_mujoco_gif(mj_model, qpos: np.ndarray, path: str, *, control_dt: float, size=GIF_SIZE,
-                     renderer=None) -> str:
-    """An animated GIF of `mj_model` at the configurations `qpos` [frames, nq], at most 30
-    frames per second of simulated time; the model's first camera (the DM Control Suite's
-    tracking ones), or the free camera where it has none. `renderer`: one made by
-    `mujoco_renderer` (default: made here), closed once the GIF is written."""
+def write_mujoco_gif(renderer, mj_model, qpos: np.ndarray, path: str, *, control_dt: float) -> str:
+    """An animated GIF of `mj_model` at the configurations `qpos` [frames, nq], drawn by `renderer`
+    (`mujoco_renderer`'s), at most 30 frames per second of simulated time; the model's first camera
+    (the DM Control Suite's tracking ones), or the free camera where it has none."""
     import mujoco
     from PIL import Image
 
-    renderer = renderer or mujoco_renderer(mj_model, size)
     stride = max(1, round(1.0 / (30.0 * control_dt)))
     data = mujoco.MjData(mj_model)
     frames = []
-    with renderer:
-        for q in qpos[::stride]:
-            data.qpos[:] = q
-            mujoco.mj_forward(mj_model, data)
-            renderer.update_scene(data, camera=0 if mj_model.ncam else -1)
-            frames.append(Image.fromarray(renderer.render()))
+    for q in qpos[::stride]:
+        data.qpos[:] = q
+        mujoco.mj_forward(mj_model, data)
+        renderer.update_scene(data, camera=0 if mj_model.ncam else -1)
+        frames.append(Image.fromarray(renderer.render()))
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 * stride * control_dt), loop=0)
     return path
 
@@ -138,22 +132,18 @@ def render_state(loop, state, out: str, index: int = 0) -> tuple[str, float]:
     if not isinstance(raw, (BraxEnv, Pendulum, PlaygroundEnv)):
         raise ValueError(f"no renderer for env {loop.env.name!r}")
     # A machine without a renderer says so before the rollout (its compile and its steps).
-    renderer = mujoco_renderer(raw.env.mj_model) if isinstance(raw, PlaygroundEnv) else None
-    try:
+    renderer = mujoco_renderer(raw.env.mj_model) if isinstance(raw, PlaygroundEnv) else contextlib.nullcontext()
+    with renderer:
         inners, shown, ret = rollout(loop, state, index)
-    except BaseException:
-        if renderer is not None:
-            renderer.close()
-        raise
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    frames = np.flatnonzero(shown)
-    with replacing(out) as tmp:
-        if isinstance(raw, BraxEnv):
-            pipeline = jax.tree.map(lambda x: x[frames], inners.pipeline_state)
-            write_brax_html(raw.env.sys, pipeline, tmp)
-        elif isinstance(raw, PlaygroundEnv):
-            qpos = np.asarray(inners.data.qpos)[frames]
-            write_mujoco_gif(raw.env.mj_model, qpos, tmp, control_dt=raw.control_dt, renderer=renderer)
-        else:
-            write_pendulum_gif(np.asarray(inners)[frames, 0], tmp, title=f"return {ret:.1f}")
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        frames = np.flatnonzero(shown)
+        with replacing(out) as tmp:
+            if isinstance(raw, BraxEnv):
+                pipeline = jax.tree.map(lambda x: x[frames], inners.pipeline_state)
+                write_brax_html(raw.env.sys, pipeline, tmp)
+            elif isinstance(raw, PlaygroundEnv):
+                qpos = np.asarray(inners.data.qpos)[frames]
+                write_mujoco_gif(renderer, raw.env.mj_model, qpos, tmp, control_dt=raw.control_dt)
+            else:
+                write_pendulum_gif(np.asarray(inners)[frames, 0], tmp, title=f"return {ret:.1f}")
     return out, ret
