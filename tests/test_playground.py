@@ -123,7 +123,7 @@ sys.meta_path.insert(0, NoWarp())
 from jaxsac import envs
 from jaxsac.cli import main
 env = envs.make("PendulumSwingup")
-print("made", env.impl, env.observation_size, flush=True)
+print("made", env.impl, env.observation_size, "torch" in sys.modules, flush=True)
 sys.exit(main(["train", "--env", "PendulumSwingup", "--impl", "warp", "--out", sys.argv[1]]))
 """
 
@@ -134,8 +134,19 @@ def test_without_warp_only_jaxsacs_own_lines_reach_the_user(tmp_path):
     proc = subprocess.run([sys.executable, "-c", _NO_WARP, str(tmp_path / "run")], capture_output=True, text=True,
                           timeout=300, cwd=tmp_path, env=cli_env())
     assert proc.returncode == 2, proc.stderr
-    assert proc.stdout == "made jax 3\n"
+    assert proc.stdout == "made jax 3 False\n"  # and Playground's import left torch unimported
     assert proc.stderr.startswith("jaxsac: error: --impl 'warp' needs warp-lang") and proc.stderr.count("\n") == 1
+
+
+def test_playgrounds_torch_wrapper_imports_torch_at_its_first_use():
+    import types
+
+    wrapper = types.SimpleNamespace()
+    wrapper.torch = playground._DeferredTorch(wrapper)
+    assert wrapper.torch.float32 is not None
+    import torch
+
+    assert wrapper.torch is torch
 
 
 # ------------------------------------------------------------------ the contract on PendulumSwingup

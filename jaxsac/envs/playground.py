@@ -143,10 +143,46 @@ def quiet():
                 mujoco.set_mju_user_warning(previous)
 
 
+class _DeferredTorch:
+    """Stands for `torch` in Playground's torch wrapper until that wrapper first uses it.
+
+    Playground imports `torch` at its own import whenever it is installed, for a wrapper jaxsac
+    never calls; a CUDA build of torch takes seconds to import. The wrapper still works: its first
+    use of `torch` imports it and puts the real module in the proxy's place.
+    """
+
+    def __init__(self, module):
+        self._module = module
+
+    def __getattr__(self, name):
+        import torch
+
+        self._module.torch = torch
+        return getattr(torch, name)
+
+
+def _import_playground():
+    """Import `mujoco_playground` without importing `torch` (unless something imported it before)."""
+    if "mujoco_playground" in sys.modules or "torch" in sys.modules:
+        import mujoco_playground
+
+        return mujoco_playground
+    sys.modules["torch"] = None  # `import torch` raises ImportError meanwhile; Playground catches it
+    try:
+        import mujoco_playground
+    finally:
+        if sys.modules.get("torch", 0) is None:
+            del sys.modules["torch"]
+    wrapper_torch = sys.modules.get("mujoco_playground._src.wrapper_torch")
+    if wrapper_torch is not None and getattr(wrapper_torch, "torch", 0) is None and importlib.util.find_spec("torch"):
+        wrapper_torch.torch = _DeferredTorch(wrapper_torch)
+    return mujoco_playground
+
+
 def registry():
     """`mujoco_playground.registry`, imported quietly on first use (Warp told to stay quiet too)."""
     with quiet():
-        from mujoco_playground import registry as playground_registry
+        playground_registry = _import_playground().registry
         warp = sys.modules.get("warp")
         if warp is not None and hasattr(warp, "config"):
             warp.config.quiet = True  # no "Warp initialized" banner
