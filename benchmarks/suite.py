@@ -199,6 +199,15 @@ def ttr_stages() -> dict[str, list[Run]]:
     fast = next(r for r in out["pg_warp_env_cheetahrun"] if r.name == "pg_ttr_cheetahrun_fast")
     out["pg_warp_cached"] = [fast._replace(name=f"pg_cached_cheetahrun_fast_{i}", env=(("JAX_COMPILATION_CACHE_DIR", cache),))
                              for i in (1, 2)]
+    # The fast preset's CheetahRun seeds one per process, in turn, as Brax's are run: seed 0 finds
+    # the cache empty, seeds 1 and 2 find its programs (a seed is a traced value, not a shape).
+    single = os.path.join(tempfile.gettempdir(), f"jaxsac-suite-jax-cache-single-{os.getpid()}")
+    out["pg_warp_single"] = [fast._replace(name=f"pg_single_cheetahrun_fast_{seed}",
+                                           argv=["--arm", "jaxsac", "--physics", "warp", "--env", "CheetahRun", "--eval-episodes", "128",
+                                                 "--preset", "fast", "--num-seeds", "1", "--seed", str(seed),
+                                                 "--total-steps", "3145728", "--eval-every", "262144", *FAST_CHUNK],
+                                           env=(("JAX_COMPILATION_CACHE_DIR", single),))
+                             for seed in (0, 1, 2)]
     # CheetahRun on MJX-JAX: Brax's seed 2 timed (its seeds 0 and 1 ran on 2026-12-22 for R), then
     # the fast preset's 3 seeds.
     jax_full = ["--physics", "jax", "--env", "CheetahRun", "--eval-episodes", "128"]
