@@ -5,7 +5,6 @@ import argparse
 import json
 import re
 
-import jax
 import numpy as np
 import pytest
 
@@ -373,9 +372,9 @@ def test_ttr_takes_r_from_brax_finals_and_the_first_evaluation_at_or_above_it(tm
     assert (by_seed[2]["env_steps"], by_seed[2]["train_wall_s"]) == (100, 10.0)
     assert by_seed[3]["train_wall_s"] == 10.0  # listed, but neither in R nor in Brax's mean
     assert result["tt_return_brax_halfcheetah_s"] == 20.0 and result["brax_seeds_reaching_r"] == "2 of 3"
-    (jax,) = result["jaxsac"]
-    assert (jax["tt_return"]["env_steps"], jax["tt_return"]["train_wall_s"]) == (300, 12.0)
-    per_seed = [t and t["env_steps"] for t in jax["tt_return_per_seed"]]
+    (ours,) = result["jaxsac"]
+    assert (ours["tt_return"]["env_steps"], ours["tt_return"]["train_wall_s"]) == (300, 12.0)
+    per_seed = [t and t["env_steps"] for t in ours["tt_return_per_seed"]]
     assert per_seed == [200, 300, None]
     assert result["tt_return_halfcheetah_s"] == 12.0
     assert result["tt_return_speedup_vs_brax"] == pytest.approx(20.0 / 12.0)
