@@ -149,6 +149,25 @@ def test_playgrounds_torch_wrapper_imports_torch_at_its_first_use():
     assert wrapper.torch is torch
 
 
+def test_a_one_device_runs_setup_traces_the_envs_physics_once(registry, monkeypatch):
+    # Tracing MJX's reset takes seconds for a large model: the env's own trace for its shapes is
+    # the one the state's shapes and the memory check reuse (a jit's trace is cached per sharding).
+    from jaxsac.run import checkpoint, driver
+
+    cls = type(registry.load(ENV))
+    traced = []
+    reset = cls.reset
+    monkeypatch.setattr(cls, "reset", lambda self, rng: traced.append(rng) or reset(self, rng))
+    cfg = TrainConfig(**{**presets.resolve("playground-dmc", ENV), "hidden_sizes": (8,), "buffer_size": 64,
+                         "num_envs": 2, "batch_size": 8, "eval_episodes": 2, "total_steps": 64})
+    env = envs.make(ENV, impl="jax", episode_length=cfg.episode_length)
+    assert len(traced) == 1
+    program, _, hparams, _ = driver.build(cfg, env=env)
+    like = program.abstract_state(hparams[0])
+    driver.check_memory(program, like, checkpoint.nbytes(like))
+    assert len(traced) == 1
+
+
 # ------------------------------------------------------------------ the contract on PendulumSwingup
 
 LIMIT = 3

@@ -16,6 +16,7 @@ from typing import Any, Mapping, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxsac.envs.base import RawEnv, check_positive_int
 
@@ -204,6 +205,17 @@ def _init_warp() -> None:
         os.close(saved[0]), os.close(saved[1])
 
 
+def _probe_key() -> jax.ShapeDtypeStruct:
+    """A raw key's shape for tracing the reset once for its shapes, placed as a one-device run's
+    programs place theirs: a jitted function's trace is cached per input sharding too, so under
+    those programs (a one-device mesh) the env's reset is not traced a second time."""
+    from jaxsac.run.population import make_mesh
+
+    shape = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0)))
+    mesh = make_mesh(1)
+    return jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=NamedSharding(mesh, PartitionSpec()))
+
+
 def _is_none(x) -> bool:
     return x is None
 
@@ -276,7 +288,7 @@ class PlaygroundEnv(RawEnv):
         self.default_episode_length = max(1, math.ceil(int(config.get("episode_length", 1000)) / self.action_repeat))
         self.done_is_invalid = bool(name in DMC_ENVS if done_is_invalid is None else done_is_invalid)
         with quiet():
-            abstract = jax.eval_shape(self._reset, jax.random.key_data(jax.random.key(0)))
+            abstract = jax.eval_shape(self._reset, _probe_key())
         obs = abstract.obs
         # MuJoCo Warp's data (a DataWarp) has fields shared by all the envs of a vmap: it is rebuilt
         # from a template around each step (see `_from_warp`).

@@ -14,6 +14,7 @@ from typing import Any, Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxsac import agents, sweep
 from jaxsac.agents import registry
@@ -211,7 +212,9 @@ def check_memory(program: Program, like, state_bytes: int) -> None:
 def check_eval_memory(program: Program, flag: str, limit=None) -> None:
     """Refuse an evaluation whose episodes' env states alone (all at once, every agent) cannot fit."""
     cfg, env = program.loop.config, program.loop.env
-    need = checkpoint.nbytes(jax.eval_shape(env.reset, jax.random.key(0))) * cfg.eval_episodes * program.size
+    key = jax.eval_shape(lambda: jax.random.key(0))  # placed as in the programs: their traces of the reset are reused
+    key = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=NamedSharding(program.mesh, PartitionSpec()))
+    need = checkpoint.nbytes(jax.eval_shape(env.reset, key)) * cfg.eval_episodes * program.size
     memory.require(need / program.mesh.size, f"evaluating {cfg.eval_episodes:,} episodes at once x "
                    f"{agents_text(program.size)} needs at least {{needed}}", f"lower {flag}",
                    limit or memory.available(devices=program.mesh.local_devices))
