@@ -692,3 +692,28 @@ def test_pick_fast_takes_the_member_first_at_r_and_fourth_env_passes_over_a_rand
     floors = [{"arm": "floor", "env": e, "random_return": {"mean": m}} for e, m in (("HopperHop", 0.5), ("ReacherHard", 20.0))]
     env, passed = pg_pick.fourth_env([_pg_file(tmp_path / "f.json", floors)], [_pg_file(tmp_path / "b2.json", brax)])
     assert env == "ReacherHard" and passed and passed[0].startswith("HopperHop")
+
+
+def test_bench_setup_times_each_phase_and_each_programs_stages(tmp_path, capsys):
+    from benchmarks import bench_setup
+
+    out = tmp_path / "setup.json"
+    toy = ["--env", "PendulumSwingup", "--impl", "jax", "--set", "hidden_sizes=[8]", "num_envs=2", "batch_size=8",
+           "buffer_size=64", "learning_starts=8", "eval_episodes=2", "episode_length=20"]
+    assert bench_setup.main([*toy, "--stages", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert list(result["phases_s"]) == ["import_jax", "import_playground", "env", "program", "abstract_state",
+                                        "memory_check", "compile"]
+    stages = result["program_stages_s"]
+    assert set(stages) == {"chunk", "eval", "init"}
+    for name, times in stages.items():
+        assert list(times) == ["trace", "lower", "compile"] and min(times.values()) >= 0
+        assert result["program_compile_s"][name] == pytest.approx(sum(times.values()))
+    assert result["setup_s"] == pytest.approx(sum(result["phases_s"][k] for k in ("env", "program", "abstract_state",
+                                                                                   "memory_check")))
+    capsys.readouterr()
+    for bad, message in ((["--set", "no_such=1"], "error: --set: "), (["--set", "num_envs=0"], "error: num_envs"),
+                         (["--env", "NoSuchEnv"], "error: impl is for MuJoCo Playground envs")):
+        assert bench_setup.main([*toy, *bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(message) and err.count("\n") == 1
