@@ -16,7 +16,6 @@ from typing import Any, Mapping, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxsac.envs.base import RawEnv, check_positive_int
 
@@ -205,17 +204,6 @@ def _init_warp() -> None:
         os.close(saved[0]), os.close(saved[1])
 
 
-def _probe_key() -> jax.ShapeDtypeStruct:
-    """A raw key's shape for tracing the reset once for its shapes, placed as a one-device run's
-    programs place theirs: a jitted function's trace is cached per input sharding too, so under
-    those programs (a one-device mesh) the env's reset is not traced a second time."""
-    from jaxsac.run.population import make_mesh
-
-    shape = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0)))
-    mesh = make_mesh(1)
-    return jax.ShapeDtypeStruct(shape.shape, shape.dtype, sharding=NamedSharding(mesh, PartitionSpec()))
-
-
 def _is_none(x) -> bool:
     return x is None
 
@@ -287,8 +275,10 @@ class PlaygroundEnv(RawEnv):
         self.action_repeat = int(action_repeat)
         self.default_episode_length = max(1, math.ceil(int(config.get("episode_length", 1000)) / self.action_repeat))
         self.done_is_invalid = bool(name in DMC_ENVS if done_is_invalid is None else done_is_invalid)
+        # Traced at a one-device run's placement, whose programs then reuse this trace.
+        from jaxsac.run.population import abstract_key, make_mesh
         with quiet():
-            abstract = jax.eval_shape(self._reset, _probe_key())
+            abstract = jax.eval_shape(self._reset, abstract_key(make_mesh(1), raw=True))
         obs = abstract.obs
         # MuJoCo Warp's data (a DataWarp) has fields shared by all the envs of a vmap: it is rebuilt
         # from a template around each step (see `_from_warp`).

@@ -14,15 +14,14 @@ from typing import Any, Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxsac import agents, sweep
 from jaxsac.agents import registry
 from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.plotting import plot_runs
 from jaxsac.run import checkpoint, memory, rundir
-from jaxsac.run.population import (AGENTS, Program, agree, all_processes, is_primary, make_mesh, make_program,
-                                   population_inputs, to_host)
+from jaxsac.run.population import (AGENTS, Program, abstract_key, agree, all_processes, is_primary, make_mesh,
+                                   make_program, population_inputs, to_host)
 
 # A loss or value estimate past this marks a diverged agent: with rewards of order 10 per step and
 # gamma 0.99, healthy Q values stay under about 1e4 (losses about 1e8).
@@ -212,9 +211,7 @@ def check_memory(program: Program, like, state_bytes: int) -> None:
 def check_eval_memory(program: Program, flag: str, limit=None) -> None:
     """Refuse an evaluation whose episodes' env states alone (all at once, every agent) cannot fit."""
     cfg, env = program.loop.config, program.loop.env
-    key = jax.eval_shape(lambda: jax.random.key(0))  # placed as in the programs: their traces of the reset are reused
-    key = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=NamedSharding(program.mesh, PartitionSpec()))
-    need = checkpoint.nbytes(jax.eval_shape(env.reset, key)) * cfg.eval_episodes * program.size
+    need = checkpoint.nbytes(jax.eval_shape(env.reset, abstract_key(program.mesh))) * cfg.eval_episodes * program.size
     memory.require(need / program.mesh.size, f"evaluating {cfg.eval_episodes:,} episodes at once x "
                    f"{agents_text(program.size)} needs at least {{needed}}", f"lower {flag}",
                    limit or memory.available(devices=program.mesh.local_devices))

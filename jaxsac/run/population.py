@@ -116,6 +116,14 @@ def make_mesh(num_devices: Optional[int] = None, replicas: int = 1) -> Mesh:
     return Mesh(np.asarray(devices, dtype=object).reshape(len(devices) // data, data), (AGENTS, DATA))
 
 
+def abstract_key(mesh: Mesh, raw: bool = False) -> jax.ShapeDtypeStruct:
+    """A PRNG key's shape (`raw`: its uint32 data's) placed on `mesh` as the programs place one.
+    A jitted function's trace is cached per input sharding too: an env function traced for its
+    shapes with this key is not traced again under those programs."""
+    key = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0)) if raw else jax.random.key(0))
+    return jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=NamedSharding(mesh, PartitionSpec()))
+
+
 def replica_config(cfg, replicas: int):
     """One replica's share of `cfg`: D replicas together run `cfg`'s loop (same chunks, same learning start)."""
     if replicas == 1:
