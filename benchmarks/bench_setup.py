@@ -47,10 +47,8 @@ def compile_stages(program, like, hparams) -> dict[str, dict[str, float]]:
     """Each of a run's programs traced, lowered and compiled in turn (not side by side, as a run
     compiles them): name -> {trace, lower, compile} seconds. With JAX's compilation cache holding
     a program, `compile` is the cache's read; `trace` and `lower` are paid again by every run."""
-    jobs = {"chunk": (program.run_chunk, (like,)), "eval": (program.evaluate, (like,)),
-            "init": (program.init, program.abstract_inputs(hparams))}
     out = {}
-    for name, (fn, args) in jobs.items():
+    for name, (fn, args) in program.compiled_functions(like, hparams).items():
         times, t = {}, time.perf_counter()
         traced = fn.trace(*args)
         times["trace"], t = time.perf_counter() - t, time.perf_counter()

@@ -181,13 +181,19 @@ class Program(NamedTuple):
     def sharding_1d(self) -> NamedSharding:
         return NamedSharding(self.mesh, PartitionSpec(AGENTS))
 
+    def compiled_functions(self, like, hparams: Optional[dict] = None) -> dict[str, tuple[Callable, tuple]]:
+        """What `compile` compiles: name -> (jitted function, its abstract arguments)."""
+        out = {"chunk": (self.run_chunk, (like,)), "eval": (self.evaluate, (like,))}
+        if hparams is not None:
+            out["init"] = (self.init, self.abstract_inputs(hparams))
+        return out
+
     def compile(self, like, hparams: Optional[dict] = None) -> dict[str, tuple[Any, float]]:
         """The chunk and evaluation compiled for the abstract state `like` (and given `hparams`, init):
         name -> (program, seconds); side by side in threads (XLA compiles outside the GIL) anywhere
         but on a small CPU."""
-        jobs = {"chunk": lambda: self.run_chunk.lower(like).compile(), "eval": lambda: self.evaluate.lower(like).compile()}
-        if hparams is not None:
-            jobs["init"] = lambda: self.init.lower(*self.abstract_inputs(hparams)).compile()
+        jobs = {name: (lambda fn=fn, args=args: fn.lower(*args).compile())
+                for name, (fn, args) in self.compiled_functions(like, hparams).items()}
 
         def timed(job):
             t = time.perf_counter()
