@@ -151,13 +151,15 @@ def test_playgrounds_torch_wrapper_imports_torch_at_its_first_use():
 
 def test_a_one_device_runs_setup_traces_the_envs_physics_once(registry, monkeypatch):
     # Tracing MJX's reset takes seconds for a large model: the env's own trace for its shapes is
-    # the one the state's shapes and the memory check reuse (a jit's trace is cached per sharding).
+    # the one the state's shapes and the memory check reuse (a jit's trace is cached per sharding),
+    # and the evaluation steps fresh resets with the chunk's trace of the step.
     from jaxsac.run import checkpoint, driver
 
     cls = type(registry.load(ENV))
-    traced = []
-    reset = cls.reset
+    traced, stepped = [], []
+    reset, step = cls.reset, cls.step
     monkeypatch.setattr(cls, "reset", lambda self, rng: traced.append(rng) or reset(self, rng))
+    monkeypatch.setattr(cls, "step", lambda self, state, action: stepped.append(action) or step(self, state, action))
     cfg = TrainConfig(**{**presets.resolve("playground-dmc", ENV), "hidden_sizes": (8,), "buffer_size": 64,
                          "num_envs": 2, "batch_size": 8, "eval_episodes": 2, "total_steps": 64})
     env = envs.make(ENV, impl="jax", episode_length=cfg.episode_length)
@@ -166,6 +168,9 @@ def test_a_one_device_runs_setup_traces_the_envs_physics_once(registry, monkeypa
     like = program.abstract_state(hparams[0])
     driver.check_memory(program, like, checkpoint.nbytes(like))
     assert len(traced) == 1
+    for fn, args in program.compiled_functions(like, hparams[0]).values():
+        fn.trace(*args)
+    assert (len(traced), len(stepped)) == (1, 1)
 
 
 # ------------------------------------------------------------------ the contract on PendulumSwingup
