@@ -263,6 +263,7 @@ def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
     """One jaxsac run of `seeds` vmapped agents (x `--members`): bench_train's, on the
     Playground env. Its row's `impl` is the physics (bench_train's names the arm, here `arm`)."""
     from jaxsac import envs, sweep
+    from jaxsac.run import population
 
     cfg = jaxsac_config(args, impl, seeds)
     members = sweep.parse_members(args.members)
@@ -273,6 +274,7 @@ def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
     with CompileClock() as clock:
         try:
             t0 = time.perf_counter()
+            population.start_backend()  # as `driver.train` does: it starts while Playground imports
             overrides = {"naconmax": args.naconmax} if args.naconmax else None
             env = envs.make(cfg.env, impl=cfg.impl, episode_length=cfg.episode_length, config_overrides=overrides)
             env_s = time.perf_counter() - t0

@@ -5,7 +5,8 @@
     python benchmarks/bench_setup.py --env CheetahRun --impl warp --compile --stages
 
 Phases, in the order a run takes them: `import_jax`, `import_playground` (MuJoCo Playground and
-the physics it imports), `env` (loading the env and tracing its reset once), `program` (the
+the physics it imports, while JAX's backend starts in a thread), `backend_wait` (what is left of
+that start after the import), `env` (loading the env and tracing its reset once), `program` (the
 population's functions), `abstract_state` (init traced for the state's shapes), `memory_check`;
 with `--compile`, the programs compiled as a run compiles them (`compile`, and each program's own
 seconds, side by side in threads on a GPU; with `--stages`, each program's trace, lowering and
@@ -81,9 +82,11 @@ def main(argv=None) -> int:
     from jaxsac import envs, presets
     from jaxsac.config import ConfigError, TrainConfig
     from jaxsac.envs import playground
-    from jaxsac.run import checkpoint, driver
+    from jaxsac.run import checkpoint, driver, population
 
+    population.start_backend()  # as `driver.train` does: the backend starts while Playground imports
     phase("import_playground", playground.registry)
+    phase("backend_wait", population.wait_backend)
     try:
         values = presets.resolve(args.preset, args.env)
         values.update(impl=args.impl, num_seeds=args.num_seeds)
@@ -109,7 +112,7 @@ def main(argv=None) -> int:
         compiled = phase("compile", lambda: program.compile(like, hparams[0]))
         programs = {name: seconds for name, (_, seconds) in compiled.items()}
     setup = sum(v for k, v in phases.items() if k not in ("import_jax", "import_playground", "compile"))
-    print(f"setup (env to memory check): {setup:.2f} s; imports {phases['import_jax'] + phases['import_playground']:.2f} s",
+    print(f"setup (backend wait to memory check): {setup:.2f} s; imports {phases['import_jax'] + phases['import_playground']:.2f} s",
           flush=True)
     write_json(args.out, {"benchmark": "setup", "environment": environment(), "args": vars(args),
                           "impl": env.impl, "startup_s": startup_s, "process_age_s": process_age(), "phases_s": phases,

@@ -370,6 +370,7 @@ def _setup_devices(args: TrainArgs) -> None:
     population.initialize(args.coordinator, args.num_processes, args.process_id)
     if args.replicas < 1:
         raise ConfigError(f"--replicas must be >= 1, got {args.replicas}")
+    population.start_backend()  # meanwhile the run's modules and its env's suite import
 
 
 def _train_command(argv: Sequence[str], sweep: bool = False) -> int:

@@ -702,15 +702,15 @@ def test_bench_setup_times_each_phase_and_each_programs_stages(tmp_path, capsys)
            "buffer_size=64", "learning_starts=8", "eval_episodes=2", "episode_length=20"]
     assert bench_setup.main([*toy, "--stages", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
-    assert list(result["phases_s"]) == ["import_jax", "import_playground", "env", "program", "abstract_state",
-                                        "memory_check", "compile"]
+    assert list(result["phases_s"]) == ["import_jax", "import_playground", "backend_wait", "env", "program",
+                                        "abstract_state", "memory_check", "compile"]
     stages = result["program_stages_s"]
     assert set(stages) == {"chunk", "eval", "init"}
     for name, times in stages.items():
         assert list(times) == ["trace", "lower", "compile"] and min(times.values()) >= 0
         assert result["program_compile_s"][name] == pytest.approx(sum(times.values()))
-    assert result["setup_s"] == pytest.approx(sum(result["phases_s"][k] for k in ("env", "program", "abstract_state",
-                                                                                   "memory_check")))
+    assert result["setup_s"] == pytest.approx(sum(result["phases_s"][k] for k in ("backend_wait", "env", "program",
+                                                                                   "abstract_state", "memory_check")))
     capsys.readouterr()
     for bad, message in ((["--set", "no_such=1"], "error: --set: "), (["--set", "num_envs=0"], "error: num_envs"),
                          (["--env", "NoSuchEnv"], "error: impl is for MuJoCo Playground envs")):

@@ -277,3 +277,39 @@ def test_every_row_holds_the_latest_training_return_and_how_long_ago_it_ended(ca
     lines = capsys.readouterr().err.splitlines()
     assert "train return -  eval return" in lines[0]
     assert f"train return {own[2]:.1f} (10 steps ago)  eval return" in lines[1]
+
+
+def test_train_starts_the_backend_before_importing_the_envs_suite_and_waits_for_it_after(monkeypatch):
+    # On a GPU the backend's start (1-2 s) runs in a thread while MuJoCo Playground imports.
+    order = []
+
+    class Stop(Exception):
+        pass
+
+    def wait():
+        order.append("wait")
+        raise Stop
+
+    monkeypatch.setattr(driver, "start_backend", lambda: order.append("start"))
+    monkeypatch.setattr(envs, "preload", lambda name: order.append(f"preload {name}"))
+    monkeypatch.setattr(driver, "wait_backend", wait)
+    monkeypatch.setattr(driver, "is_primary", lambda: order.append("first JAX call") or True)
+    with pytest.raises(Stop):
+        train(TrainConfig(env="CheetahRun", **TINY))
+    assert order == ["start", "preload CheetahRun", "wait"]
+
+
+def test_a_backend_that_cannot_start_is_one_config_error_line(monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("Unable to initialize backend 'cuda':\n  no CUDA driver")
+
+    monkeypatch.setattr(population, "_backend", {})
+    monkeypatch.setattr(population.jax, "devices", broken)
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda")
+    population.start_backend()
+    with pytest.raises(ConfigError) as error:
+        population.wait_backend()
+    assert str(error.value) == ("JAX could not start a backend for JAX_PLATFORMS=cuda: Unable to initialize backend "
+                                "'cuda': no CUDA driver")
+    with pytest.raises(ConfigError):  # every later wait says so again
+        population.wait_backend()

@@ -11,7 +11,7 @@ from jaxsac.envs.pendulum import Pendulum
 from jaxsac.envs.playground import IMPLS, PlaygroundEnv
 
 __all__ = ["BACKENDS", "DEFAULT_BACKEND", "IMPLS", "AutoResetEnv", "BraxEnv", "EnvState", "Pendulum",
-           "PlaygroundEnv", "RawEnv", "StepResult", "make", "names", "refused"]
+           "PlaygroundEnv", "RawEnv", "StepResult", "make", "names", "preload", "refused"]
 
 
 def _brax_names():
@@ -28,6 +28,13 @@ def names() -> list[str]:
 def refused() -> dict[str, str]:
     """Env names `make` knows but refuses, each with its one-line reason."""
     return playground.refused()
+
+
+def preload(name: str) -> None:
+    """Import what env `name` needs that takes seconds (MuJoCo Playground), if it is installed;
+    nothing for an unknown name or a suite not installed (`make` then says why, in one line)."""
+    if playground.is_playground(name) and playground.refusal(name) is None:
+        playground.registry()
 
 
 def make(name: str, *, backend: str | None = None, impl: str | None = None, episode_length: int | None = None,

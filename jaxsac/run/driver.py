@@ -15,13 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsac import agents, sweep
+from jaxsac import agents, envs, sweep
 from jaxsac.agents import registry
 from jaxsac.config import ConfigError, TrainConfig
 from jaxsac.plotting import plot_runs
 from jaxsac.run import checkpoint, memory, rundir
 from jaxsac.run.population import (AGENTS, Program, abstract_key, agree, all_processes, is_primary, make_mesh,
-                                   make_program, population_inputs, to_host)
+                                   make_program, population_inputs, start_backend, to_host, wait_backend)
 
 # A loss or value estimate past this marks a diverged agent: with rewards of order 10 per step and
 # gamma 0.99, healthy Q values stay under about 1e4 (losses about 1e8).
@@ -254,6 +254,10 @@ def train(cfg, members: Optional[Sequence[dict]] = None, *, out: Optional[str] =
     parents are created only then. `warnings`: lines printed (with `show`) once the config, env and
     memory have passed their checks, so that bad input gets its one error line alone."""
     t0 = time.perf_counter()
+    # The backend starts while the env's suite is imported, not before it: on a GPU that hides its start.
+    start_backend()
+    envs.preload(cfg.env)
+    wait_backend()
     writes = is_primary() and out is not None
     if writes:
         rundir.check_out(out, resume)

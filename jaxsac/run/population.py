@@ -7,6 +7,7 @@ from __future__ import annotations
 import concurrent.futures
 import math
 import os
+import threading
 import time
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
@@ -46,6 +47,41 @@ def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] =
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
     return True
+
+
+_backend = {}  # "thread": the thread starting JAX's backend, "error": what it raised
+
+
+def start_backend() -> None:
+    """Start JAX's backend in a thread (on a GPU, 1-2 s of CUDA and driver setup) so that it runs
+    while the main thread imports an env's suite; any JAX call that needs it waits for it. Call it
+    where the backend would start next anyway (after `initialize` and the CPU device count)."""
+    if "thread" not in _backend:
+        def start():
+            try:
+                jax.devices()
+            except Exception as error:  # noqa: BLE001 - `wait_backend` reports it in the main thread
+                _backend["error"] = error
+
+        _backend["thread"] = threading.Thread(target=start, name="jaxsac-backend", daemon=True)
+        _backend["thread"].start()
+
+
+def wait_backend() -> None:
+    """Wait for `start_backend` (starting the backend here if it was not called): a ConfigError of
+    one line where JAX has no backend to start (e.g. JAX_PLATFORMS names a platform not here)."""
+    start_backend()
+    _backend["thread"].join()
+    error = _backend.get("error")
+    if error is None:
+        try:
+            jax.devices()
+            return
+        except Exception as again:  # noqa: BLE001 - a backend started in the thread and since failed
+            error = again
+    first = " ".join(str(error).split()) or f"{type(error).__name__} from JAX"
+    platforms = os.environ.get("JAX_PLATFORMS") or jax.config.values.get("jax_platforms")
+    raise ConfigError(f"JAX could not start a backend{f' for JAX_PLATFORMS={platforms}' if platforms else ''}: {first}")
 
 
 def is_primary() -> bool:
