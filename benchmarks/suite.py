@@ -75,7 +75,8 @@ cut part-way, as a row marked `partial`). The stages:
   1.5 min per Brax run, and 2-4 ms per step of 128 envs; run with --timeout 540.)
 - pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
-- pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_env_<env>, pg_warp_pop, pg_setup_<physics>:
+- pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>],
+  pg_warp_cached, pg_jax_fast, pg_setup_<physics>:
   the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
   `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
   5.5 min, WalkerRun's about 7 (its physics is 3x slower); the first Warp run of an env compiles
@@ -149,7 +150,7 @@ def ttr_stages() -> dict[str, list[Run]]:
     """pg_warp_prep (floors and random-policy returns; Warp's kernels compiled for every env),
     pg_warp_tune (the fast recipe's shapes on CheetahRun), pg_warp_pick (their ranking against
     CheetahRun's R), pg_warp_env_<env> (one env's row of the table), pg_warp_pop (16 and 64 agents
-    of playground-dmc), pg_setup_<physics> (setup's phases)."""
+    of playground-dmc, and one agent), pg_setup_<physics> (setup's phases)."""
     warp = ["--physics", "warp"]
     floor = ["--arm", "floor", *warp, "--floor-steps", "200", "--floor-variants", "raw", "jaxsac_env", "--random-return"]
     out = {"pg_warp_prep": [Run(f"pg_prep_{env.lower()}", "bench_playground",
@@ -191,7 +192,10 @@ def ttr_stages() -> dict[str, list[Run]]:
                                 ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--num-seeds", str(n), *once,
                                  *(["--naconmax", "400000"] if n > 16 else [])]) for n in (16, 64)],
                           Run("pg_pop_brax0", "bench_playground",
-                              ["--arm", "brax", *warp, "--env", "CheetahRun", "--brax-seeds", "0", *once])]
+                              ["--arm", "brax", *warp, "--env", "CheetahRun", "--brax-seeds", "0", *once]),
+                          # One agent, last so that the stage's earlier runs keep their numbers (STAGE:K).
+                          Run("pg_pop_1", "bench_playground",
+                              ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--num-seeds", "1", *once])]
     # The fast preset's CheetahRun row twice with one JAX compilation cache, empty at the first
     # run (the suite's own directory): the second is what a repeated `jaxsac train`, whose cache
     # is on by default, pays to reach R.
@@ -201,13 +205,16 @@ def ttr_stages() -> dict[str, list[Run]]:
                              for i in (1, 2)]
     # The fast preset's CheetahRun seeds one per process, in turn, as Brax's are run: seed 0 finds
     # the cache empty, seeds 1 and 2 find its programs (a seed is a traced value, not a shape).
+    # pg_warp_single_<env>: the same on another env of the table.
     single = os.path.join(tempfile.gettempdir(), f"jaxsac-suite-jax-cache-single-{os.getpid()}")
-    out["pg_warp_single"] = [fast._replace(name=f"pg_single_cheetahrun_fast_{seed}",
-                                           argv=["--arm", "jaxsac", "--physics", "warp", "--env", "CheetahRun", "--eval-episodes", "128",
-                                                 "--preset", "fast", "--num-seeds", "1", "--seed", str(seed),
-                                                 "--total-steps", "3145728", "--eval-every", "262144", *FAST_CHUNK],
-                                           env=(("JAX_COMPILATION_CACHE_DIR", single),))
-                             for seed in (0, 1, 2)]
+    for env in TTR_ENVS:
+        stage = "pg_warp_single" + ("" if env == "CheetahRun" else f"_{env.lower()}")
+        out[stage] = [fast._replace(name=f"pg_single_{env.lower()}_fast_{seed}",
+                                    argv=["--arm", "jaxsac", "--physics", "warp", "--env", env, "--eval-episodes", "128",
+                                          "--preset", "fast", "--num-seeds", "1", "--seed", str(seed),
+                                          "--total-steps", "3145728", "--eval-every", "262144", *FAST_CHUNK],
+                                    env=(("JAX_COMPILATION_CACHE_DIR", single),))
+                      for seed in (0, 1, 2)]
     # CheetahRun on MJX-JAX: Brax's seed 2 timed (its seeds 0 and 1 ran on 2026-12-22 for R), then
     # the fast preset's 3 seeds.
     jax_full = ["--physics", "jax", "--env", "CheetahRun", "--eval-episodes", "128"]
