@@ -44,12 +44,17 @@ def _error(message: str) -> int:
     return 2
 
 
-def compile_stages(program, like, hparams) -> dict[str, dict[str, float]]:
+def compile_stages(program, like, hparams) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, int]]]:
     """Each of a run's programs traced, lowered and compiled in turn (not side by side, as a run
     compiles them): name -> {trace, lower, compile} seconds. With JAX's compilation cache holding
-    a program, `compile` is the cache's read; `trace` and `lower` are paid again by every run."""
-    out = {}
+    a program, `compile` is the cache's read; `trace` and `lower` are paid again by every run.
+    Also, for a Playground env, name -> how many times its trace traced Playground's reset and step
+    again (0 where it reused an earlier program's trace)."""
+    out, env_traces = {}, {}
+    env = getattr(program.loop.env, "raw", None)
+    counts = getattr(env, "traces", None)
     for name, (fn, args) in program.compiled_functions(like, hparams).items():
+        before = dict(counts or {})
         times, t = {}, time.perf_counter()
         traced = fn.trace(*args)
         times["trace"], t = time.perf_counter() - t, time.perf_counter()
@@ -58,8 +63,12 @@ def compile_stages(program, like, hparams) -> dict[str, dict[str, float]]:
         lowered.compile()
         times["compile"] = time.perf_counter() - t
         out[name] = times
-        print(f"  {name}: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()), flush=True)
-    return out
+        again = ""
+        if counts is not None:
+            env_traces[name] = {k: counts[k] - before.get(k, 0) for k in counts}
+            again = "; Playground traced again: " + ", ".join(f"{k} {n}" for k, n in env_traces[name].items())
+        print(f"  {name}: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + again, flush=True)
+    return out, env_traces
 
 
 def main(argv=None) -> int:
@@ -103,10 +112,11 @@ def main(argv=None) -> int:
     program, _, hparams, _ = phase("program", lambda: driver.build(cfg, env=env))
     like = phase("abstract_state", lambda: program.abstract_state(hparams[0]))
     phase("memory_check", lambda: driver.check_memory(program, like, checkpoint.nbytes(like)))
+    setup_traces = dict(getattr(env.raw, "traces", None) or {}) or None  # Playground's, env to memory check
     programs = None
-    stages = None
+    stages = env_traces = None
     if args.compile and args.stages:
-        stages = phase("compile", lambda: compile_stages(program, like, hparams[0]))
+        stages, env_traces = phase("compile", lambda: compile_stages(program, like, hparams[0]))
         programs = {name: sum(times.values()) for name, times in stages.items()}
     elif args.compile:
         compiled = phase("compile", lambda: program.compile(like, hparams[0]))
@@ -116,7 +126,8 @@ def main(argv=None) -> int:
           flush=True)
     write_json(args.out, {"benchmark": "setup", "environment": environment(), "args": vars(args),
                           "impl": env.impl, "startup_s": startup_s, "process_age_s": process_age(), "phases_s": phases,
-                          "setup_s": setup, "program_compile_s": programs, "program_stages_s": stages})
+                          "setup_s": setup, "program_compile_s": programs, "program_stages_s": stages,
+                          "program_env_traces": env_traces, "setup_env_traces": setup_traces})
     return 0
 
 

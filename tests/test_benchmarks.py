@@ -706,6 +706,10 @@ def test_bench_setup_times_each_phase_and_each_programs_stages(tmp_path, capsys)
                                         "abstract_state", "memory_check", "compile"]
     stages = result["program_stages_s"]
     assert set(stages) == {"chunk", "eval", "init"}
+    # Playground's reset traced once in setup, its step once in the chunk; reused everywhere else.
+    assert result["setup_env_traces"] == {"reset": 1, "step": 0}
+    assert result["program_env_traces"] == {"chunk": {"reset": 0, "step": 1}, "eval": {"reset": 0, "step": 0},
+                                            "init": {"reset": 0, "step": 0}}
     for name, times in stages.items():
         assert list(times) == ["trace", "lower", "compile"] and min(times.values()) >= 0
         assert result["program_compile_s"][name] == pytest.approx(sum(times.values()))

@@ -286,7 +286,10 @@ class PlaygroundEnv(RawEnv):
         # Playground's reset and step jitted once here: every program that vmaps them (init, the
         # chunk's autoreset, the evaluation) then batches one cached trace instead of tracing
         # MJX's physics in Python again, which made most of a run's setup and compile.
-        self._reset, self._step = jax.jit(env.reset), jax.jit(env.step)
+        # `traces` counts the Python traces of each (a diagnostic: a program that traces one again
+        # pays seconds of setup or compile for it).
+        self.traces = {"reset": 0, "step": 0}
+        self._reset, self._step = jax.jit(self._counted("reset", env.reset)), jax.jit(self._counted("step", env.step))
         config = getattr(getattr(env, "unwrapped", env), "_config", None)
         if config is None:
             config = registry().get_default_config(name)
@@ -327,6 +330,13 @@ class PlaygroundEnv(RawEnv):
         self.action_low = np.full((self.action_size,), -1.0, np.float32)
         self.action_high = np.full((self.action_size,), 1.0, np.float32)
         self.control_dt = float(env.dt) * self.action_repeat
+
+    def _counted(self, name: str, fn):
+        def traced(*args):
+            self.traces[name] += 1
+            return fn(*args)
+
+        return traced
 
     def _obs(self, state) -> jax.Array:
         """One float32 vector: the observation raveled, or a dict's values at `obs_keys` raveled and joined."""
