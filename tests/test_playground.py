@@ -173,6 +173,21 @@ def test_a_one_device_runs_setup_traces_the_envs_physics_once(registry, monkeypa
     assert (len(traced), len(stepped)) == (1, 1)
 
 
+def test_a_populations_evaluation_steps_with_the_chunks_trace_of_the_physics():
+    # The agents' vmap has an axis name in the chunk (for the shared reset decision); the init and
+    # the evaluation carry the same name, so that their traces of Playground's physics are shared.
+    from jaxsac.run import driver
+
+    cfg = TrainConfig(**{**presets.resolve("playground-dmc", ENV), "hidden_sizes": (8,), "buffer_size": 64,
+                         "num_envs": 2, "batch_size": 8, "eval_episodes": 2, "total_steps": 64, "num_seeds": 2})
+    env = envs.make(ENV, impl="jax", episode_length=cfg.episode_length)
+    program, _, hparams, _ = driver.build(cfg, env=env)
+    like = program.abstract_state(hparams[0])
+    for fn, args in program.compiled_functions(like, hparams[0]).values():
+        fn.trace(*args)
+    assert env.raw.traces == {"reset": 2, "step": 1}  # the env's own probe, then one per vmap context
+
+
 # ------------------------------------------------------------------ the contract on PendulumSwingup
 
 LIMIT = 3

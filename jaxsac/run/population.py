@@ -268,10 +268,10 @@ def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int 
 
     return Program(
         loop=loop, mesh=mesh, size=size, replicas=replicas, sharding=sharding,
-        init=jax.jit(_over(init_agent, size), in_shardings=(sharding_1d, sharding_1d), out_shardings=sharding),
+        init=jax.jit(_over(init_agent, size, AGENTS), in_shardings=(sharding_1d, sharding_1d), out_shardings=sharding),
         run_chunk=jax.jit(_over(chunk_agent, size, AGENTS), in_shardings=(sharding,), out_shardings=sharding,
                           donate_argnums=0),
-        evaluate=jax.jit(_over(eval_agent, size), in_shardings=(sharding,), out_shardings=sharding_1d))
+        evaluate=jax.jit(_over(eval_agent, size, AGENTS), in_shardings=(sharding,), out_shardings=sharding_1d))
 
 
 def population_inputs(program: Program, hparams: Sequence[dict], seeds: Sequence[int]):
