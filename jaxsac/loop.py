@@ -158,6 +158,7 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
             env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32),
             last_return=jnp.full((), jnp.nan, jnp.float32), last_return_step=jnp.full((), -1, jnp.int32))
 
+    @jax.jit  # traced once: `no_update` asks its shapes with the same arguments (a cached trace)
     def update_all(agent_state, buffer: ReplayBuffer, stats: RunningStats, key):
         # The iteration's batches in one gather and one normalization, then the updates in turn.
         key_sample, key_updates = jax.random.split(key)
