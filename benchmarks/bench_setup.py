@@ -10,8 +10,9 @@ that start after the import), `env` (loading the env and tracing its reset once)
 population's functions), `abstract_state` (init traced for the state's shapes), `memory_check`;
 with `--compile`, the programs compiled as a run compiles them (`compile`, and each program's own
 seconds, side by side in threads on a GPU; with `--stages`, each program's trace, lowering and
-compile in turn). `startup_s` is the process's age when the first phase
-starts (the interpreter and this script's own imports).
+compile in turn, and for a Playground env how often each traced Playground's reset and step
+again: `program_env_traces`, beside `setup_env_traces` for the phases before). `startup_s` is the
+process's age when the first phase starts (the interpreter and this script's own imports).
 """
 
 from __future__ import annotations
