@@ -209,18 +209,20 @@ def _is_none(x) -> bool:
     return x is None
 
 
-def _strongly_typed(x):
-    return jax.lax.convert_element_type(x, x.dtype) if getattr(jax.typeof(x), "weak_type", False) else x
+def _typed_as_inputs(tree):
+    """A fresh reset's state typed as the state a program is given: strongly typed and, on one
+    device, placed on the programs' mesh.
 
+    Inside a program a value carries the placement of the inputs it is computed from, and a
+    reset's leaves that are the model's constants carry none (some are weakly typed too). The
+    chunk steps states that came in as its input, the evaluation steps fresh resets: without this
+    their steps' types differ, and the evaluation traced Playground's step a second time. With one
+    device the placement constraint is free; with more it would gather the agents' states, so
+    none is set there."""
+    def strong(x):
+        return jax.lax.convert_element_type(x, x.dtype) if jax.typeof(x).weak_type else x
 
-def _placed_as_inputs(tree):
-    """A fresh reset's state, typed as the state a program is given (on one device only).
-
-    Inside a program, a value carries the placement of the inputs it is computed from; a reset's
-    leaves that are the model's constants carry none. The chunk steps states that came in as its
-    input, the evaluation steps fresh resets: without this their steps' types differ, and the
-    evaluation traced Playground's step a second time. With one device a placement constraint is
-    free; with more it would gather the agents' states, so none is set there."""
+    tree = jax.tree.map(strong, tree)
     if jax.device_count() != 1:
         return tree
     from jaxsac.run.population import make_mesh
@@ -367,10 +369,7 @@ class PlaygroundEnv(RawEnv):
         return state.replace(data=state.data.replace(_impl=dataclasses.replace(template, **fresh)))
 
     def _pack(self, state):
-        """Playground's state as jaxsac keeps it: zero-size arrays as None, Warp's data per env, no
-        weakly typed leaves (a run's state holds none: a weak leaf from a reset would make the
-        evaluation trace Playground's step again instead of reusing the chunk's trace)."""
-        state = jax.tree.map(_strongly_typed, state)
+        """Playground's state as jaxsac keeps it: zero-size arrays as None, Warp's data per env."""
         if self._warp_template is not None:
             state = self._from_warp(state)
         if not self._empty:
@@ -392,7 +391,7 @@ class PlaygroundEnv(RawEnv):
         if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # Playground splits and draws from raw uint32 keys
             key = jax.random.key_data(key)
         state = self._reset(key)
-        return _placed_as_inputs((self._pack(state), self._obs(state)))
+        return _typed_as_inputs((self._pack(state), self._obs(state)))
 
     def step(self, inner, action):
         inner, obs, reward, terminated, _ = self.step_checked(inner, action)
