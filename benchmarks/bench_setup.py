@@ -52,8 +52,7 @@ def compile_stages(program, like, hparams) -> tuple[dict[str, dict[str, float]],
     Also, for a Playground env, name -> how many times its trace traced Playground's reset and step
     again (0 where it reused an earlier program's trace)."""
     out, env_traces = {}, {}
-    env = getattr(program.loop.env, "raw", None)
-    counts = getattr(env, "traces", None)
+    counts = getattr(program.loop.env.raw, "traces", None)  # a Playground env's
     for name, (fn, args) in program.compiled_functions(like, hparams).items():
         before = dict(counts or {})
         times, t = {}, time.perf_counter()
@@ -113,7 +112,8 @@ def main(argv=None) -> int:
     program, _, hparams, _ = phase("program", lambda: driver.build(cfg, env=env))
     like = phase("abstract_state", lambda: program.abstract_state(hparams[0]))
     phase("memory_check", lambda: driver.check_memory(program, like, checkpoint.nbytes(like)))
-    setup_traces = dict(getattr(env.raw, "traces", None) or {}) or None  # Playground's, env to memory check
+    counts = getattr(env.raw, "traces", None)  # a Playground env's traces, env to memory check
+    setup_traces = None if counts is None else dict(counts)
     programs = None
     stages = env_traces = None
     if args.compile and args.stages:

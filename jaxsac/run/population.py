@@ -74,11 +74,7 @@ def wait_backend() -> None:
     _backend["thread"].join()
     error = _backend.get("error")
     if error is None:
-        try:
-            jax.devices()
-            return
-        except Exception as again:  # noqa: BLE001 - a backend started in the thread and since failed
-            error = again
+        return
     first = " ".join(str(error).split()) or f"{type(error).__name__} from JAX"
     platforms = os.environ.get("JAX_PLATFORMS") or jax.config.values.get("jax_platforms")
     raise ConfigError(f"JAX could not start a backend{f' for JAX_PLATFORMS={platforms}' if platforms else ''}: {first}")
