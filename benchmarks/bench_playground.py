@@ -39,7 +39,9 @@ evaluation program is compiled before the run, beside its chunk, in compile_s),
 `train_env_steps_per_s_per_agent` (the steady rate: jaxsac's chunks past warm-up, Brax's
 epochs with JAX's compile inside them taken out), `eval_curve` (per evaluation: env steps,
 return, `wall_s` since the run started, `eval_s`, `train_wall_s`), `eval_return_mean` (the
-final evaluation's return; jaxsac: the mean over its seeds, each in `eval_returns`) and `card`.
+final evaluation's return; jaxsac: the mean over its seeds, each in `eval_returns`), `card` and,
+for jaxsac, `compile_cache` (per program compiled: JAX's persistent cache held it or not, and
+its key there, to tell a key that changed between processes from a slow read).
 The file is rewritten after every row, every jaxsac chunk and every Brax evaluation, so a
 process stopped by a time limit keeps what it finished (an unfinished run as a `partial` row).
 
@@ -68,7 +70,7 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
 
 from benchmarks import bench_train  # noqa: E402
-from benchmarks.bench_train import CompileClock, brax_timeline, install_brax_shim, training_rate  # noqa: E402
+from benchmarks.bench_train import CacheLog, CompileClock, brax_timeline, install_brax_shim, training_rate  # noqa: E402
 from benchmarks.common import card_name, environment, markdown_table, write_json  # noqa: E402
 from benchmarks.ttr import first_crossing  # noqa: E402
 from jaxsac.config import ConfigError  # noqa: E402
@@ -271,7 +273,7 @@ def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
             "label": args.label or args.preset, "eval_episodes": cfg.eval_episodes, "deterministic_eval": True,
             "startup_s": process_age()}
     partial = None if on_chunk is None else (lambda part: on_chunk({**part, **head}))
-    with CompileClock() as clock:
+    with CompileClock() as clock, CacheLog() as cache:
         try:
             t0 = time.perf_counter()
             population.start_backend()  # as `driver.train` does: it starts while Playground imports
@@ -300,6 +302,8 @@ def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
                                                 "target_entropy_per_action", "log_std_param", "log_std_min",
                                                 "matmul_dtype", "total_steps")},
         "naconmax": args.naconmax,
+        # Per program: held by JAX's persistent cache or not, and its key there.
+        "compile_cache": cache.programs,
     }
 
 
@@ -492,12 +496,18 @@ def ttr_table(paths: list[str]) -> dict:
     first does (each seed's own crossing beside it). Rows run beside others (`--concurrent`) and
     Brax rows evaluated only at the start and end give R, not times. Speed-ups are Brax's mean
     time to R (over its timed seeds that reached R) over each jaxsac row's; where none reached R,
-    `speedup_vs_brax_lower_bound` is their shortest whole run over the jaxsac row's time."""
+    `speedup_vs_brax_lower_bound` is their shortest whole run over the jaxsac row's time.
+
+    Per env, `labels` gives each jaxsac label's mean time to R over its timed rows (one process
+    each, as separate seeds run) and Brax's mean over that: None where one of them never reached R.
+    `median_speedup_vs_brax` is, per label, the median of those over the envs that have one."""
     payloads, card = load_results(paths)
     rows, dates = [], {str(payload["environment"].get("date", ""))[:10] for _, payload in payloads}
     for path, payload in payloads:
-        concurrent = bool((payload.get("args") or {}).get("concurrent"))
-        rows += [dict(r, concurrent=concurrent, file=path) for r in payload["rows"]
+        args = payload.get("args") or {}
+        concurrent = bool(args.get("concurrent"))
+        # A jaxsac row's first seed is its file's --seed.
+        rows += [dict(r, concurrent=concurrent, file=path, seed=r.get("seed", args.get("seed"))) for r in payload["rows"]
                  if not r.get("partial") and r["arm"] in ("jaxsac", "brax") and len(r.get("members") or [{}]) == 1]
     table = {"card": card, "dates": sorted(d for d in dates if d), "envs": {}}
     for env, impl in sorted({(r["env"], r["impl"]) for r in rows}):
@@ -539,7 +549,22 @@ def ttr_table(paths: list[str]) -> dict:
                 o["speedup_vs_brax"] = entry["brax_ttr_s"] / o["ttr_s"]
             elif o["arm"] == "jaxsac" and o["ttr_s"] and timed_brax and not reached:
                 o["speedup_vs_brax_lower_bound"] = min(bounds) / o["ttr_s"]
+        entry["labels"] = {}
+        for label in sorted({o["label"] for o in entry["rows"] if o["arm"] == "jaxsac" and o["timed"]}):
+            times = [o["ttr_s"] for o in entry["rows"] if o["arm"] == "jaxsac" and o["timed"] and o["label"] == label]
+            mean = float(np.mean(times)) if None not in times else None
+            entry["labels"][label] = {
+                "rows": len(times), "mean_ttr_s": mean,
+                "speedup_vs_brax": entry["brax_ttr_s"] / mean if mean and entry["brax_ttr_s"] else None}
         table["envs"][f"{env}/{impl}"] = entry
+    per_label: dict[str, list] = {}
+    for name, entry in table["envs"].items():
+        for label, summary in entry.get("labels", {}).items():
+            if summary["speedup_vs_brax"] is not None:
+                per_label.setdefault(label, []).append((name, summary["speedup_vs_brax"]))
+    table["median_speedup_vs_brax"] = {
+        label: {"median": float(np.median([x for _, x in pairs])), "envs": [n for n, _ in pairs]}
+        for label, pairs in sorted(per_label.items())}
     return table
 
 
@@ -561,9 +586,19 @@ def ttr_markdown(table: dict) -> str:
             ttr = f(o["ttr_s"]) if o["ttr_s"] is not None else f"> {f(o['ttr_lower_bound_s'])}"
             speedup = (f"> {f(o['speedup_vs_brax_lower_bound'], 2)}" if "speedup_vs_brax_lower_bound" in o
                        else f(o.get("speedup_vs_brax"), 2))
-            lines.append(f"| {name} | {r} | {o['label']} | {o['seeds']} | {ttr} | {f(o['ttr_env_steps'], 0)} | "
+            seed, n = o.get("seed"), o["seeds"]
+            seeds = str(n) if seed is None else str(seed) if n == 1 else f"{seed}-{seed + n - 1}"
+            lines.append(f"| {name} | {r} | {o['label']} | {seeds} | {ttr} | {f(o['ttr_env_steps'], 0)} | "
                          f"{speedup} | {f(o['final_return'])} | {f(o['env_steps'], 0)} | "
                          f"{f(o['setup_s'])} | {f(o['compile_s'])} |")
+    lines += ["", "| env, physics | side | runs | mean time to R (s) | Brax's mean (s) | speed-up |",
+              "|---|---|---|---|---|---|"]
+    for name, entry in table["envs"].items():
+        for label, summary in entry.get("labels", {}).items():
+            lines.append(f"| {name} | {label} | {summary['rows']} | {f(summary['mean_ttr_s'])} | "
+                         f"{f(entry.get('brax_ttr_s'))} | {f(summary['speedup_vs_brax'], 2)} |")
+    for label, median in table.get("median_speedup_vs_brax", {}).items():
+        lines.append(f"\nMedian speed-up of {label} over {len(median['envs'])} envs: {median['median']:.2f}")
     return "\n".join(lines)
 
 

@@ -116,19 +116,22 @@ def main(argv=None) -> int:
     setup_traces = None if counts is None else dict(counts)
     programs = None
     stages = env_traces = None
-    if args.compile and args.stages:
-        stages, env_traces = phase("compile", lambda: compile_stages(program, like, hparams[0]))
-        programs = {name: sum(times.values()) for name, times in stages.items()}
-    elif args.compile:
-        compiled = phase("compile", lambda: program.compile(like, hparams[0]))
-        programs = {name: seconds for name, (_, seconds) in compiled.items()}
+    from benchmarks.bench_train import CacheLog
+    with CacheLog() as cache:
+        if args.compile and args.stages:
+            stages, env_traces = phase("compile", lambda: compile_stages(program, like, hparams[0]))
+            programs = {name: sum(times.values()) for name, times in stages.items()}
+        elif args.compile:
+            compiled = phase("compile", lambda: program.compile(like, hparams[0]))
+            programs = {name: seconds for name, (_, seconds) in compiled.items()}
     setup = sum(v for k, v in phases.items() if k not in ("import_jax", "import_playground", "compile"))
     print(f"setup (backend wait to memory check): {setup:.2f} s; imports {phases['import_jax'] + phases['import_playground']:.2f} s",
           flush=True)
     write_json(args.out, {"benchmark": "setup", "environment": environment(), "args": vars(args),
                           "impl": env.impl, "startup_s": startup_s, "process_age_s": process_age(), "phases_s": phases,
                           "setup_s": setup, "program_compile_s": programs, "program_stages_s": stages,
-                          "program_env_traces": env_traces, "setup_env_traces": setup_traces})
+                          "program_env_traces": env_traces, "setup_env_traces": setup_traces,
+                          "compile_cache": cache.programs})
     return 0
 
 

@@ -52,7 +52,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import os
+import re
 import statistics
 import sys
 import time
@@ -278,6 +280,43 @@ class CompileClock:
         unregister = getattr(jax.monitoring, "unregister_event_duration_listener", None)
         if unregister is not None:
             unregister(self)
+        return False
+
+
+class CacheLog(logging.Handler):
+    """JAX's persistent compilation cache while open: per program compiled, its module name,
+    whether the cache held it and the cache key (JAX logs both at DEBUG level, in
+    jax._src.compiler). A program that misses in a run after one that wrote it has a key that
+    changed between processes. The logger's warnings still reach its usual handlers."""
+
+    PATTERN = re.compile(r"^(Persistent compilation cache hit|PERSISTENT COMPILATION CACHE MISS) for '([^']*)' "
+                         r"with key '?([^']*)'?$")
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.programs: list[dict] = []
+        self._logger = logging.getLogger("jax._src.compiler")
+
+    def emit(self, record: logging.LogRecord) -> None:
+        match = self.PATTERN.match(record.getMessage())
+        if match:
+            self.programs.append({"module": match.group(2), "hit": match.group(1).endswith("hit"),
+                                  "key": match.group(3)})
+        if record.levelno >= self._level:
+            self._logger.parent.handle(record)
+
+    def __enter__(self):
+        self._level, self._propagate = self._logger.getEffectiveLevel(), self._logger.propagate
+        self._own_level = self._logger.level
+        self._logger.addHandler(self)
+        self._logger.setLevel(logging.DEBUG)
+        self._logger.propagate = False  # DEBUG records stop here; the others are handed on in emit
+        return self
+
+    def __exit__(self, *exc):
+        self._logger.removeHandler(self)
+        self._logger.setLevel(self._own_level)
+        self._logger.propagate = self._propagate
         return False
 
 

@@ -3,8 +3,12 @@ timings belong to benchmarks/, not to tests), and write what their results files
 
 import argparse
 import json
+import logging
 import re
+import uuid
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -667,6 +671,9 @@ def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_star
     assert [o["timed"] for o in entry["rows"] if o["arm"] == "brax"].count(False) == 2  # side by side: R only
     markdown = bench_playground.ttr_markdown(table)
     assert "CheetahRun/warp" in markdown and "> 49.0" in markdown and "> 2.39" in markdown
+    # No Brax seed reached R: no mean speed-up, and no median.
+    assert entry["labels"]["fast"] == {"rows": 1, "mean_ttr_s": pytest.approx(20.5), "speedup_vs_brax": None}
+    assert table["median_speedup_vs_brax"] == {}
     timed["eval_curve"][-1]["eval_return"] = 700.0
     table = bench_playground.ttr_table([_pg_file(tmp_path / "c.json", [timed, fast]), files[1]])
     entry = table["envs"]["CheetahRun/warp"]
@@ -674,6 +681,31 @@ def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_star
     fast_row = next(o for o in entry["rows"] if o["label"] == "fast")
     assert fast_row["speedup_vs_brax"] == pytest.approx((4.0 + 45.0) / (3.0 + 17.5))
     assert "speedup_vs_brax_lower_bound" not in fast_row
+    # Separate processes of one seed each (seeds 0 and 1, one slower): their mean time to R against Brax's.
+    slow = _pg_jaxsac_row("CheetahRun", "fast", [(131_072, [90.0], 20.0), (262_144, [600.0], 25.0),
+                                                 (524_288, [700.0], 28.5)], seeds=1)
+    fast_one = _pg_jaxsac_row("CheetahRun", "fast", [(131_072, [90.0], 12.0), (262_144, [700.0], 16.0),
+                                                     (393_216, [720.0], 18.0)], seeds=1)
+    one_seed = [_pg_file(tmp_path / f"s{k}.json", [row]) for k, row in enumerate((fast_one, slow))]
+    for k, path in enumerate(one_seed):
+        payload = json.loads(open(path).read())
+        payload["args"]["seed"] = k
+        open(path, "w").write(json.dumps(payload))
+    table = bench_playground.ttr_table([_pg_file(tmp_path / "c.json", [timed]), files[1], *one_seed])
+    entry = table["envs"]["CheetahRun/warp"]
+    assert sorted(o["seed"] for o in entry["rows"] if o["arm"] == "jaxsac") == [0, 1]
+    mean = ((3.0 + 16.0) + (3.0 + 28.5)) / 2
+    assert entry["labels"]["fast"] == {"rows": 2, "mean_ttr_s": pytest.approx(mean),
+                                       "speedup_vs_brax": pytest.approx(49.0 / mean)}
+    assert table["median_speedup_vs_brax"]["fast"] == {"median": pytest.approx(49.0 / mean), "envs": ["CheetahRun/warp"]}
+    assert f"Median speed-up of fast over 1 envs: {49.0 / mean:.2f}" in bench_playground.ttr_markdown(table)
+    # A run that never reached R leaves its label without a mean.
+    never = _pg_jaxsac_row("CheetahRun", "fast", [(131_072, [90.0], 12.0), (262_144, [100.0], 16.0),
+                                                  (524_288, [200.0], 20.0)], seeds=1)
+    table = bench_playground.ttr_table([_pg_file(tmp_path / "c.json", [timed]), files[1], one_seed[0],
+                                        _pg_file(tmp_path / "n.json", [never])])
+    assert table["envs"]["CheetahRun/warp"]["labels"]["fast"]["mean_ttr_s"] is None
+    assert table["median_speedup_vs_brax"] == {}
     with pytest.raises(ConfigError, match="different cards"):
         bench_playground.ttr_table([files[0], _pg_file(tmp_path / "d.json", r_only, card="other")])
 
@@ -713,6 +745,10 @@ def test_bench_setup_times_each_phase_and_each_programs_stages(tmp_path, capsys)
     for name, times in stages.items():
         assert list(times) == ["trace", "lower", "compile"] and min(times.values()) >= 0
         assert result["program_compile_s"][name] == pytest.approx(sum(times.values()))
+    # The tests' JAX cache is on: each program compiled is named with its key there.
+    modules = {p["module"] for p in result["compile_cache"]}
+    assert {"jit_run_chunk", "jit_eval_agent", "jit_init_agent"} <= modules
+    assert all(p["key"].startswith(p["module"] + "-") for p in result["compile_cache"])
     assert result["setup_s"] == pytest.approx(sum(result["phases_s"][k] for k in ("backend_wait", "env", "program",
                                                                                    "abstract_state", "memory_check")))
     capsys.readouterr()
@@ -721,3 +757,30 @@ def test_bench_setup_times_each_phase_and_each_programs_stages(tmp_path, capsys)
         assert bench_setup.main([*toy, *bad]) == 2
         err = capsys.readouterr().err
         assert err.startswith(message) and err.count("\n") == 1
+
+
+def test_cache_log_names_each_program_with_its_cache_hit_and_key(tmp_path):
+    from benchmarks.bench_train import CacheLog
+
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    try:
+        constant = float(uuid.uuid4().int % 1000)  # a program no earlier run has cached
+
+        def cached_twice(x):
+            return x * constant + 1.0
+
+        with CacheLog() as cache:
+            for _ in range(2):
+                jax.jit(cached_twice).lower(jnp.ones(3)).compile()
+                jax.clear_caches()  # the second compile finds it on disk, not in memory
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+    mine = [p for p in cache.programs if p["module"] == "jit_cached_twice"]
+    assert [p["hit"] for p in mine] == [False, True]
+    assert mine[0]["key"] == mine[1]["key"] and mine[0]["key"].startswith("jit_cached_twice-")
+    # Closed, it records nothing more, and the logger is as it was.
+    seen = len(cache.programs)
+    jax.jit(cached_twice).lower(jnp.ones(4)).compile()
+    assert len(cache.programs) == seen
+    assert logging.getLogger("jax._src.compiler").propagate
