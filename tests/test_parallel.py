@@ -145,6 +145,47 @@ def test_programs_compiled_side_by_side_equal_those_compiled_in_turn(monkeypatch
         np.testing.assert_array_equal(a, b)
 
 
+def test_programs_are_traced_in_turn_in_the_calling_thread_and_compiled_side_by_side(monkeypatch):
+    # MuJoCo Warp names its FFI targets by a per-process count as programs trace: traced side by
+    # side, the programs would take the names in a varying order, and their cache keys with them.
+    import threading
+
+    events = []
+
+    class Lowered:
+        def __init__(self, name):
+            self.name = name
+
+        def compile(self):
+            events.append(("compile", self.name, threading.get_ident()))
+            return f"compiled {self.name}"
+
+    class Function:
+        def __init__(self, name):
+            self.name = name
+
+        def lower(self, *args):
+            events.append(("lower", self.name, threading.get_ident()))
+            return Lowered(self.name)
+
+    names = ("chunk", "eval", "init")
+    monkeypatch.setattr(population.Program, "compiled_functions",
+                        lambda self, like, hparams=None: {n: (Function(n), ()) for n in names})
+    cfg = TrainConfig(hidden_sizes=(8,), total_steps=100, log_every=100, learning_starts=10, batch_size=8)
+    program = population.make_program(cfg)
+    main = threading.get_ident()
+    for cores in (2, 8):  # in turn on this CPU; in threads where there are cores to spare
+        events.clear()
+        monkeypatch.setattr(population.os, "cpu_count", lambda: cores)
+        compiled = program.compile(None, {})
+        assert {n: c[0] for n, c in compiled.items()} == {n: f"compiled {n}" for n in names}
+        assert all(seconds >= 0 for _, seconds in compiled.values())
+        lowered = [(name, thread) for kind, name, thread in events if kind == "lower"]
+        assert lowered == [(n, main) for n in names]
+        threads = {thread for kind, _, thread in events if kind == "compile"}
+        assert (threads == {main}) == (cores == 2)
+
+
 def test_replica_config_splits_the_run_over_replicas():
     cfg = TrainConfig(num_envs=4, batch_size=256, buffer_size=100_001, learning_starts=1001, log_every=1000,
                       total_steps=20_000)

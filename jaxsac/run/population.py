@@ -222,19 +222,30 @@ class Program(NamedTuple):
 
     def compile(self, like, hparams: Optional[dict] = None) -> dict[str, tuple[Any, float]]:
         """The chunk and evaluation compiled for the abstract state `like` (and given `hparams`, init):
-        name -> (program, seconds); side by side in threads (XLA compiles outside the GIL) anywhere
+        name -> (program, seconds: its trace and lowering plus XLA's compile). Each is traced and
+        lowered in the calling thread, in turn and always in the same order: tracing holds the GIL
+        anyway, and MuJoCo Warp names the FFI targets it registers while a program traces by a
+        per-process count, which programs traced side by side would take in a varying order,
+        changing their text and so their keys in JAX's compilation cache. XLA's compiles (outside
+        the GIL) run side by side in threads, each starting once its program is lowered, anywhere
         but on a small CPU."""
-        jobs = {name: (lambda fn=fn, args=args: fn.lower(*args).compile())
-                for name, (fn, args) in self.compiled_functions(like, hparams).items()}
+        functions = self.compiled_functions(like, hparams)
 
-        def timed(job):
+        def lowered(name):
+            fn, args = functions[name]
             t = time.perf_counter()
-            return job(), time.perf_counter() - t
+            return fn.lower(*args), time.perf_counter() - t
+
+        def compiled(lowering):
+            program, seconds = lowering
+            t = time.perf_counter()
+            return program.compile(), seconds + time.perf_counter() - t
 
         if jax.default_backend() == "cpu" and (os.cpu_count() or 1) <= 2:
-            return {name: timed(job) for name, job in jobs.items()}
-        with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
-            return dict(zip(jobs, pool.map(timed, jobs.values())))
+            return {name: compiled(lowered(name)) for name in functions}
+        with concurrent.futures.ThreadPoolExecutor(len(functions)) as pool:
+            futures = {name: pool.submit(compiled, lowered(name)) for name in functions}
+            return {name: future.result() for name, future in futures.items()}
 
 
 def make_program(cfg, size: int = 1, mesh: Optional[Mesh] = None, replicas: int = 1, env=None) -> Program:
