@@ -75,8 +75,8 @@ cut part-way, as a row marked `partial`). The stages:
   1.5 min per Brax run, and 2-4 ms per step of 128 envs; run with --timeout 540.)
 - pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
-- pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>],
-  pg_warp_cached, pg_jax_fast, pg_setup_<physics>:
+- pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_tune2, pg_warp_pick2, pg_warp_env_<env>,
+  pg_warp_pop, pg_warp_single[_<env>], pg_warp_cached, pg_jax_fast, pg_setup_<physics>:
   the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
   `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
   5.5 min, WalkerRun's about 7 (its physics is 3x slower); the first Warp run of an env compiles
@@ -143,13 +143,22 @@ FAST_SHAPES = {
     "e1024_b4096_u8": ["num_envs=1024", "batch_size=4096", "updates_per_iteration=8"],
 }
 FAST_MEMBERS = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.002, "q_lr": 0.002}]'
+# pg_warp_tune2: one agent of the fast preset trains as many env steps/s as each of 4 agents
+# vmapped (149k), so its updates are bound by latency, not by the GPU's arithmetic: larger
+# batches and networks per update should cost little wall-clock. The current preset first.
+FAST_SHAPES_2 = {
+    "e1024_b2048_u16": FAST_SHAPES["e1024_b2048_u16"],
+    "e1024_b4096_u16": ["num_envs=1024", "batch_size=4096", "updates_per_iteration=16"],
+    "e1024_b8192_u16": ["num_envs=1024", "batch_size=8192", "updates_per_iteration=16"],
+    "e1024_b4096_u16_h512": ["num_envs=1024", "batch_size=4096", "updates_per_iteration=16", "hidden_sizes=[512, 512]"],
+}
 FAST_CHUNK = ["--chunk-steps", "65536"]
 
 
 def ttr_stages() -> dict[str, list[Run]]:
     """pg_warp_prep (floors and random-policy returns; Warp's kernels compiled for every env),
     pg_warp_tune (the fast recipe's shapes on CheetahRun), pg_warp_pick (their ranking against
-    CheetahRun's R), pg_warp_env_<env> (one env's row of the table), pg_warp_pop (16 and 64 agents
+    CheetahRun's R), pg_warp_tune2 and pg_warp_pick2 (larger batches and networks per update), pg_warp_env_<env> (one env's row of the table), pg_warp_pop (16 and 64 agents
     of playground-dmc, and one agent), pg_setup_<physics> (setup's phases)."""
     warp = ["--physics", "warp"]
     floor = ["--arm", "floor", *warp, "--floor-steps", "200", "--floor-variants", "raw", "jaxsac_env", "--random-return"]
@@ -166,6 +175,18 @@ def ttr_stages() -> dict[str, list[Run]]:
                                ["fast", *[f"benchmarks/results/pg_tune_{n}_{{tag}}.json" for n in FAST_SHAPES],
                                 "--brax", *[f"benchmarks/results/pg_{kind}_{{tag}}.json" for kind in
                                             ("ttr_cheetahrun_brax0", "rseeds_cheetahrun_1", "rseeds_cheetahrun_2")]])]
+    # The same for FAST_SHAPES_2, to 3.1M steps (the fast preset's budget); R from the H100's Brax
+    # runs of CheetahRun already kept (pg_warp_pick2 reads them by name, not by tag).
+    out["pg_warp_tune2"] = [Run(f"pg_tune2_{name}", "bench_playground",
+                                ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
+                                 "--members", FAST_MEMBERS, "--num-seeds", "2", "--total-steps", "3145728",
+                                 "--eval-every", "262144", "--eval-episodes", "64", "--naconmax", "200000", *FAST_CHUNK])
+                            for name, sets in FAST_SHAPES_2.items()]
+    out["pg_warp_pick2"] = [Run("pg_fast_choice2", "pg_pick",
+                                ["fast", *[f"benchmarks/results/pg_tune2_{n}_{{tag}}.json" for n in FAST_SHAPES_2],
+                                 "--brax", *[f"benchmarks/results/pg_{kind}.json" for kind in
+                                             ("ttr_cheetahrun_brax0_h100", "rseeds_cheetahrun_2_h100",
+                                              "ttr_cheetahrun_brax0_h100_dec25")]])]
     # One env's row of the table: Brax's seeds 1 and 2 side by side (R only; they also compile
     # Warp's kernels for the env before anything is timed; more than three side by side starved
     # each other past 160 s on an H100), Brax's seed 0 timed, the fast preset's and playground-dmc's
