@@ -143,9 +143,10 @@ FAST_SHAPES = {
     "e1024_b4096_u8": ["num_envs=1024", "batch_size=4096", "updates_per_iteration=8"],
 }
 FAST_MEMBERS = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.002, "q_lr": 0.002}]'
-# pg_warp_tune2: one agent of the fast preset trains as many env steps/s as each of 4 agents
-# vmapped (149k), so its updates are bound by latency, not by the GPU's arithmetic: larger
-# batches and networks per update should cost little wall-clock. The current preset first.
+# pg_warp_tune2: 4 agents vmapped at the fast preset's shape (4x one agent's arithmetic per
+# update) took 1.84x one agent's time per chunk on an H100, so one agent's updates are partly
+# bound by latency: a larger batch or network per update costs less than its arithmetic. Does it
+# buy fewer env steps to R than it costs? The current preset first.
 FAST_SHAPES_2 = {
     "e1024_b2048_u16": FAST_SHAPES["e1024_b2048_u16"],
     "e1024_b4096_u16": ["num_envs=1024", "batch_size=4096", "updates_per_iteration=16"],
