@@ -225,7 +225,7 @@ class Program(NamedTuple):
         name -> (program, seconds: its trace and lowering plus XLA's compile). Each is traced and
         lowered in the calling thread, in turn and always in the same order: tracing holds the GIL
         anyway, and MuJoCo Warp names the FFI targets it registers while a program traces by a
-        per-process count, which programs traced side by side would take in a varying order,
+        per-process count, which programs traced side by side could take in a varying order,
         changing their text and so their keys in JAX's compilation cache. XLA's compiles (outside
         the GIL) run side by side in threads, each starting once its program is lowered, anywhere
         but on a small CPU."""
