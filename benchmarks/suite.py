@@ -76,7 +76,8 @@ cut part-way, as a row marked `partial`). The stages:
 - pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
 - pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_tune2, pg_warp_pick2, pg_warp_env_<env>,
-  pg_warp_pop, pg_warp_single[_<env>], pg_warp_cached, pg_jax_fast, pg_setup_<physics>:
+  pg_warp_pop, pg_warp_single[_<env>], pg_warp_single_choice2[_<env>], pg_warp_cached, pg_jax_fast,
+  pg_setup_<physics>:
   the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
   `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
   5.5 min, WalkerRun's about 7 (its physics is 3x slower); the first Warp run of an env compiles
@@ -237,6 +238,12 @@ def ttr_stages() -> dict[str, list[Run]]:
                                           "--total-steps", "3145728", "--eval-every", "262144", *FAST_CHUNK],
                                     env=(("JAX_COMPILATION_CACHE_DIR", single),))
                       for seed in (0, 1, 2)]
+        # The same with pg_warp_pick2's choice over the preset (its fields file; label choice2).
+        out[stage.replace("pg_warp_single", "pg_warp_single_choice2")] = [
+            run._replace(name=run.name.replace("_fast_", "_choice2_"),
+                         argv=[*run.argv, "--set-file", "benchmarks/results/pg_fast_choice2_{tag}.json",
+                               "--label", "choice2"])
+            for run in out[stage]]
     # CheetahRun on MJX-JAX: Brax's seed 2 timed (its seeds 0 and 1 ran on 2026-12-22 for R), then
     # the fast preset's 3 seeds.
     jax_full = ["--physics", "jax", "--env", "CheetahRun", "--eval-episodes", "128"]
