@@ -160,30 +160,31 @@ FAST_CHUNK = ["--chunk-steps", "65536"]
 def ttr_stages() -> dict[str, list[Run]]:
     """pg_warp_prep (floors and random-policy returns; Warp's kernels compiled for every env),
     pg_warp_tune (the fast recipe's shapes on CheetahRun), pg_warp_pick (their ranking against
-    CheetahRun's R), pg_warp_tune2 and pg_warp_pick2 (larger batches and networks per update), pg_warp_env_<env> (one env's row of the table), pg_warp_pop (16 and 64 agents
-    of playground-dmc, and one agent), pg_setup_<physics> (setup's phases)."""
+    CheetahRun's R), pg_warp_tune2 and pg_warp_pick2 (larger batches and networks per update),
+    pg_warp_env_<env> (one env's row of the table), pg_warp_pop (16 and 64 agents of
+    playground-dmc, and one agent), pg_setup_<physics> (setup's phases)."""
     warp = ["--physics", "warp"]
     floor = ["--arm", "floor", *warp, "--floor-steps", "200", "--floor-variants", "raw", "jaxsac_env", "--random-return"]
     out = {"pg_warp_prep": [Run(f"pg_prep_{env.lower()}", "bench_playground",
                                 [*floor, "--env", env, "--num-envs", *(["128", "1024", "4096"] if env == "CheetahRun" else ["1024"])])
                             for env in TTR_ENVS]}
-    # 4 agents x 1,024 envs in one contact pool: twice CheetahRun's 100,000 (sized for 2,048 envs).
-    out["pg_warp_tune"] = [Run(f"pg_tune_{name}", "bench_playground",
-                               ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
-                                "--members", FAST_MEMBERS, "--num-seeds", "2", "--total-steps", "4194304",
-                                "--eval-every", "262144", "--eval-episodes", "64", "--naconmax", "200000", *FAST_CHUNK])
-                           for name, sets in FAST_SHAPES.items()]
+
+    def tune(prefix: str, shapes: dict[str, list[str]], total_steps: int) -> list[Run]:
+        # 4 agents x 1,024 envs in one contact pool: twice CheetahRun's 100,000 (sized for 2,048 envs).
+        return [Run(f"{prefix}_{name}", "bench_playground",
+                    ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
+                     "--members", FAST_MEMBERS, "--num-seeds", "2", "--total-steps", str(total_steps),
+                     "--eval-every", "262144", "--eval-episodes", "64", "--naconmax", "200000", *FAST_CHUNK])
+                for name, sets in shapes.items()]
+
+    out["pg_warp_tune"] = tune("pg_tune", FAST_SHAPES, 4_194_304)
     out["pg_warp_pick"] = [Run("pg_fast_choice", "pg_pick",
                                ["fast", *[f"benchmarks/results/pg_tune_{n}_{{tag}}.json" for n in FAST_SHAPES],
                                 "--brax", *[f"benchmarks/results/pg_{kind}_{{tag}}.json" for kind in
                                             ("ttr_cheetahrun_brax0", "rseeds_cheetahrun_1", "rseeds_cheetahrun_2")]])]
     # The same for FAST_SHAPES_2, to 3.1M steps (the fast preset's budget); R from the H100's Brax
     # runs of CheetahRun already kept (pg_warp_pick2 reads them by name, not by tag).
-    out["pg_warp_tune2"] = [Run(f"pg_tune2_{name}", "bench_playground",
-                                ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
-                                 "--members", FAST_MEMBERS, "--num-seeds", "2", "--total-steps", "3145728",
-                                 "--eval-every", "262144", "--eval-episodes", "64", "--naconmax", "200000", *FAST_CHUNK])
-                            for name, sets in FAST_SHAPES_2.items()]
+    out["pg_warp_tune2"] = tune("pg_tune2", FAST_SHAPES_2, 3_145_728)
     out["pg_warp_pick2"] = [Run("pg_fast_choice2", "pg_pick",
                                 ["fast", *[f"benchmarks/results/pg_tune2_{n}_{{tag}}.json" for n in FAST_SHAPES_2],
                                  "--brax", *[f"benchmarks/results/pg_{kind}.json" for kind in
