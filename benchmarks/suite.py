@@ -154,6 +154,15 @@ FAST_SHAPES_2 = {
     "e1024_b8192_u16": ["num_envs=1024", "batch_size=8192", "updates_per_iteration=16"],
     "e1024_b4096_u16_h512": ["num_envs=1024", "batch_size=4096", "updates_per_iteration=16", "hidden_sizes=[512, 512]"],
 }
+# pg_warp_tune3: the gradient steps to R hardly moved with the batch (pg_warp_tune2, H200,
+# 2026-12-25); do more updates per env step, or fewer envs per update, buy fewer env steps to R?
+FAST_SHAPES_3 = {
+    "e1024_b2048_u32": ["num_envs=1024", "batch_size=2048", "updates_per_iteration=32"],
+    "e512_b2048_u16": ["num_envs=512", "batch_size=2048", "updates_per_iteration=16"],
+}
+FAST_MEMBERS_3 = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.0005, "q_lr": 0.0005}]'
+# pg_warp_nstep: the fast shape with n-step targets (fewer updates to R at the same cost per update?).
+NSTEP_SHAPES = {f"n{n}": [*FAST_SHAPES["e1024_b2048_u16"], f"n_step={n}"] for n in (3, 5)}
 FAST_CHUNK = ["--chunk-steps", "65536"]
 
 
@@ -169,11 +178,11 @@ def ttr_stages() -> dict[str, list[Run]]:
                                 [*floor, "--env", env, "--num-envs", *(["128", "1024", "4096"] if env == "CheetahRun" else ["1024"])])
                             for env in TTR_ENVS]}
 
-    def tune(prefix: str, shapes: dict[str, list[str]], total_steps: int) -> list[Run]:
+    def tune(prefix: str, shapes: dict[str, list[str]], total_steps: int, members: str = FAST_MEMBERS) -> list[Run]:
         # 4 agents x 1,024 envs in one contact pool: twice CheetahRun's 100,000 (sized for 2,048 envs).
         return [Run(f"{prefix}_{name}", "bench_playground",
                     ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
-                     "--members", FAST_MEMBERS, "--num-seeds", "2", "--total-steps", str(total_steps),
+                     "--members", members, "--num-seeds", "2", "--total-steps", str(total_steps),
                      "--eval-every", "262144", "--eval-episodes", "64", "--naconmax", "200000", *FAST_CHUNK])
                 for name, sets in shapes.items()]
 
@@ -190,6 +199,8 @@ def ttr_stages() -> dict[str, list[Run]]:
                                  "--brax", *[f"benchmarks/results/pg_{kind}.json" for kind in
                                              ("ttr_cheetahrun_brax0_h100", "rseeds_cheetahrun_2_h100",
                                               "ttr_cheetahrun_brax0_h100_dec25")]])]
+    out["pg_warp_tune3"] = tune("pg_tune3", FAST_SHAPES_3, 2_097_152, FAST_MEMBERS_3)
+    out["pg_warp_nstep"] = tune("pg_nstep", NSTEP_SHAPES, 2_097_152)
     # One env's row of the table: Brax's seeds 1 and 2 side by side (R only; they also compile
     # Warp's kernels for the env before anything is timed; more than three side by side starved
     # each other past 160 s on an H100), Brax's seed 0 timed, the fast preset's and playground-dmc's

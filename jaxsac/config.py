@@ -163,6 +163,9 @@ class TrainConfig(SACConfig):
     """Env steps of uniform random actions before the policy acts and updates begin."""
     updates_per_iteration: int = 1
     """Gradient steps after each iteration (each step of all num_envs envs)."""
+    n_step: int = 1
+    """Env steps per stored transition: its reward sums n rewards discounted by gamma, and its target
+    bootstraps gamma^n ahead; both stop at an episode's end. 1 is the papers' one-step target."""
     normalize_obs: bool = False
     """Normalize observations by running mean and variance (the buffer keeps raw ones)."""
     eval_every: int = 5_000
@@ -204,7 +207,7 @@ class TrainConfig(SACConfig):
         return config(**values)
 
 
-_COUNTS = ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration",
+_COUNTS = ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration", "n_step",
            "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints")
 
 
