@@ -75,8 +75,9 @@ cut part-way, as a row marked `partial`). The stages:
   1.5 min per Brax run, and 2-4 ms per step of 128 envs; run with --timeout 540.)
 - pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
-- pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_tune2, pg_warp_pick2, pg_warp_env_<env>,
-  pg_warp_pop, pg_warp_single[_<env>], pg_warp_single_choice2[_<env>], pg_warp_cached, pg_jax_fast,
+- pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_tune2, pg_warp_pick2, pg_warp_tune3,
+  pg_warp_nstep, pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>],
+  pg_warp_single_choice2[_<env>], pg_warp_single_nstep3[_<env>], pg_warp_cached, pg_jax_fast,
   pg_setup_<physics>:
   the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
   `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
@@ -255,6 +256,11 @@ def ttr_stages() -> dict[str, list[Run]]:
             run._replace(name=run.name.replace("_fast_", "_choice2_"),
                          argv=[*run.argv, "--set-file", "benchmarks/results/pg_fast_choice2_{tag}.json",
                                "--label", "choice2"])
+            for run in out[stage]]
+        # The same with 3-step targets (label nstep3), for the table beside `fast`'s rows.
+        out[stage.replace("pg_warp_single", "pg_warp_single_nstep3")] = [
+            run._replace(name=run.name.replace("_fast_", "_nstep3_"), argv=[*run.argv, "--set", "n_step=3",
+                                                                             "--label", "nstep3"])
             for run in out[stage]]
     # CheetahRun on MJX-JAX: Brax's seed 2 timed (its seeds 0 and 1 ran on 2026-12-22 for R), then
     # the fast preset's 3 seeds.
