@@ -79,18 +79,21 @@ class RunningStats:
 class NStepWindow:
     """The last n - 1 one-step transitions of every env, oldest first ([n - 1, num_envs, ...]
     leaves), with their episode ends (`done`: terminated or truncated); `filled` counts those held,
-    so the run's first n - 1 iterations store nothing."""
+    so the run's first n - 1 iterations store nothing. `gamma` is the agent's discount (traced: a
+    population may differ in it)."""
 
     steps: Transition
     done: jax.Array  # [n - 1, num_envs] float32
     filled: jax.Array  # int32
+    gamma: jax.Array  # float32
 
     @classmethod
-    def create(cls, n: int, num_envs: int, example: Transition) -> NStepWindow:
+    def create(cls, n: int, num_envs: int, example: Transition, gamma) -> NStepWindow:
         steps = jax.tree.map(lambda s: jnp.zeros((n - 1, num_envs, *s.shape), s.dtype), example)
-        return cls(steps=steps, done=jnp.zeros((n - 1, num_envs), jnp.float32), filled=jnp.zeros((), jnp.int32))
+        return cls(steps=steps, done=jnp.zeros((n - 1, num_envs), jnp.float32), filled=jnp.zeros((), jnp.int32),
+                   gamma=jnp.asarray(gamma, jnp.float32))
 
-    def push(self, step: Transition, done: jax.Array, gamma) -> tuple[Transition, NStepWindow, jax.Array]:
+    def push(self, step: Transition, done: jax.Array) -> tuple[Transition, NStepWindow, jax.Array]:
         """The window with one more step of every env: (the n-step transition of its oldest step, the
         window without that step, whether the window was full so the transition is real).
 
@@ -102,7 +105,7 @@ class NStepWindow:
         ends = jnp.concatenate([self.done, jnp.asarray(done, jnp.float32)[None]])  # [n, num_envs]
         n = ends.shape[0]
         alive = jnp.cumprod(jnp.concatenate([jnp.ones_like(ends[:1]), 1.0 - ends[:-1]]), axis=0)
-        powers = jnp.asarray(gamma, jnp.float32) ** jnp.arange(n, dtype=jnp.float32)
+        powers = self.gamma ** jnp.arange(n, dtype=jnp.float32)
         last = jnp.argmax(ends.at[-1].set(1.0) > 0, axis=0)  # [num_envs]
 
         def at_last(x):  # x[last[e], e] for every env e
@@ -111,8 +114,8 @@ class NStepWindow:
         reward = jnp.sum(powers[:, None] * alive * window.reward, axis=0)
         terminated = 1.0 - powers[last] * (1.0 - at_last(window.terminated))
         out = Transition(window.obs[0], window.action[0], reward, at_last(window.next_obs), terminated)
-        rest = NStepWindow(steps=jax.tree.map(lambda w: w[1:], window), done=ends[1:],
-                           filled=jnp.minimum(self.filled + 1, n - 1))
+        rest = self.replace(steps=jax.tree.map(lambda w: w[1:], window), done=ends[1:],
+                            filled=jnp.minimum(self.filled + 1, n - 1))
         return out, rest, self.filled >= n - 1
 
 
@@ -199,12 +202,8 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
             obs_stats=RunningStats.create(env.observation_size), key=key_loop, eval_key=key_eval,
             env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32),
             last_return=jnp.full((), jnp.nan, jnp.float32), last_return_step=jnp.full((), -1, jnp.int32),
-            nstep=NStepWindow.create(cfg.n_step, num_envs, example) if cfg.n_step > 1 else None)
-
-    def discount(agent_state):
-        """The agent's own gamma (traced, so a population may differ in it), else the config's."""
-        hparams = getattr(agent_state, "hparams", None)
-        return hparams["gamma"] if isinstance(hparams, dict) and "gamma" in hparams else cfg.gamma
+            nstep=(NStepWindow.create(cfg.n_step, num_envs, example, hparams.get("gamma", cfg.gamma))
+                   if cfg.n_step > 1 else None))
 
     @jax.jit  # traced once: `no_update` asks its shapes with the same arguments (a cached trace)
     def update_all(agent_state, buffer: ReplayBuffer, stats: RunningStats, key):
@@ -233,7 +232,7 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
         if window is None:
             buffer = ts.buffer.add(one)
         else:
-            rows, window, full = window.push(one, step.done, discount(ts.agent))
+            rows, window, full = window.push(one, step.done)
             buffer = ts.buffer.add(rows, full)
         stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats
         env_steps = ts.env_steps + num_envs

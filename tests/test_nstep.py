@@ -55,12 +55,11 @@ def test_window_stores_the_n_step_transition_of_each_step(n):
     obs, action, reward, next_obs, terminated, done = traj
     example = Transition(*(jax.ShapeDtypeStruct(x.shape[2:], jnp.float32) for x in (obs, action, reward, next_obs,
                                                                                        terminated)))
-    push = jax.jit(lambda w, x, d, g: w.push(x, d, g))
-    window = NStepWindow.create(n, envs, example)
-    gamma_traced = jnp.float32(gamma)  # a population's gamma is an array, not a Python float
+    push = jax.jit(lambda w, x, d: w.push(x, d))
+    window = NStepWindow.create(n, envs, example, jnp.float32(gamma))  # a population's gamma is an array
     for t in range(steps):
         step = Transition(*(jnp.asarray(x[t]) for x in (obs, action, reward, next_obs, terminated)))
-        out, window, full = push(window, step, jnp.asarray(done[t]), gamma_traced)
+        out, window, full = push(window, step, jnp.asarray(done[t]))
         assert bool(full) == (t >= n - 1), t
         if t < n - 1:
             continue
@@ -80,12 +79,12 @@ def test_window_stores_the_n_step_transition_of_each_step(n):
 def test_one_step_of_the_window_leaves_the_transition_as_it_was():
     traj = trajectory(0, 2, 3)
     example = Transition(*(jax.ShapeDtypeStruct(x.shape[2:], jnp.float32) for x in traj[:5]))
-    window = NStepWindow.create(2, 3, example)
+    window = NStepWindow.create(2, 3, example, 0.99)
     first = Transition(*(jnp.asarray(x[0]) for x in traj[:5]))
-    _, window, _ = window.push(first, jnp.asarray(traj[5][0]), 0.99)
+    _, window, _ = window.push(first, jnp.asarray(traj[5][0]))
     # A step that ends its episode stores exactly its own reward, next_obs and terminated.
     ended = traj[5][0] > 0
-    out, _, _ = window.push(Transition(*(jnp.asarray(x[1]) for x in traj[:5])), jnp.asarray(traj[5][1]), 0.99)
+    out, _, _ = window.push(Transition(*(jnp.asarray(x[1]) for x in traj[:5])), jnp.asarray(traj[5][1]))
     for e in np.flatnonzero(ended):
         assert float(out.reward[e]) == traj[2][0, e] and float(out.terminated[e]) == traj[4][0, e]
         np.testing.assert_array_equal(np.asarray(out.next_obs[e]), traj[3][0, e])
@@ -157,3 +156,16 @@ def test_a_run_with_n_step_resumes_bitwise(tmp_path):
     driver.train(cfg.replace(total_steps=60), out=str(half), show=False)
     resumed = driver.train(cfg, out=str(half), resume=True, show=False)
     assert_trees_bitwise_equal(population.to_host(resumed.state), population.to_host(whole.state))
+
+
+def test_each_agent_of_a_population_discounts_with_its_own_gamma():
+    cfg = TrainConfig(algo="v2", env="Pendulum-v1", n_step=3, num_seeds=2, **TINY)
+    program = population.make_program(cfg, size=2)
+    base = program.loop.agent.hparams(cfg)
+    gammas = (0.9, 0.5)
+    state = program.init(*population.population_inputs(program, [dict(base, gamma=g) for g in gammas], [0, 1]))
+    state, _ = program.run_chunk(state)
+    for a, gamma in enumerate(gammas):
+        terminated = np.asarray(state.buffer.data.terminated[a, 0, :54]).reshape(18, 3)
+        for t in range(18):
+            np.testing.assert_allclose(terminated[t], 1 - gamma ** min(2, 4 - t % 5), rtol=0, atol=1e-6)
