@@ -166,6 +166,10 @@ class TrainConfig(SACConfig):
     n_step: int = 1
     """Env steps per stored transition: its reward sums n rewards discounted by gamma, and its target
     bootstraps gamma^n ahead; both stop at an episode's end. 1 is the papers' one-step target."""
+    policy_delay: int = 1
+    """Gradient steps per policy step: the critics (and their targets) step at every gradient step,
+    the policy and the temperature at the last of each policy_delay of them (TD3's delayed policy
+    update). It must divide updates_per_iteration; 1 steps everything every time, as the papers do."""
     normalize_obs: bool = False
     """Normalize observations by running mean and variance (the buffer keeps raw ones)."""
     eval_every: int = 5_000
@@ -208,7 +212,7 @@ class TrainConfig(SACConfig):
 
 
 _COUNTS = ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration", "n_step",
-           "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints")
+           "policy_delay", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints")
 
 
 def validate_train(cfg: TrainConfig) -> None:
@@ -229,6 +233,9 @@ def validate_train(cfg: TrainConfig) -> None:
     _check(cfg, ("episode_length",), lambda v: v is None or v <= INT32_MAX, "<= 2**31 - 1")
     if cfg.total_steps > 2**31 - 1 - cfg.log_every - cfg.num_envs:
         raise ConfigError(f"total_steps must be below 2**31 - log_every - num_envs, got {cfg.total_steps}")
+    if cfg.updates_per_iteration % cfg.policy_delay:
+        raise ConfigError(f"policy_delay ({cfg.policy_delay}) must divide updates_per_iteration "
+                          f"({cfg.updates_per_iteration}): each iteration's updates are whole groups of policy_delay")
     for name in ("batch_size", "num_envs"):
         if getattr(cfg, name) > cfg.buffer_size:
             raise ConfigError(f"{name} ({getattr(cfg, name)}) is larger than buffer_size ({cfg.buffer_size})")

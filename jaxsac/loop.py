@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsac.buffer import ReplayBuffer
+from jaxsac.config import ConfigError
 from jaxsac.envs import EnvState
 from jaxsac.types import PRNGKey, Transition
 
@@ -182,6 +183,19 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
     example = Transition(obs_spec, jax.ShapeDtypeStruct((action_size,), jnp.float32), scalar, obs_spec, scalar)
     psum = (lambda x: x) if axis_name is None else (lambda x: jax.lax.psum(x, axis_name))
     any_done = (lambda ended: jax.lax.psum(ended.astype(jnp.int32), mapped_axes) > 0) if mapped_axes else None
+    delay = cfg.policy_delay
+    if delay > 1 and agent.critic_update is None:
+        raise ConfigError(f"policy_delay {delay} needs an agent with a critics-only update (`Agent.critic_update`); "
+                          f"algo {agent.name or '?'} has none: run it with policy_delay 1")
+
+    def agent_update(s, xs):
+        if delay == 1:
+            return agent.update(s, *xs)
+        # One group: the critics alone delay - 1 times (unrolled: delay is small), then everything;
+        # its metrics are the last update's.
+        for j in range(delay - 1):
+            s, _ = agent.critic_update(s, *jax.tree.map(lambda x: x[j], xs))
+        return agent.update(s, *jax.tree.map(lambda x: x[delay - 1], xs))
 
     def normalize(stats: RunningStats, obs):
         return stats.normalize(obs) if cfg.normalize_obs else obs
@@ -211,8 +225,10 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
         key_sample, key_updates = jax.random.split(key)
         batches = buffer.sample_batches(key_sample, updates, cfg.batch_size)
         batches = batches._replace(obs=normalize(stats, batches.obs), next_obs=normalize(stats, batches.next_obs))
-        agent_state, metrics = jax.lax.scan(lambda s, xs: agent.update(s, *xs), agent_state,
-                                            (batches, jax.random.split(key_updates, updates)))
+        xs = (batches, jax.random.split(key_updates, updates))
+        if delay > 1:  # [updates // delay, delay, ...]: a scan over the groups
+            xs = jax.tree.map(lambda x: x.reshape(updates // delay, delay, *x.shape[1:]), xs)
+        agent_state, metrics = jax.lax.scan(agent_update, agent_state, xs)
         return agent_state, jax.tree.map(jnp.mean, metrics)
 
     def no_update(agent_state, buffer, stats, key):

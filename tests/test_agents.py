@@ -111,3 +111,12 @@ def test_a_sweep_may_only_vary_what_the_agent_traces():
     cfg = TrainConfig(algo="toy", total_steps=100, log_every=100, batch_size=8, learning_starts=10)
     with pytest.raises(ConfigError, match=r"cannot sweep tau: it is static .*algo toy can sweep q_lr, gamma, lr"):
         driver.build(cfg, members=[{"tau": 0.1}])
+
+
+def test_a_delayed_policy_needs_an_agent_with_a_critics_only_step():
+    from jaxsac.config import ConfigError
+
+    cfg = TrainConfig(algo="toy", total_steps=100, log_every=100, batch_size=8, learning_starts=10,
+                      updates_per_iteration=2, policy_delay=2)
+    with pytest.raises(ConfigError, match=r"policy_delay 2 needs an agent with a critics-only update .*algo toy has none"):
+        driver.build(cfg)

@@ -26,6 +26,8 @@ class Agent:
     update(state, batch, key) -> (state, metrics)   pure; metrics are float32 scalars
     act(policy_params, obs, key, deterministic) -> action in [-1, 1]
     policy_params(state) -> the parameters `act` needs
+    critic_update(state, batch, key) -> (state, metrics)   `update` with the policy and the
+        temperature left as they are (`policy_delay`); None where the agent has no such step
     sweepable: the config fields that enter only through `hparams` (a sweep may vary them)
     name: the algo it is registered under (set by `jaxsac.agents.make`)
     """
@@ -36,6 +38,7 @@ class Agent:
     update: Callable[[Any, Transition, PRNGKey], tuple[Any, dict]]
     act: Callable[..., jax.Array]
     policy_params: Callable[[Any], Params]
+    critic_update: Optional[Callable[[Any, Transition, PRNGKey], tuple[Any, dict]]] = None
     name: str = ""
 
     def init_from(self, key: PRNGKey, cfg, dtype=jnp.float32):

@@ -29,10 +29,11 @@ class V1State:
 
 def update(nets, axis_name, state: V1State, batch, key, *, q_loss=losses.v1_q_loss, v_loss=losses.v1_v_loss,
            policy_loss=losses.policy_loss, reduce_target=losses.min_over_critics,
-           reduce_policy=losses.min_over_critics):
+           reduce_policy=losses.min_over_critics, policy: bool = True):
     """The seed's order: Q step; V and policy steps with the updated Q and one shared a~; Polyak.
     A variant may change the losses (with the signatures of `losses`' v1 ones) and the critics'
-    reductions for the V target and the policy, as in `sac_v2.update`."""
+    reductions for the V target and the policy, as in `sac_v2.update`. `policy=False`: the Q and
+    V steps and Polyak alone (the policy stays as it is)."""
     hp = state.hparams
     alpha = jnp.exp(state.log_alpha)
     q_params, q_opt, _, q_aux = core.gradient_step(
@@ -41,6 +42,12 @@ def update(nets, axis_name, state: V1State, batch, key, *, q_loss=losses.v1_q_lo
     v_params, v_opt, _, v_aux = core.gradient_step(
         v_loss, state.v_params, state.v_opt_state, hp["v_lr"], state.policy_params, q_params, batch, key,
         nets=nets, alpha=alpha, reduce=functools.partial(reduce_target, hparams=hp), axis_name=axis_name)
+    if not policy:
+        state = state.replace(q_params=q_params, v_params=v_params, q_opt_state=q_opt, v_opt_state=v_opt,
+                              target_v_params=core.polyak(state.target_v_params, v_params, hp["tau"]))
+        metrics = {"q_loss": q_aux["q_loss"], "v_loss": v_aux["v_loss"], "q_mean": q_aux["q_mean"],
+                   "v_mean": v_aux["v_mean"]}
+        return state, core.mean_over(metrics, axis_name)
     policy_params, policy_opt, _, pi_aux = core.gradient_step(
         policy_loss, state.policy_params, state.policy_opt_state, hp["policy_lr"], q_params, batch, key,
         nets=nets, alpha=alpha, reduce=functools.partial(reduce_policy, hparams=hp), axis_name=axis_name)
@@ -74,6 +81,7 @@ def make(cfg, observation_size: int, action_size: int, axis_name=None, *, traced
 
     return core.Agent(sweepable=names, hparams=lambda c: sac.hparams(c, names), init=init,
                       update=functools.partial(update, nets, axis_name, **recipe),
+                      critic_update=functools.partial(update, nets, axis_name, policy=False, **recipe),
                       act=functools.partial(sac.act, nets), policy_params=lambda s: s.policy_params)
 
 

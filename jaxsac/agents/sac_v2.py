@@ -28,9 +28,10 @@ class V2State:
 
 def update(nets, learn_alpha: bool, axis_name, state: V2State, batch, key, *, q_loss=losses.v2_q_loss,
            policy_loss=losses.policy_loss, reduce_target=losses.min_over_critics,
-           reduce_policy=losses.min_over_critics):
+           reduce_policy=losses.min_over_critics, policy: bool = True):
     """Q step against the target Q; policy step with the updated Q; temperature step with that
     sample's log pi; Polyak. The Q target and policy loss use alpha from before the update.
+    `policy=False`: the Q step and Polyak alone (the policy and temperature stay as they are).
     A variant may change the losses (with the signatures of `losses.v2_q_loss` and
     `losses.policy_loss`) and how the critics' values are reduced for the Q target and for the
     policy: `reduce(q [critics, batch], key, hparams) -> [batch]`, hparams the traced ones."""
@@ -41,6 +42,10 @@ def update(nets, learn_alpha: bool, axis_name, state: V2State, batch, key, *, q_
         q_loss, state.q_params, state.q_opt_state, hp["q_lr"], state.target_q_params,
         state.policy_params, batch, key_next, nets=nets, gamma=hp["gamma"], alpha=alpha,
         reward_scale=hp["reward_scale"], reduce=functools.partial(reduce_target, hparams=hp), axis_name=axis_name)
+    if not policy:
+        state = state.replace(q_params=q_params, q_opt_state=q_opt,
+                              target_q_params=core.polyak(state.target_q_params, q_params, hp["tau"]))
+        return state, core.mean_over({"q_loss": q_aux["q_loss"], "q_mean": q_aux["q_mean"]}, axis_name)
     policy_params, policy_opt, _, pi_aux = core.gradient_step(
         policy_loss, state.policy_params, state.policy_opt_state, hp["policy_lr"], q_params, batch, key_pi,
         nets=nets, alpha=alpha, reduce=functools.partial(reduce_policy, hparams=hp), axis_name=axis_name)
@@ -83,6 +88,7 @@ def make(cfg, observation_size: int, action_size: int, axis_name=None, *, traced
 
     return core.Agent(sweepable=names, hparams=hparams, init=init,
                       update=functools.partial(update, nets, cfg.learn_alpha, axis_name, **recipe),
+                      critic_update=functools.partial(update, nets, cfg.learn_alpha, axis_name, policy=False, **recipe),
                       act=functools.partial(sac.act, nets), policy_params=lambda s: s.policy_params)
 
 
