@@ -167,7 +167,10 @@ FAST_MEMBERS_3 = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.0005, "q
 NSTEP_SHAPES = {f"n{n}": [*FAST_SHAPES["e1024_b2048_u16"], f"n_step={n}"] for n in (3, 5)}
 # pg_warp_delay: the policy steps once per 2 updates (the critics every update): a shorter update
 # at the fast shape, and 32 critic updates per iteration at 16 policy steps (u32 reached R in fewer
-# env steps than u16 but cost 90% more per chunk, pg_warp_tune3).
+# env steps than u16 but cost 90% more per chunk, pg_warp_tune3). Members: fast's learning rates,
+# and twice the policy's and temperature's for their half as many steps (on the CPU, CheetahRun with
+# playground-dmc fell behind without that and kept up with it: results/policy_delay_cheetahrun_cpu.json).
+DELAY_MEMBERS = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.002, "q_lr": 0.001, "alpha_lr": 0.0006}]'
 DELAY_SHAPES = {"d2": [*FAST_SHAPES["e1024_b2048_u16"], "policy_delay=2"],
                 "u32_d2": ["num_envs=1024", "batch_size=2048", "updates_per_iteration=32", "policy_delay=2"]}
 FAST_CHUNK = ["--chunk-steps", "65536"]
@@ -208,7 +211,7 @@ def ttr_stages() -> dict[str, list[Run]]:
                                               "ttr_cheetahrun_brax0_h100_dec25")]])]
     out["pg_warp_tune3"] = tune("pg_tune3", FAST_SHAPES_3, 2_097_152, FAST_MEMBERS_3)
     out["pg_warp_nstep"] = tune("pg_nstep", NSTEP_SHAPES, 2_097_152)
-    out["pg_warp_delay"] = tune("pg_delay", DELAY_SHAPES, 2_097_152)
+    out["pg_warp_delay"] = tune("pg_delay", DELAY_SHAPES, 2_097_152, DELAY_MEMBERS)
     # One env's row of the table: Brax's seeds 1 and 2 side by side (R only; they also compile
     # Warp's kernels for the env before anything is timed; more than three side by side starved
     # each other past 160 s on an H100), Brax's seed 0 timed, the fast preset's and playground-dmc's
@@ -269,10 +272,12 @@ def ttr_stages() -> dict[str, list[Run]]:
             run._replace(name=run.name.replace("_fast_", "_nstep3_"), argv=[*run.argv, "--set", "n_step=3",
                                                                              "--label", "nstep3"])
             for run in out[stage]]
-        # The same with the policy stepped once per 2 updates (label delay2).
+        # The same with the policy stepped once per 2 updates at twice its and the temperature's
+        # learning rates (label delay2).
         out[stage.replace("pg_warp_single", "pg_warp_single_delay2")] = [
-            run._replace(name=run.name.replace("_fast_", "_delay2_"), argv=[*run.argv, "--set", "policy_delay=2",
-                                                                             "--label", "delay2"])
+            run._replace(name=run.name.replace("_fast_", "_delay2_"),
+                         argv=[*run.argv, "--set", "policy_delay=2", "policy_lr=0.002", "alpha_lr=0.0006",
+                               "--label", "delay2"])
             for run in out[stage]]
     # CheetahRun on MJX-JAX: Brax's seed 2 timed (its seeds 0 and 1 ran on 2026-12-22 for R), then
     # the fast preset's 3 seeds.
