@@ -296,7 +296,7 @@ def run_jaxsac(args, impl: str, seeds: int, on_chunk=None) -> dict:
         **row, **head, "env_info": env_info(name=args.env), "compile_measured_s": clock.within(),
         # Env steps of all agents over the wall-clock without evaluations, compile included.
         "env_steps_per_s": row["env_steps"] * row["agents"] / row["train_wall_s"],
-        "config": {k: getattr(cfg, k) for k in ("num_envs", "batch_size", "updates_per_iteration", "n_step", "policy_delay",
+        "config": {k: getattr(cfg, k) for k in ("num_envs", "batch_size", "updates_per_iteration", "policy_delay",
                                                 "policy_lr",
                                                 "q_lr", "alpha_lr", "gamma", "tau", "hidden_sizes", "q_layer_norm",
                                                 "normalize_obs", "buffer_size", "learning_starts", "log_every",

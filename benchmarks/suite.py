@@ -76,9 +76,8 @@ cut part-way, as a row marked `partial`). The stages:
 - pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
 - pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_tune2, pg_warp_pick2, pg_warp_tune3,
-  pg_warp_nstep, pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>],
-  pg_warp_single_choice2[_<env>], pg_warp_single_nstep3[_<env>], pg_warp_delay,
-  pg_warp_single_delay2[_<env>], pg_warp_cached, pg_jax_fast,
+  pg_warp_delay, pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>],
+  pg_warp_single_choice2[_<env>], pg_warp_single_delay2[_<env>], pg_warp_cached, pg_jax_fast,
   pg_setup_<physics>:
   the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
   `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
@@ -163,8 +162,6 @@ FAST_SHAPES_3 = {
     "e512_b2048_u16": ["num_envs=512", "batch_size=2048", "updates_per_iteration=16"],
 }
 FAST_MEMBERS_3 = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.0005, "q_lr": 0.0005}]'
-# pg_warp_nstep: the fast shape with n-step targets (fewer updates to R at the same cost per update?).
-NSTEP_SHAPES = {f"n{n}": [*FAST_SHAPES["e1024_b2048_u16"], f"n_step={n}"] for n in (3, 5)}
 # pg_warp_delay: the policy steps once per 2 updates (the critics every update): a shorter update
 # at the fast shape, and 32 critic updates per iteration at 16 policy steps (u32 reached R in fewer
 # env steps than u16 but cost 90% more per chunk, pg_warp_tune3). Members: fast's learning rates,
@@ -210,7 +207,6 @@ def ttr_stages() -> dict[str, list[Run]]:
                                              ("ttr_cheetahrun_brax0_h100", "rseeds_cheetahrun_2_h100",
                                               "ttr_cheetahrun_brax0_h100_dec25")]])]
     out["pg_warp_tune3"] = tune("pg_tune3", FAST_SHAPES_3, 2_097_152, FAST_MEMBERS_3)
-    out["pg_warp_nstep"] = tune("pg_nstep", NSTEP_SHAPES, 2_097_152)
     out["pg_warp_delay"] = tune("pg_delay", DELAY_SHAPES, 2_097_152, DELAY_MEMBERS)
     # One env's row of the table: Brax's seeds 1 and 2 side by side (R only; they also compile
     # Warp's kernels for the env before anything is timed; more than three side by side starved
@@ -266,11 +262,6 @@ def ttr_stages() -> dict[str, list[Run]]:
             run._replace(name=run.name.replace("_fast_", "_choice2_"),
                          argv=[*run.argv, "--set-file", "benchmarks/results/pg_fast_choice2_{tag}.json",
                                "--label", "choice2"])
-            for run in out[stage]]
-        # The same with 3-step targets (label nstep3), for the table beside `fast`'s rows.
-        out[stage.replace("pg_warp_single", "pg_warp_single_nstep3")] = [
-            run._replace(name=run.name.replace("_fast_", "_nstep3_"), argv=[*run.argv, "--set", "n_step=3",
-                                                                             "--label", "nstep3"])
             for run in out[stage]]
         # The same with the policy stepped once per 2 updates at twice its and the temperature's
         # learning rates (label delay2).

@@ -82,10 +82,8 @@ class ReplayBuffer:
         """Stack `num` copies along a new leading axis, for use with `jax.vmap`."""
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (num, *x.shape)).copy(), self)
 
-    def add(self, rows: Transition, valid: jax.Array | None = None) -> ReplayBuffer:
-        """Write `n` rows (1 <= n <= capacity) at the ring position: a scatter per field, in place if
-        donated. Given a boolean scalar `valid` that is false, nothing changes (the slots are
-        rewritten with what they hold), so that adding can be skipped under jit without a copy."""
+    def add(self, rows: Transition) -> ReplayBuffer:
+        """Write `n` rows (1 <= n <= capacity) at the ring position: a scatter per field, in place if donated."""
         if jax.tree.structure(rows) != jax.tree.structure(self.data):
             raise ValueError(f"rows structure {jax.tree.structure(rows)} does not match "
                              f"buffer structure {jax.tree.structure(self.data)}")
@@ -102,15 +100,9 @@ class ReplayBuffer:
 
         idx = _wrapping_add(self.position, jnp.arange(n, dtype=jnp.int32), self.capacity)
         # n <= capacity makes the slots distinct, which lets XLA skip conflict handling.
-        rows = jax.tree.map(lambda b, r: jnp.asarray(r, b.dtype), self.data, rows)
+        data = jax.tree.map(lambda b, r: b.at[idx].set(jnp.asarray(r, b.dtype), unique_indices=True,
+                                                       mode="promise_in_bounds"), self.data, rows)
         n32 = jnp.int32(n)
-        if valid is not None:
-            valid = jnp.asarray(valid, bool)
-            rows = jax.tree.map(lambda b, r: jnp.where(valid, r, b.at[idx].get(mode="promise_in_bounds")),
-                                self.data, rows)
-            n32 = jnp.where(valid, n32, jnp.int32(0))
-        data = jax.tree.map(lambda b, r: b.at[idx].set(r, unique_indices=True, mode="promise_in_bounds"),
-                            self.data, rows)
         position = _wrapping_add(self.position, n32, self.capacity)
         # Same overflow-free form as the position: never computes size + n past capacity.
         size = jnp.where(self.size >= self.capacity - n32, jnp.int32(self.capacity), self.size + n32)

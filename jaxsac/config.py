@@ -163,9 +163,6 @@ class TrainConfig(SACConfig):
     """Env steps of uniform random actions before the policy acts and updates begin."""
     updates_per_iteration: int = 1
     """Gradient steps after each iteration (each step of all num_envs envs)."""
-    n_step: int = 1
-    """Env steps per stored transition: its reward sums n rewards discounted by gamma, and its target
-    bootstraps gamma^n ahead; both stop at an episode's end. 1 is the papers' one-step target."""
     policy_delay: int = 1
     """Gradient steps per policy step: the critics (and their targets) step at every gradient step,
     the policy and the temperature at the last of each policy_delay of them (TD3's delayed policy
@@ -211,7 +208,7 @@ class TrainConfig(SACConfig):
         return config(**values)
 
 
-_COUNTS = ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration", "n_step",
+_COUNTS = ("num_seeds", "total_steps", "num_envs", "batch_size", "buffer_size", "updates_per_iteration",
            "policy_delay", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints")
 
 

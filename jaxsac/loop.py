@@ -77,50 +77,6 @@ class RunningStats:
 
 
 @flax.struct.dataclass
-class NStepWindow:
-    """The last n - 1 one-step transitions of every env, oldest first ([n - 1, num_envs, ...]
-    leaves), with their episode ends (`done`: terminated or truncated); `filled` counts those held,
-    so the run's first n - 1 iterations store nothing. `gamma` is the agent's discount (traced: a
-    population may differ in it)."""
-
-    steps: Transition
-    done: jax.Array  # [n - 1, num_envs] float32
-    filled: jax.Array  # int32
-    gamma: jax.Array  # float32
-
-    @classmethod
-    def create(cls, n: int, num_envs: int, example: Transition, gamma) -> NStepWindow:
-        steps = jax.tree.map(lambda s: jnp.zeros((n - 1, num_envs, *s.shape), s.dtype), example)
-        return cls(steps=steps, done=jnp.zeros((n - 1, num_envs), jnp.float32), filled=jnp.zeros((), jnp.int32),
-                   gamma=jnp.asarray(gamma, jnp.float32))
-
-    def push(self, step: Transition, done: jax.Array) -> tuple[Transition, NStepWindow, jax.Array]:
-        """The window with one more step of every env: (the n-step transition of its oldest step, the
-        window without that step, whether the window was full so the transition is real).
-
-        Of the oldest step t, with k the first of its n steps that ends its episode (else n - 1):
-        reward = sum_{i <= k} gamma^i r_{t+i}, next_obs = next_obs_{t+k}, and terminated =
-        1 - gamma^k (1 - terminated_{t+k}), so that the losses' gamma (1 - terminated) is the
-        bootstrap's discount gamma^(k+1) (0 at a true terminal; k = 0 leaves terminated as it was)."""
-        window = jax.tree.map(lambda w, x: jnp.concatenate([w, x[None]]), self.steps, step)
-        ends = jnp.concatenate([self.done, jnp.asarray(done, jnp.float32)[None]])  # [n, num_envs]
-        n = ends.shape[0]
-        alive = jnp.cumprod(jnp.concatenate([jnp.ones_like(ends[:1]), 1.0 - ends[:-1]]), axis=0)
-        powers = self.gamma ** jnp.arange(n, dtype=jnp.float32)
-        last = jnp.argmax(ends.at[-1].set(1.0) > 0, axis=0)  # [num_envs]
-
-        def at_last(x):  # x[last[e], e] for every env e
-            return jnp.take_along_axis(x, last.reshape(1, -1, *([1] * (x.ndim - 2))), axis=0)[0]
-
-        reward = jnp.sum(powers[:, None] * alive * window.reward, axis=0)
-        terminated = 1.0 - powers[last] * (1.0 - at_last(window.terminated))
-        out = Transition(window.obs[0], window.action[0], reward, at_last(window.next_obs), terminated)
-        rest = self.replace(steps=jax.tree.map(lambda w: w[1:], window), done=ends[1:],
-                            filled=jnp.minimum(self.filled + 1, n - 1))
-        return out, rest, self.filled >= n - 1
-
-
-@flax.struct.dataclass
 class LoopState:
     """Everything one agent (or one data-parallel replica of it) carries between chunks."""
 
@@ -137,7 +93,6 @@ class LoopState:
     # ends (-1 before): a long episode leaves most chunks without a return of their own.
     last_return: jax.Array  # float32
     last_return_step: jax.Array  # int32
-    nstep: Optional[NStepWindow] = None  # with n_step > 1: the steps whose n-step transitions are not stored yet
 
 
 class Loop(NamedTuple):
@@ -215,9 +170,7 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
             env_state=jax.vmap(env.reset)(jax.random.split(key_env, num_envs)),
             obs_stats=RunningStats.create(env.observation_size), key=key_loop, eval_key=key_eval,
             env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32),
-            last_return=jnp.full((), jnp.nan, jnp.float32), last_return_step=jnp.full((), -1, jnp.int32),
-            nstep=(NStepWindow.create(cfg.n_step, num_envs, example, hparams.get("gamma", cfg.gamma))
-                   if cfg.n_step > 1 else None))
+            last_return=jnp.full((), jnp.nan, jnp.float32), last_return_step=jnp.full((), -1, jnp.int32))
 
     @jax.jit  # traced once: `no_update` asks its shapes with the same arguments (a cached trace)
     def update_all(agent_state, buffer: ReplayBuffer, stats: RunningStats, key):
@@ -243,18 +196,12 @@ def make_loop(cfg, env, agent, axis_name: Optional[str] = None, mapped_axes: tup
         action = jnp.where(ts.env_steps < cfg.learning_starts, random_action, policy_action)
         env_state, step = env.step_batch(ts.env_state, action, any_done)
         # Truncated transitions keep terminated = 0 and their true next_obs: they bootstrap.
-        one = Transition(obs, action, step.reward, step.next_obs, step.terminated)
-        window = ts.nstep
-        if window is None:
-            buffer = ts.buffer.add(one)
-        else:
-            rows, window, full = window.push(one, step.done)
-            buffer = ts.buffer.add(rows, full)
+        buffer = ts.buffer.add(Transition(obs, action, step.reward, step.next_obs, step.terminated))
         stats = ts.obs_stats.update(obs) if cfg.normalize_obs else ts.obs_stats
         env_steps = ts.env_steps + num_envs
         learning = (env_steps >= cfg.learning_starts) & (buffer.size >= cfg.batch_size)
         agent_state, metrics = jax.lax.cond(learning, update_all, no_update, ts.agent, buffer, stats, key_update)
-        ts = ts.replace(agent=agent_state, buffer=buffer, env_state=env_state, obs_stats=stats, key=key, nstep=window,
+        ts = ts.replace(agent=agent_state, buffer=buffer, env_state=env_state, obs_stats=stats, key=key,
                         env_steps=env_steps, grad_steps=ts.grad_steps + learning.astype(jnp.int32) * updates)
         # NaN/inf physics (`StepResult.invalid`): the driver stops the run before the chunk is saved.
         out = {"metrics": metrics, "learning": learning.astype(jnp.float32), "episodes": jnp.sum(step.done),
