@@ -76,9 +76,8 @@ cut part-way, as a row marked `partial`). The stages:
 - pg_reset: a 2-agent population of CheetahRun (128 envs each) with the agents' shared reset
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
 - pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_tune2, pg_warp_pick2, pg_warp_tune3,
-  pg_warp_delay, pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>],
-  pg_warp_single_choice2[_<env>], pg_warp_single_delay2[_<env>], pg_warp_cached, pg_jax_fast,
-  pg_setup_<physics>:
+  pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>], pg_warp_single_choice2[_<env>],
+  pg_warp_single_d1[_<env>], pg_warp_cached, pg_jax_fast, pg_setup_<physics>:
   the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
   `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
   5.5 min, WalkerRun's about 7 (its physics is 3x slower); the first Warp run of an env compiles
@@ -162,14 +161,9 @@ FAST_SHAPES_3 = {
     "e512_b2048_u16": ["num_envs=512", "batch_size=2048", "updates_per_iteration=16"],
 }
 FAST_MEMBERS_3 = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.0005, "q_lr": 0.0005}]'
-# pg_warp_delay: the policy steps once per 2 updates (the critics every update): a shorter update
-# at the fast shape, and 32 critic updates per iteration at 16 policy steps (u32 reached R in fewer
-# env steps than u16 but cost 90% more per chunk, pg_warp_tune3). Members: fast's learning rates,
-# and twice the policy's and temperature's for their half as many steps (on the CPU, CheetahRun with
-# playground-dmc fell behind without that and kept up with it: results/policy_delay_cheetahrun_cpu.json).
-DELAY_MEMBERS = '[{"policy_lr": 0.001, "q_lr": 0.001}, {"policy_lr": 0.002, "q_lr": 0.001, "alpha_lr": 0.0006}]'
-DELAY_SHAPES = {"d2": [*FAST_SHAPES["e1024_b2048_u16"], "policy_delay=2"],
-                "u32_d2": ["num_envs=1024", "batch_size=2048", "updates_per_iteration=32", "policy_delay=2"]}
+# The fast preset before its policy delay (every update steps the policy and the temperature, at
+# Playground's learning rates): what the tuning stages above ran, and pg_warp_single_d1's label fast-d1.
+FAST_D1 = ["policy_delay=1", "policy_lr=0.001", "alpha_lr=0.0003"]
 FAST_CHUNK = ["--chunk-steps", "65536"]
 
 
@@ -188,7 +182,7 @@ def ttr_stages() -> dict[str, list[Run]]:
     def tune(prefix: str, shapes: dict[str, list[str]], total_steps: int, members: str = FAST_MEMBERS) -> list[Run]:
         # 4 agents x 1,024 envs in one contact pool: twice CheetahRun's 100,000 (sized for 2,048 envs).
         return [Run(f"{prefix}_{name}", "bench_playground",
-                    ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *sets,
+                    ["--arm", "jaxsac", *warp, "--env", "CheetahRun", "--preset", "fast", "--set", *FAST_D1, *sets,
                      "--members", members, "--num-seeds", "2", "--total-steps", str(total_steps),
                      "--eval-every", "262144", "--eval-episodes", "64", "--naconmax", "200000", *FAST_CHUNK])
                 for name, sets in shapes.items()]
@@ -207,7 +201,6 @@ def ttr_stages() -> dict[str, list[Run]]:
                                              ("ttr_cheetahrun_brax0_h100", "rseeds_cheetahrun_2_h100",
                                               "ttr_cheetahrun_brax0_h100_dec25")]])]
     out["pg_warp_tune3"] = tune("pg_tune3", FAST_SHAPES_3, 2_097_152, FAST_MEMBERS_3)
-    out["pg_warp_delay"] = tune("pg_delay", DELAY_SHAPES, 2_097_152, DELAY_MEMBERS)
     # One env's row of the table: Brax's seeds 1 and 2 side by side (R only; they also compile
     # Warp's kernels for the env before anything is timed; more than three side by side starved
     # each other past 160 s on an H100), Brax's seed 0 timed, the fast preset's and playground-dmc's
@@ -263,12 +256,9 @@ def ttr_stages() -> dict[str, list[Run]]:
                          argv=[*run.argv, "--set-file", "benchmarks/results/pg_fast_choice2_{tag}.json",
                                "--label", "choice2"])
             for run in out[stage]]
-        # The same with the policy stepped once per 2 updates at twice its and the temperature's
-        # learning rates (label delay2).
-        out[stage.replace("pg_warp_single", "pg_warp_single_delay2")] = [
-            run._replace(name=run.name.replace("_fast_", "_delay2_"),
-                         argv=[*run.argv, "--set", "policy_delay=2", "policy_lr=0.002", "alpha_lr=0.0006",
-                               "--label", "delay2"])
+        # The same with the preset as it was before its policy delay (label fast-d1).
+        out[stage.replace("pg_warp_single", "pg_warp_single_d1")] = [
+            run._replace(name=run.name.replace("_fast_", "_fastd1_"), argv=[*run.argv, "--set", *FAST_D1, "--label", "fast-d1"])
             for run in out[stage]]
     # CheetahRun on MJX-JAX: Brax's seed 2 timed (its seeds 0 and 1 ran on 2026-12-22 for R), then
     # the fast preset's 3 seeds.

@@ -57,9 +57,12 @@ def _playground_dmc(env: str) -> dict:
 # The GPU-native recipe for the same envs: the GPU runs 8x the envs and 4x the batch of
 # `playground-dmc` in about the time of its 128 envs and batch 512 (both are latency-bound on one
 # H100/H200), so an iteration collects 1,024 transitions and updates on 2,048 per step.
-# benchmarks/README.md has the measurements behind each value (`benchmarks/suite.py pg_warp_tune`).
+# The policy and the temperature step once per 2 updates (the critics at every one), at twice
+# Playground's learning rates: an iteration's updates cost about a fifth less for the same env
+# steps to Brax's return. benchmarks/README.md has the measurements behind each value
+# (`benchmarks/suite.py pg_warp_tune`, `pg_warp_single_d1`).
 _FAST = dict(num_envs=1024, batch_size=2048, updates_per_iteration=16, log_every=65_536, learning_starts=16_384,
-             eval_every=262_144, checkpoint_every=1_048_576)
+             eval_every=262_144, checkpoint_every=1_048_576, policy_delay=2, policy_lr=2e-3, alpha_lr=6e-4)
 FAST_TOTAL_STEPS = 3_145_728  # 48 chunks of 64 iterations of 1,024 envs
 
 

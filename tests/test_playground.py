@@ -419,11 +419,15 @@ def test_the_fast_preset_is_playground_dmc_at_the_gpus_shape():
     for env in ("CheetahRun", "FingerSpin"):
         fast, dmc = presets.resolve("fast", env), presets.resolve("playground-dmc", env)
         changed = {k for k in fast if fast[k] != dmc.get(k)}
-        # Only the shape, the chunking and the budget differ: the update's hyperparameters are Playground's.
+        # The shape, the chunking, the budget and the policy's delay differ; the critics' and the
+        # temperature's settings are Playground's, the policy's and temperature's learning rates
+        # doubled for their half as many steps.
         assert changed == {"num_envs", "batch_size", "updates_per_iteration", "log_every", "learning_starts",
-                           "eval_every", "checkpoint_every", "total_steps"}
+                           "eval_every", "checkpoint_every", "total_steps", "policy_delay", "policy_lr", "alpha_lr"}
+        assert (fast["policy_lr"], fast["alpha_lr"]) == (2 * dmc["policy_lr"], 2 * dmc["alpha_lr"])
+        assert fast["q_lr"] == dmc["q_lr"]
         cfg = TrainConfig(**fast)
-        assert (cfg.num_envs, cfg.batch_size, cfg.updates_per_iteration) == (1024, 2048, 16)
+        assert (cfg.num_envs, cfg.batch_size, cfg.updates_per_iteration, cfg.policy_delay) == (1024, 2048, 16, 2)
         # Whole chunks of 64 iterations, evaluations on chunk ends, a warm-up of 16 iterations.
         assert cfg.log_every % cfg.num_envs == 0 and cfg.eval_every % cfg.log_every == 0
         assert cfg.total_steps % cfg.log_every == 0 and cfg.learning_starts == 16 * cfg.num_envs
