@@ -441,19 +441,29 @@ def brief(row: dict) -> dict:
 # --- headline numbers ----------------------------------------------------------------------------
 
 
-def load_results(paths: list[str]) -> tuple[list[tuple[str, dict]], str | None]:
-    """((path, payload) of each bench_playground result file, their one card)."""
+def load_results(paths: list[str], one_card=None) -> tuple[list[tuple[str, dict]], str | None]:
+    """((path, payload) of each bench_playground result file, their one card). `one_card(payload)`
+    picks the files that must share a card (default: all); the card returned is theirs."""
     payloads = []
     for path in paths:
-        with open(path) as f:
-            payload = json.load(f)
-        if payload.get("benchmark") != "playground":
+        try:
+            with open(path) as f:
+                payload = json.load(f)
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"{path}: {e}") from None
+        if not isinstance(payload, dict) or payload.get("benchmark") != "playground":
             raise ConfigError(f"{path} is not a bench_playground result")
         payloads.append((path, payload))
-    cards = {payload["environment"]["card"] for _, payload in payloads}
+    cards = {payload["environment"]["card"] for _, payload in payloads if one_card is None or one_card(payload)}
     if len(cards) > 1:
-        raise ConfigError(f"the files come from different cards: {', '.join(sorted(cards))}")
+        which = "the files" if one_card is None else "the files with timed runs"
+        raise ConfigError(f"{which} come from different cards: {', '.join(sorted(cards))}")
     return payloads, (cards.pop() if cards else None)
+
+
+def _timed(row: dict, concurrent: bool) -> bool:
+    """A run whose evaluations time it: alone on its card, evaluated along the way."""
+    return not concurrent and len(row.get("eval_curve") or []) > 2
 
 
 def summarize(paths: list[str]) -> dict:
@@ -499,21 +509,38 @@ def ttr_table(paths: list[str]) -> dict:
     time to R (over its timed seeds that reached R) over each jaxsac row's; where none reached R,
     `speedup_vs_brax_lower_bound` is their shortest whole run over the jaxsac row's time.
 
+    Times compare only on one card: the files with timed runs must share one (`card`). Files that
+    give R alone may come from any (`r_cards`), as R is a return. A timed Brax run stopped before
+    its end (a `partial` row, a time limit) gives no R; it gives its time to R where it got there,
+    else its last evaluation's time as a lower bound, as a whole run that never got there does.
+
     Per env, `labels` gives each jaxsac label's mean time to R over its timed rows (one process
-    each, as separate seeds run) and Brax's mean over that: None where one of them never reached R.
-    `median_speedup_vs_brax` is, per label, the median of those over the envs that have one."""
-    payloads, card = load_results(paths)
+    each, as separate seeds run) and Brax's mean over that: None where one of them never reached R
+    (with `speedup_vs_brax_lower_bound` where only Brax never did). `median_speedup_vs_brax` is,
+    per label, the median of those over the envs that have one; where some envs have a lower bound
+    alone, `median_speedup_vs_brax_lower_bound` takes it in their place: the median of lower
+    bounds bounds the median from below."""
+    def has_timed(payload):
+        concurrent = bool((payload.get("args") or {}).get("concurrent"))
+        return any(_timed(r, concurrent) for r in payload["rows"])
+
+    payloads, card = load_results(paths, one_card=has_timed)
     rows, dates = [], {str(payload["environment"].get("date", ""))[:10] for _, payload in payloads}
+    r_cards = set()
     for path, payload in payloads:
         args = payload.get("args") or {}
         concurrent = bool(args.get("concurrent"))
-        # A jaxsac row's first seed is its file's --seed.
+        if not has_timed(payload):
+            r_cards.add(payload["environment"]["card"])
+        # A jaxsac row's first seed is its file's --seed. Of the partial rows only Brax's timed ones
+        # count (for times, not R).
         rows += [dict(r, concurrent=concurrent, file=path, seed=r.get("seed", args.get("seed"))) for r in payload["rows"]
-                 if not r.get("partial") and r["arm"] in ("jaxsac", "brax") and len(r.get("members") or [{}]) == 1]
-    table = {"card": card, "dates": sorted(d for d in dates if d), "envs": {}}
+                 if r["arm"] in ("jaxsac", "brax") and len(r.get("members") or [{}]) == 1
+                 and (not r.get("partial") or (r["arm"] == "brax" and _timed(r, concurrent)))]
+    table = {"card": card, "r_cards": sorted(r_cards - {card}), "dates": sorted(d for d in dates if d), "envs": {}}
     for env, impl in sorted({(r["env"], r["impl"]) for r in rows}):
         mine = [r for r in rows if r["env"] == env and r["impl"] == impl]
-        brax = [r for r in mine if r["arm"] == "brax"]
+        brax = [r for r in mine if r["arm"] == "brax" and not r.get("partial")]
         entry = {"brax_final_returns": [r["eval_return_mean"] for r in brax], "rows": []}
         if not brax:
             table["envs"][f"{env}/{impl}"] = entry
@@ -521,18 +548,22 @@ def ttr_table(paths: list[str]) -> dict:
         target = float(np.mean(entry["brax_final_returns"]))
         entry["R"] = target
         for r in mine:
-            timed = not r["concurrent"] and len(r["eval_curve"]) > 2
+            timed = _timed(r, r["concurrent"])
             key = "eval_return" if r["arm"] == "brax" else "eval_return_mean"
             hit = first_crossing(r["eval_curve"], lambda point: point.get(key), target) if timed else None
             startup = r.get("startup_s") or 0.0
+            partial = bool(r.get("partial"))
+            # A partial row's run ends at its last evaluation.
+            last = r["eval_curve"][-1] if partial else r
             out = {"label": r.get("label", r["arm"]), "arm": r["arm"], "seeds": r.get("seeds", 1),
-                   "seed": r.get("seed"), "timed": timed, "final_return": r["eval_return_mean"],
-                   "env_steps": r["env_steps"], "startup_s": r.get("startup_s"), "setup_s": r.get("setup_s"),
-                   "compile_s": r.get("compile_s"), "train_wall_s": r["train_wall_s"],
+                   "seed": r.get("seed"), "timed": timed, "partial": partial,
+                   "final_return": None if partial else r["eval_return_mean"],
+                   "env_steps": last["env_steps"], "startup_s": r.get("startup_s"), "setup_s": r.get("setup_s"),
+                   "compile_s": r.get("compile_s"), "train_wall_s": last["train_wall_s"],
                    "ttr_s": None if hit is None else startup + hit["train_wall_s"],
                    "ttr_env_steps": None if hit is None else hit["env_steps"],
                    # Never reaching R in a timed run: its whole run (from the process start) is a lower bound.
-                   "ttr_lower_bound_s": startup + r["train_wall_s"] if timed and hit is None else None}
+                   "ttr_lower_bound_s": startup + last["train_wall_s"] if timed and hit is None else None}
             if r["arm"] == "jaxsac" and timed:
                 out["seed_ttr_s"] = []
                 for k in range(len(r["eval_curve"][0]["eval_returns"])):
@@ -554,23 +585,34 @@ def ttr_table(paths: list[str]) -> dict:
         for label in sorted({o["label"] for o in entry["rows"] if o["arm"] == "jaxsac" and o["timed"]}):
             times = [o["ttr_s"] for o in entry["rows"] if o["arm"] == "jaxsac" and o["timed"] and o["label"] == label]
             mean = float(np.mean(times)) if None not in times else None
-            entry["labels"][label] = {
+            summary = entry["labels"][label] = {
                 "rows": len(times), "mean_ttr_s": mean,
                 "speedup_vs_brax": entry["brax_ttr_s"] / mean if mean and entry["brax_ttr_s"] else None}
+            if mean and timed_brax and not reached:
+                summary["speedup_vs_brax_lower_bound"] = min(bounds) / mean
         table["envs"][f"{env}/{impl}"] = entry
     per_label: dict[str, list] = {}
+    bounded: dict[str, list] = {}
     for name, entry in table["envs"].items():
         for label, summary in entry.get("labels", {}).items():
             if summary["speedup_vs_brax"] is not None:
                 per_label.setdefault(label, []).append((name, summary["speedup_vs_brax"]))
+                bounded.setdefault(label, []).append((name, summary["speedup_vs_brax"], False))
+            elif "speedup_vs_brax_lower_bound" in summary:
+                bounded.setdefault(label, []).append((name, summary["speedup_vs_brax_lower_bound"], True))
     table["median_speedup_vs_brax"] = {
         label: {"median": float(np.median([x for _, x in pairs])), "envs": [n for n, _ in pairs]}
         for label, pairs in sorted(per_label.items())}
+    table["median_speedup_vs_brax_lower_bound"] = {
+        label: {"lower_bound": float(np.median([x for _, x, _ in items])), "envs": [n for n, _, _ in items],
+                "bounded_envs": [n for n, _, b in items if b]}
+        for label, items in sorted(bounded.items()) if any(b for _, _, b in items)}
     return table
 
 
 def ttr_markdown(table: dict) -> str:
-    lines = [f"Card: {table['card']}; {', '.join(table['dates'])}", "",
+    r_cards = f" (R also from: {', '.join(table['r_cards'])})" if table.get("r_cards") else ""
+    lines = [f"Card: {table['card']}{r_cards}; {', '.join(table['dates'])}", "",
              "| env, physics | R (Brax, seeds) | side | seeds | time to R (s) | env steps to R | speed-up | "
              "final return | env steps | setup s | compile s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
 
@@ -589,6 +631,7 @@ def ttr_markdown(table: dict) -> str:
                        else f(o.get("speedup_vs_brax"), 2))
             seed, n = o.get("seed"), o["seeds"]
             seeds = str(n) if seed is None else str(seed) if n == 1 else f"{seed}-{seed + n - 1}"
+            seeds += " (stopped)" if o.get("partial") else ""
             lines.append(f"| {name} | {r} | {o['label']} | {seeds} | {ttr} | {f(o['ttr_env_steps'], 0)} | "
                          f"{speedup} | {f(o['final_return'])} | {f(o['env_steps'], 0)} | "
                          f"{f(o['setup_s'])} | {f(o['compile_s'])} |")
@@ -596,10 +639,16 @@ def ttr_markdown(table: dict) -> str:
               "|---|---|---|---|---|---|"]
     for name, entry in table["envs"].items():
         for label, summary in entry.get("labels", {}).items():
-            lines.append(f"| {name} | {label} | {summary['rows']} | {f(summary['mean_ttr_s'])} | "
-                         f"{f(entry.get('brax_ttr_s'))} | {f(summary['speedup_vs_brax'], 2)} |")
+            speedup = (f"> {f(summary['speedup_vs_brax_lower_bound'], 2)}" if "speedup_vs_brax_lower_bound" in summary
+                       else f(summary["speedup_vs_brax"], 2))
+            brax = (f(entry.get("brax_ttr_s")) if entry.get("brax_ttr_s") or not entry.get("brax_timed_seeds")
+                    else f"> {f(min(o['ttr_lower_bound_s'] for o in entry['rows'] if o['arm'] == 'brax' and o['timed']))}")
+            lines.append(f"| {name} | {label} | {summary['rows']} | {f(summary['mean_ttr_s'])} | {brax} | {speedup} |")
     for label, median in table.get("median_speedup_vs_brax", {}).items():
         lines.append(f"\nMedian speed-up of {label} over {len(median['envs'])} envs: {median['median']:.2f}")
+    for label, median in table.get("median_speedup_vs_brax_lower_bound", {}).items():
+        lines.append(f"\nMedian speed-up of {label} over {len(median['envs'])} envs, with lower bounds for "
+                     f"{', '.join(median['bounded_envs'])}: > {median['lower_bound']:.2f}")
     return "\n".join(lines)
 
 

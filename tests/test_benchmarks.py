@@ -671,9 +671,14 @@ def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_star
     assert [o["timed"] for o in entry["rows"] if o["arm"] == "brax"].count(False) == 2  # side by side: R only
     markdown = bench_playground.ttr_markdown(table)
     assert "CheetahRun/warp" in markdown and "> 49.0" in markdown and "> 2.39" in markdown
-    # No Brax seed reached R: no mean speed-up, and no median.
-    assert entry["labels"]["fast"] == {"rows": 1, "mean_ttr_s": pytest.approx(20.5), "speedup_vs_brax": None}
+    # No Brax seed reached R: no mean speed-up and no median, only their lower bounds.
+    assert entry["labels"]["fast"] == {"rows": 1, "mean_ttr_s": pytest.approx(20.5), "speedup_vs_brax": None,
+                                       "speedup_vs_brax_lower_bound": pytest.approx(49.0 / 20.5)}
     assert table["median_speedup_vs_brax"] == {}
+    assert table["median_speedup_vs_brax_lower_bound"] == {
+        "fast": {"lower_bound": pytest.approx(49.0 / 20.5), "envs": ["CheetahRun/warp"],
+                 "bounded_envs": ["CheetahRun/warp"]}}
+    assert "with lower bounds for CheetahRun/warp: > 2.39" in markdown
     timed["eval_curve"][-1]["eval_return"] = 700.0
     table = bench_playground.ttr_table([_pg_file(tmp_path / "c.json", [timed, fast]), files[1]])
     entry = table["envs"]["CheetahRun/warp"]
@@ -706,8 +711,56 @@ def test_time_to_return_table_takes_r_from_brax_and_counts_from_the_process_star
                                         _pg_file(tmp_path / "n.json", [never])])
     assert table["envs"]["CheetahRun/warp"]["labels"]["fast"]["mean_ttr_s"] is None
     assert table["median_speedup_vs_brax"] == {}
-    with pytest.raises(ConfigError, match="different cards"):
-        bench_playground.ttr_table([files[0], _pg_file(tmp_path / "d.json", r_only, card="other")])
+    # Times compare on one card; R, a return, may come from another card's runs.
+    with pytest.raises(ConfigError, match="files with timed runs come from different cards"):
+        bench_playground.ttr_table([files[0], _pg_file(tmp_path / "d.json", [fast], card="other")])
+    table = bench_playground.ttr_table([files[0], _pg_file(tmp_path / "d.json", r_only, concurrent=True, card="other")])
+    assert table["card"] == "GPU" and table["r_cards"] == ["other"]
+    assert table["envs"]["CheetahRun/warp"]["R"] == pytest.approx(650.0)
+    assert bench_playground.ttr_markdown(table).startswith("Card: GPU (R also from: other)")
+    for bad, why in (("x.json", "No such file"), ("y.json", "is not a bench_playground result")):
+        if bad == "y.json":
+            (tmp_path / bad).write_text("[1, 2]")
+        with pytest.raises(ConfigError, match=why):
+            bench_playground.ttr_table([str(tmp_path / bad)])
+
+
+def test_time_to_return_table_times_a_stopped_brax_run_but_takes_no_r_from_it(tmp_path):
+    r_only = [_pg_brax_row("WalkerRun", f, seed=s) for s, f in ((1, 570.0), (2, 550.0))]  # R = 560
+    # Brax's timed seed 0 stopped (a time limit) at 600k steps, below R: a lower bound of 4 + 80 s.
+    stopped = _pg_brax_row("WalkerRun", 0.0, [(0, 27.0, 19.0), (300_000, 60.0, 62.0), (600_000, 428.0, 80.0)])
+    stopped.update(partial=True, eval_return_mean=None, env_steps=None, train_wall_s=None)
+    fast = _pg_jaxsac_row("WalkerRun", "fast", [(262_144, [100.0], 15.0), (524_288, [600.0], 36.0),
+                                                (786_432, [620.0], 40.0)], seeds=1)
+    other = _pg_brax_row("CheetahRun", 600.0, [(0, 1.0, 9.0), (500_000, 650.0, 30.0), (1_000_000, 600.0, 45.0)])
+    other_fast = _pg_jaxsac_row("CheetahRun", "fast", [(262_144, [100.0], 10.0), (524_288, [700.0], 12.0),
+                                                       (786_432, [720.0], 14.0)], seeds=1)
+    files = [_pg_file(tmp_path / "r.json", r_only, concurrent=True), _pg_file(tmp_path / "t.json", [stopped, fast]),
+             _pg_file(tmp_path / "c.json", [other, other_fast])]
+    table = bench_playground.ttr_table(files)
+    entry = table["envs"]["WalkerRun/warp"]
+    assert entry["R"] == pytest.approx(560.0) and entry["brax_final_returns"] == [570.0, 550.0]
+    brax = next(o for o in entry["rows"] if o["arm"] == "brax" and o["timed"])
+    assert brax["partial"] and brax["final_return"] is None and brax["env_steps"] == 600_000
+    assert brax["ttr_s"] is None and brax["ttr_lower_bound_s"] == pytest.approx(84.0)
+    assert entry["labels"]["fast"]["speedup_vs_brax_lower_bound"] == pytest.approx(84.0 / 39.0)
+    # CheetahRun: R = 600 (its one Brax row), Brax there at 4 + 30 s, jaxsac at 3 + 12 s.
+    cheetah = table["envs"]["CheetahRun/warp"]["labels"]["fast"]["speedup_vs_brax"]
+    assert cheetah == pytest.approx(34.0 / 15.0)
+    # The exact median leaves WalkerRun out; the lower bound takes its bound in its place.
+    assert table["median_speedup_vs_brax"]["fast"] == {"median": pytest.approx(cheetah), "envs": ["CheetahRun/warp"]}
+    bound = table["median_speedup_vs_brax_lower_bound"]["fast"]
+    assert bound["lower_bound"] == pytest.approx(np.median([cheetah, 84.0 / 39.0]))
+    assert bound["bounded_envs"] == ["WalkerRun/warp"]
+    markdown = bench_playground.ttr_markdown(table)
+    assert "| WalkerRun/warp | 560.0 (2) | brax | 0 (stopped) | > 84.0 |" in markdown
+    assert "| WalkerRun/warp | fast | 1 | 39.0 | > 84.0 | > 2.15 |" in markdown
+    # Where the stopped run got to R, its time counts as a whole run's.
+    stopped["eval_curve"][-1]["eval_return"] = 565.0
+    table = bench_playground.ttr_table([files[0], _pg_file(tmp_path / "t.json", [stopped, fast])])
+    assert table["envs"]["WalkerRun/warp"]["brax_ttr_s"] == pytest.approx(84.0)
+    assert table["median_speedup_vs_brax"]["fast"]["median"] == pytest.approx(84.0 / 39.0)
+    assert table["median_speedup_vs_brax_lower_bound"] == {}
 
 
 def test_pick_fast_takes_the_member_first_at_r_and_fourth_env_passes_over_a_random_level(tmp_path):
