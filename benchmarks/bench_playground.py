@@ -166,6 +166,19 @@ def brax_call(args, seed: int) -> tuple[dict, dict, dict]:
     return values, network, dropped
 
 
+def brax_env(args, impl: str):
+    """(Brax's env, its `warp_messages`): Playground's env as `load_env` gives it. On Warp, with
+    `--brax-warp-messages quiet`, MuJoCo Warp's overflow messages are stopped as jaxsac's env
+    stops them: printed from inside its kernels, a line per env and step, they cost a run's
+    wall-clock (millions of lines on WalkerRun) and are no part of Brax's SAC."""
+    env = load_env(args.env, impl)
+    if impl != "warp":
+        return env, None
+    if args.brax_warp_messages == "quiet" and not playground.quiet_warp_messages(env):
+        raise ConfigError(f"{args.env}'s model on Warp has no overflow messages to stop (MuJoCo Warp changed?)")
+    return env, args.brax_warp_messages
+
+
 def run_brax(args, impl: str, seed: int, on_eval=None) -> dict:
     """One Brax SAC run; `on_eval(row)` gets the row so far after each evaluation (`partial`)."""
     install_brax_shim()
@@ -184,7 +197,7 @@ def run_brax(args, impl: str, seed: int, on_eval=None) -> dict:
             "deterministic_eval": bool(kwargs.get("deterministic_eval", False))}
     with CompileClock() as clock:
         t0 = time.perf_counter()
-        env = load_env(args.env, impl)
+        env, head["warp_messages"] = brax_env(args, impl)
         setup_s = time.perf_counter() - t0
 
         def progress(step, metrics):
@@ -513,6 +526,8 @@ def ttr_table(paths: list[str]) -> dict:
     give R alone may come from any (`r_cards`), as R is a return. A timed Brax run stopped before
     its end (a `partial` row, a time limit) gives no R; it gives its time to R where it got there,
     else its last evaluation's time as a lower bound, as a whole run that never got there does.
+    Brax's timed runs of one env must agree on `warp_messages` (rows before that field printed
+    Warp's messages): printing costs a run its wall-clock, so the two kinds do not mix.
 
     Per env, `labels` gives each jaxsac label's mean time to R over its timed rows (one process
     each, as separate seeds run) and Brax's mean over that: None where one of them never reached R
@@ -555,7 +570,10 @@ def ttr_table(paths: list[str]) -> dict:
             partial = bool(r.get("partial"))
             # A partial row's run ends at its last evaluation.
             last = r["eval_curve"][-1] if partial else r
+            # Brax's Warp rows from before `--brax-warp-messages` printed them.
+            messages = r.get("warp_messages", "printed") if r["arm"] == "brax" and impl == "warp" else None
             out = {"label": r.get("label", r["arm"]), "arm": r["arm"], "seeds": r.get("seeds", 1),
+                   "warp_messages": messages,
                    "seed": r.get("seed"), "timed": timed, "partial": partial,
                    "final_return": None if partial else r["eval_return_mean"],
                    "env_steps": last["env_steps"], "startup_s": r.get("startup_s"), "setup_s": r.get("setup_s"),
@@ -572,6 +590,11 @@ def ttr_table(paths: list[str]) -> dict:
             entry["rows"].append(out)
         reached = [o["ttr_s"] for o in entry["rows"] if o["arm"] == "brax" and o["ttr_s"] is not None]
         timed_brax = [o for o in entry["rows"] if o["arm"] == "brax" and o["timed"]]
+        kinds = sorted({o["warp_messages"] for o in timed_brax if o["warp_messages"]})
+        if len(kinds) > 1:
+            raise ConfigError(f"{env}/{impl}: Brax's timed runs differ in Warp's messages ({', '.join(kinds)}); "
+                              "give the files of one kind")
+        entry["brax_warp_messages"] = kinds[0] if kinds else None
         entry["brax_ttr_s"] = float(np.mean(reached)) if reached else None
         entry["brax_timed_seeds"], entry["brax_timed_reached"] = len(timed_brax), len(reached)
         # Where no timed Brax seed reached R, their shortest whole run bounds the speed-up from below.
@@ -626,13 +649,14 @@ def ttr_markdown(table: dict) -> str:
         for o in sorted(entry["rows"], key=lambda o: (o["arm"] != "brax", o["label"])):
             if not o["timed"]:
                 continue
+            side = o["label"] + (", Warp printing" if o.get("warp_messages") == "printed" else "")
             ttr = f(o["ttr_s"]) if o["ttr_s"] is not None else f"> {f(o['ttr_lower_bound_s'])}"
             speedup = (f"> {f(o['speedup_vs_brax_lower_bound'], 2)}" if "speedup_vs_brax_lower_bound" in o
                        else f(o.get("speedup_vs_brax"), 2))
             seed, n = o.get("seed"), o["seeds"]
             seeds = str(n) if seed is None else str(seed) if n == 1 else f"{seed}-{seed + n - 1}"
             seeds += " (stopped)" if o.get("partial") else ""
-            lines.append(f"| {name} | {r} | {o['label']} | {seeds} | {ttr} | {f(o['ttr_env_steps'], 0)} | "
+            lines.append(f"| {name} | {r} | {side} | {seeds} | {ttr} | {f(o['ttr_env_steps'], 0)} | "
                          f"{speedup} | {f(o['final_return'])} | {f(o['env_steps'], 0)} | "
                          f"{f(o['setup_s'])} | {f(o['compile_s'])} |")
     lines += ["", "| env, physics | side | runs | mean time to R (s) | Brax's mean (s) | speed-up |",
@@ -671,6 +695,9 @@ def parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--chunk-steps", type=int, default=20_480,
                    help="jaxsac: env steps per compiled chunk (160 iterations of 128 envs; evaluations fall on "
                    "chunk ends, 102,400 steps apart at the default --eval-every)")
+    p.add_argument("--brax-warp-messages", default="quiet", choices=["quiet", "printed"],
+                   help="Brax on Warp: MuJoCo Warp's overflow messages stopped, as jaxsac's env stops them (quiet), "
+                   "or printed from its kernels as Playground leaves them (printed; rows before this option)")
     p.add_argument("--brax-stochastic-eval", action="store_true",
                    help="Brax: evaluate the stochastic policy, as Playground's own runs do (default: the mean action, "
                    "as jaxsac)")

@@ -77,7 +77,8 @@ cut part-way, as a row marked `partial`). The stages:
   decision against one per agent (bench_reset.py), MJX-JAX then Warp (~4 compiles, ~6 min).
 - pg_warp_prep, pg_warp_tune, pg_warp_pick, pg_warp_tune2, pg_warp_pick2, pg_warp_tune3,
   pg_warp_env_<env>, pg_warp_pop, pg_warp_single[_<env>], pg_warp_single_choice2[_<env>],
-  pg_warp_single_d1[_<env>], pg_warp_cached, pg_jax_fast, pg_setup_<physics>:
+  pg_warp_single_d1[_<env>], pg_warp_same_<env>, pg_warp_brax_printed_<env>, pg_warp_cached,
+  pg_jax_fast, pg_setup_<physics>:
   the time-to-return table of the fast preset on MuJoCo Warp (`ttr_stages` says what each runs;
   `bench_playground.py --table` reads their files). On an H100: pg_warp_env_cheetahrun about
   5.5 min, WalkerRun's about 7 (its physics is 3x slower); the first Warp run of an env compiles
@@ -171,8 +172,10 @@ def ttr_stages() -> dict[str, list[Run]]:
     """pg_warp_prep (floors and random-policy returns; Warp's kernels compiled for every env),
     pg_warp_tune (the fast recipe's shapes on CheetahRun), pg_warp_pick (their ranking against
     CheetahRun's R), pg_warp_tune2 and pg_warp_pick2 (larger batches and networks per update),
-    pg_warp_env_<env> (one env's row of the table), pg_warp_pop (16 and 64 agents of
-    playground-dmc, and one agent), pg_setup_<physics> (setup's phases)."""
+    pg_warp_env_<env> (one env's row of the table), pg_warp_same_<env> (the fast preset's seeds
+    one per process, then Brax's timed seed 0: both sides' times from one session),
+    pg_warp_brax_printed_<env> (Brax's timed seed 0 printing Warp's messages), pg_warp_pop
+    (16 and 64 agents of playground-dmc, and one agent), pg_setup_<physics> (setup's phases)."""
     warp = ["--physics", "warp"]
     floor = ["--arm", "floor", *warp, "--floor-steps", "200", "--floor-variants", "raw", "jaxsac_env", "--random-return"]
     out = {"pg_warp_prep": [Run(f"pg_prep_{env.lower()}", "bench_playground",
@@ -242,6 +245,7 @@ def ttr_stages() -> dict[str, list[Run]]:
     # the cache empty, seeds 1 and 2 find its programs (a seed is a traced value, not a shape).
     # pg_warp_single_<env>: the same on another env of the table.
     single = os.path.join(tempfile.gettempdir(), f"jaxsac-suite-jax-cache-single-{os.getpid()}")
+    same = os.path.join(tempfile.gettempdir(), f"jaxsac-suite-jax-cache-same-{os.getpid()}")
     for env in TTR_ENVS:
         stage = "pg_warp_single" + ("" if env == "CheetahRun" else f"_{env.lower()}")
         out[stage] = [fast._replace(name=f"pg_single_{env.lower()}_fast_{seed}",
@@ -256,6 +260,18 @@ def ttr_stages() -> dict[str, list[Run]]:
                          argv=[*run.argv, "--set-file", "benchmarks/results/pg_fast_choice2_{tag}.json",
                                "--label", "choice2"])
             for run in out[stage]]
+        # The same-session row of the table: these three seeds (a cache of their own, so that seed
+        # 0 is a first run), then Brax's seed 0 timed (the env's Warp kernels built by then): one
+        # card and one session for both sides' times.
+        brax0 = next(r for r in out[f"pg_warp_env_{env.lower()}"] if r.name == f"pg_ttr_{env.lower()}_brax0")
+        out[f"pg_warp_same_{env.lower()}"] = [
+            *[run._replace(name=run.name.replace("pg_single_", "pg_same_"), env=(("JAX_COMPILATION_CACHE_DIR", same),))
+              for run in out[stage]],
+            brax0._replace(name=f"pg_same_{env.lower()}_brax0")]
+        # Brax's timed seed 0 printing MuJoCo Warp's overflow messages, as Playground leaves them
+        # and as Brax's rows before --brax-warp-messages ran: what the prints cost Brax's run.
+        out[f"pg_warp_brax_printed_{env.lower()}"] = [
+            brax0._replace(name=f"pg_printed_{env.lower()}_brax0", argv=[*brax0.argv, "--brax-warp-messages", "printed"])]
         # The same with the preset as it was before its policy delay (label fast-d1).
         out[stage.replace("pg_warp_single", "pg_warp_single_d1")] = [
             run._replace(name=run.name.replace("_fast_", "_fastd1_"), argv=[*run.argv, "--set", *FAST_D1, "--label", "fast-d1"])

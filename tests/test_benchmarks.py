@@ -14,6 +14,7 @@ import pytest
 
 from benchmarks import bench_playground, bench_train, bench_update, plot_results, profile_summary, ttr
 from jaxsac.config import ConfigError
+from jaxsac.envs import playground
 
 
 def test_union_of_intervals_counts_overlaps_once():
@@ -258,6 +259,13 @@ def test_suite_stages_are_valid_benchmark_commands(capsys):
     assert suite.main(["fast_a:2", "--dry-run", "--tag", "h100"]) == 0  # a stage's second run alone
     printed = capsys.readouterr().out
     assert printed.count("== ") == 1 and suite.describe(suite.stages()["fast_a"][1], "h100") in printed
+    # A same-session row: the fast preset's seeds 0-2 one per process with one cache, then Brax's seed 0 timed.
+    same = suite.stages()["pg_warp_same_walkerrun"]
+    parsed = [parsers["bench_playground"].parse_args(suite.command(run, "h100")[2:]) for run in same]
+    assert [(a.arm, a.env, a.seed if a.arm == ["jaxsac"] else a.brax_seeds) for a in parsed] == [
+        (["jaxsac"], "WalkerRun", 0), (["jaxsac"], "WalkerRun", 1), (["jaxsac"], "WalkerRun", 2),
+        (["brax"], "WalkerRun", [0])]
+    assert len({run.env for run in same[:3]}) == 1 and parsed[3].eval_every == 100_000 and not parsed[3].concurrent
 
 
 @pytest.mark.parametrize("argv", [["nope"], [], ["ab", "--timeout", "0"], ["ab", "--tag", "a/b"], ["fast_a:0"],
@@ -729,7 +737,7 @@ def test_time_to_return_table_times_a_stopped_brax_run_but_takes_no_r_from_it(tm
     r_only = [_pg_brax_row("WalkerRun", f, seed=s) for s, f in ((1, 570.0), (2, 550.0))]  # R = 560
     # Brax's timed seed 0 stopped (a time limit) at 600k steps, below R: a lower bound of 4 + 80 s.
     stopped = _pg_brax_row("WalkerRun", 0.0, [(0, 27.0, 19.0), (300_000, 60.0, 62.0), (600_000, 428.0, 80.0)])
-    stopped.update(partial=True, eval_return_mean=None, env_steps=None, train_wall_s=None)
+    stopped.update(partial=True, eval_return_mean=None, env_steps=None, train_wall_s=None, warp_messages="quiet")
     fast = _pg_jaxsac_row("WalkerRun", "fast", [(262_144, [100.0], 15.0), (524_288, [600.0], 36.0),
                                                 (786_432, [620.0], 40.0)], seeds=1)
     other = _pg_brax_row("CheetahRun", 600.0, [(0, 1.0, 9.0), (500_000, 650.0, 30.0), (1_000_000, 600.0, 45.0)])
@@ -754,13 +762,36 @@ def test_time_to_return_table_times_a_stopped_brax_run_but_takes_no_r_from_it(tm
     assert bound["bounded_envs"] == ["WalkerRun/warp"]
     markdown = bench_playground.ttr_markdown(table)
     assert "| WalkerRun/warp | 560.0 (2) | brax | 0 (stopped) | > 84.0 |" in markdown
+    # A Brax row from before --brax-warp-messages printed Warp's messages, and says so.
+    assert "| CheetahRun/warp | 600.0 (1) | brax, Warp printing | 0 |" in markdown
+    assert table["envs"]["WalkerRun/warp"]["brax_warp_messages"] == "quiet"
+    assert table["envs"]["CheetahRun/warp"]["brax_warp_messages"] == "printed"
     assert "| WalkerRun/warp | fast | 1 | 39.0 | > 84.0 | > 2.15 |" in markdown
+    # Timed Brax runs that printed Warp's messages do not mix with runs that did not.
+    printed = _pg_brax_row("WalkerRun", 560.0, [(0, 27.0, 19.0), (500_000, 565.0, 95.0), (1_000_000, 560.0, 150.0)])
+    with pytest.raises(ConfigError, match="WalkerRun/warp: Brax's timed runs differ in Warp's messages"):
+        bench_playground.ttr_table([*files, _pg_file(tmp_path / "p.json", [printed])])
     # Where the stopped run got to R, its time counts as a whole run's.
     stopped["eval_curve"][-1]["eval_return"] = 565.0
     table = bench_playground.ttr_table([files[0], _pg_file(tmp_path / "t.json", [stopped, fast])])
     assert table["envs"]["WalkerRun/warp"]["brax_ttr_s"] == pytest.approx(84.0)
     assert table["median_speedup_vs_brax"]["fast"]["median"] == pytest.approx(84.0 / 39.0)
     assert table["median_speedup_vs_brax_lower_bound"] == {}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not playground.warp_installed(), reason="warp-lang is not installed")
+def test_brax_env_on_warp_stops_warps_messages_as_jaxsacs_env_does_unless_asked_to_print():
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+    args = bench_playground.parser().parse_args(["--env", "ReacherHard", "--physics", "warp", "--allow-warp-on-cpu"])
+    env, messages = bench_playground.brax_env(args, "warp")
+    assert messages == "quiet" and env.unwrapped._mjx_model.opt._impl.warn_overflow == 0
+    args.brax_warp_messages = "printed"
+    env, messages = bench_playground.brax_env(args, "warp")
+    warn = env.unwrapped._mjx_model.opt._impl.warn_overflow
+    assert messages == "printed" and warn & OverflowType.NEFC and warn & OverflowType.ITERATIONS  # Playground's own
+    assert bench_playground.brax_env(args, "jax")[1] is None  # MJX-JAX prints nothing
 
 
 def test_pick_fast_takes_the_member_first_at_r_and_fourth_env_passes_over_a_random_level(tmp_path):

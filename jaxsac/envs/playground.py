@@ -244,13 +244,23 @@ def _overflow_bits(env) -> dict[str, int]:
     from mujoco.mjx.third_party.mujoco_warp import OverflowType
     solver = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
     pool = int(OverflowType.ALL) & ~solver
+    if os.environ.get(WARP_MESSAGES, "0") == "0":
+        quiet_warp_messages(env)
+    return {"solver_limit": solver, "pool_overflow": pool}
+
+
+def quiet_warp_messages(env) -> bool:
+    """Stop MuJoCo Warp's overflow messages (solver limits, pool overflows) printing from inside
+    the kernels of a Playground env `env` on Warp; the physics is unchanged. True where its model
+    had them to stop (an env on Warp), False otherwise. Before any trace: kernels print or not as
+    they are traced."""
     env = getattr(env, "unwrapped", env)
     model = getattr(env, "_mjx_model", None)
     opt = getattr(getattr(model, "opt", None), "_impl", None)
-    if os.environ.get(WARP_MESSAGES, "0") == "0" and hasattr(opt, "warn_overflow"):
-        quiet = opt.replace(warn_overflow=opt.warn_overflow & ~(solver | pool))
-        env._mjx_model = model.replace(opt=model.opt.replace(_impl=quiet))
-    return {"solver_limit": solver, "pool_overflow": pool}
+    if not hasattr(opt, "warn_overflow"):
+        return False
+    env._mjx_model = model.replace(opt=model.opt.replace(_impl=opt.replace(warn_overflow=opt.warn_overflow & 0)))
+    return True
 
 
 class PlaygroundEnv(RawEnv):
