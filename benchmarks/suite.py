@@ -268,10 +268,13 @@ def ttr_stages() -> dict[str, list[Run]]:
             *[run._replace(name=run.name.replace("pg_single_", "pg_same_"), env=(("JAX_COMPILATION_CACHE_DIR", same),))
               for run in out[stage]],
             brax0._replace(name=f"pg_same_{env.lower()}_brax0")]
-        # Brax's timed seed 0 printing MuJoCo Warp's overflow messages, as Playground leaves them
-        # and as Brax's rows before --brax-warp-messages ran: what the prints cost Brax's run.
+        # Brax's seed 0 printing MuJoCo Warp's overflow messages, as Playground leaves them and as
+        # Brax's rows before --brax-warp-messages ran, for 400k steps: its epochs against the
+        # quiet run's (pg_warp_same_<env>) say what the prints cost Brax.
         out[f"pg_warp_brax_printed_{env.lower()}"] = [
-            brax0._replace(name=f"pg_printed_{env.lower()}_brax0", argv=[*brax0.argv, "--brax-warp-messages", "printed"])]
+            Run(f"pg_printed_{env.lower()}_brax0", "bench_playground",
+                ["--arm", "brax", "--physics", "warp", "--env", env, "--eval-episodes", "128", "--brax-seeds", "0",
+                 "--total-steps", "400000", "--eval-every", "100000", "--brax-warp-messages", "printed"])]
         # The same with the preset as it was before its policy delay (label fast-d1).
         out[stage.replace("pg_warp_single", "pg_warp_single_d1")] = [
             run._replace(name=run.name.replace("_fast_", "_fastd1_"), argv=[*run.argv, "--set", *FAST_D1, "--label", "fast-d1"])
