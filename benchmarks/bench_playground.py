@@ -541,18 +541,17 @@ def ttr_table(paths: list[str]) -> dict:
 
     payloads, card = load_results(paths, one_card=has_timed)
     rows, dates = [], {str(payload["environment"].get("date", ""))[:10] for _, payload in payloads}
-    r_cards = set()
+    # The timed files share `card`: any other card is an R-only file's.
+    r_cards = {payload["environment"]["card"] for _, payload in payloads} - {card}
     for path, payload in payloads:
         args = payload.get("args") or {}
         concurrent = bool(args.get("concurrent"))
-        if not has_timed(payload):
-            r_cards.add(payload["environment"]["card"])
         # A jaxsac row's first seed is its file's --seed. Of the partial rows only Brax's timed ones
         # count (for times, not R).
         rows += [dict(r, concurrent=concurrent, file=path, seed=r.get("seed", args.get("seed"))) for r in payload["rows"]
                  if r["arm"] in ("jaxsac", "brax") and len(r.get("members") or [{}]) == 1
                  and (not r.get("partial") or (r["arm"] == "brax" and _timed(r, concurrent)))]
-    table = {"card": card, "r_cards": sorted(r_cards - {card}), "dates": sorted(d for d in dates if d), "envs": {}}
+    table = {"card": card, "r_cards": sorted(r_cards), "dates": sorted(d for d in dates if d), "envs": {}}
     for env, impl in sorted({(r["env"], r["impl"]) for r in rows}):
         mine = [r for r in rows if r["env"] == env and r["impl"] == impl]
         brax = [r for r in mine if r["arm"] == "brax" and not r.get("partial")]
@@ -598,12 +597,13 @@ def ttr_table(paths: list[str]) -> dict:
         entry["brax_ttr_s"] = float(np.mean(reached)) if reached else None
         entry["brax_timed_seeds"], entry["brax_timed_reached"] = len(timed_brax), len(reached)
         # Where no timed Brax seed reached R, their shortest whole run bounds the speed-up from below.
-        bounds = [o["ttr_lower_bound_s"] for o in timed_brax]
+        bound = min(o["ttr_lower_bound_s"] for o in timed_brax) if timed_brax and not reached else None
+        entry["brax_ttr_lower_bound_s"] = bound
         for o in entry["rows"]:
             if o["arm"] == "jaxsac" and entry["brax_ttr_s"] and o["ttr_s"]:
                 o["speedup_vs_brax"] = entry["brax_ttr_s"] / o["ttr_s"]
-            elif o["arm"] == "jaxsac" and o["ttr_s"] and timed_brax and not reached:
-                o["speedup_vs_brax_lower_bound"] = min(bounds) / o["ttr_s"]
+            elif o["arm"] == "jaxsac" and o["ttr_s"] and bound:
+                o["speedup_vs_brax_lower_bound"] = bound / o["ttr_s"]
         entry["labels"] = {}
         for label in sorted({o["label"] for o in entry["rows"] if o["arm"] == "jaxsac" and o["timed"]}):
             times = [o["ttr_s"] for o in entry["rows"] if o["arm"] == "jaxsac" and o["timed"] and o["label"] == label]
@@ -611,25 +611,26 @@ def ttr_table(paths: list[str]) -> dict:
             summary = entry["labels"][label] = {
                 "rows": len(times), "mean_ttr_s": mean,
                 "speedup_vs_brax": entry["brax_ttr_s"] / mean if mean and entry["brax_ttr_s"] else None}
-            if mean and timed_brax and not reached:
-                summary["speedup_vs_brax_lower_bound"] = min(bounds) / mean
+            if mean and bound:
+                summary["speedup_vs_brax_lower_bound"] = bound / mean
         table["envs"][f"{env}/{impl}"] = entry
+    # Per label: (env, speed-up or its lower bound, whether a bound), over the envs that have either.
     per_label: dict[str, list] = {}
-    bounded: dict[str, list] = {}
     for name, entry in table["envs"].items():
         for label, summary in entry.get("labels", {}).items():
-            if summary["speedup_vs_brax"] is not None:
-                per_label.setdefault(label, []).append((name, summary["speedup_vs_brax"]))
-                bounded.setdefault(label, []).append((name, summary["speedup_vs_brax"], False))
-            elif "speedup_vs_brax_lower_bound" in summary:
-                bounded.setdefault(label, []).append((name, summary["speedup_vs_brax_lower_bound"], True))
-    table["median_speedup_vs_brax"] = {
-        label: {"median": float(np.median([x for _, x in pairs])), "envs": [n for n, _ in pairs]}
-        for label, pairs in sorted(per_label.items())}
-    table["median_speedup_vs_brax_lower_bound"] = {
-        label: {"lower_bound": float(np.median([x for _, x, _ in items])), "envs": [n for n, _, _ in items],
+            exact, bound = summary["speedup_vs_brax"], summary.get("speedup_vs_brax_lower_bound")
+            if exact is not None or bound is not None:
+                per_label.setdefault(label, []).append((name, bound if exact is None else exact, exact is None))
+    table["median_speedup_vs_brax"], table["median_speedup_vs_brax_lower_bound"] = {}, {}
+    for label, items in sorted(per_label.items()):
+        exact = [(n, x) for n, x, b in items if not b]
+        if exact:
+            table["median_speedup_vs_brax"][label] = {"median": float(np.median([x for _, x in exact])),
+                                                      "envs": [n for n, _ in exact]}
+        if len(exact) < len(items):
+            table["median_speedup_vs_brax_lower_bound"][label] = {
+                "lower_bound": float(np.median([x for _, x, _ in items])), "envs": [n for n, _, _ in items],
                 "bounded_envs": [n for n, _, b in items if b]}
-        for label, items in sorted(bounded.items()) if any(b for _, _, b in items)}
     return table
 
 
@@ -665,8 +666,8 @@ def ttr_markdown(table: dict) -> str:
         for label, summary in entry.get("labels", {}).items():
             speedup = (f"> {f(summary['speedup_vs_brax_lower_bound'], 2)}" if "speedup_vs_brax_lower_bound" in summary
                        else f(summary["speedup_vs_brax"], 2))
-            brax = (f(entry.get("brax_ttr_s")) if entry.get("brax_ttr_s") or not entry.get("brax_timed_seeds")
-                    else f"> {f(min(o['ttr_lower_bound_s'] for o in entry['rows'] if o['arm'] == 'brax' and o['timed']))}")
+            bound = entry.get("brax_ttr_lower_bound_s")
+            brax = f"> {f(bound)}" if bound else f(entry.get("brax_ttr_s"))
             lines.append(f"| {name} | {label} | {summary['rows']} | {f(summary['mean_ttr_s'])} | {brax} | {speedup} |")
     for label, median in table.get("median_speedup_vs_brax", {}).items():
         lines.append(f"\nMedian speed-up of {label} over {len(median['envs'])} envs: {median['median']:.2f}")

@@ -259,7 +259,7 @@ def quiet_warp_messages(env) -> bool:
     opt = getattr(getattr(model, "opt", None), "_impl", None)
     if not hasattr(opt, "warn_overflow"):
         return False
-    env._mjx_model = model.replace(opt=model.opt.replace(_impl=opt.replace(warn_overflow=opt.warn_overflow & 0)))
+    env._mjx_model = model.replace(opt=model.opt.replace(_impl=opt.replace(warn_overflow=0)))
     return True
 
 
